@@ -1,0 +1,167 @@
+//! NinA-MLP on the CPU. Precomputed at load: transposed weights, the scale and shift nets' first
+//! layers fused into one [half -> 2h] matrix, W and W^-1 of every PLU. Per observation: c = cond_proj(h)
+//! and each coupling's conditioning term W0[:, half:] c + b0 (the same for all its samples).
+
+use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, Dense, Norm};
+use super::{PluCpu, Scratch};
+use crate::model::{Coupling, FlowStep, MlpNet};
+
+/// The two hidden layers and the output layer of one conditioner net.
+struct NetTail {
+    n1: Norm,
+    l3: Dense,
+    n4: Norm,
+    l6: Dense,
+}
+
+pub(super) struct MlpStep {
+    perm: Vec<usize>,
+    inv_perm: Vec<usize>,
+    /// [half -> 2h]: the x1 part of both nets' first layer (scale first), no bias.
+    first_x: Dense,
+    /// [c -> 2h]: the conditioning part of both first layers, with both biases.
+    first_c: Dense,
+    nets: [NetTail; 2],
+    plu: Option<PluCpu>,
+    h: usize,
+    half: usize,
+}
+
+fn tail(n: &MlpNet) -> NetTail {
+    NetTail {
+        n1: Norm::from(&n.n1),
+        l3: Dense::from_linear(&n.l3),
+        n4: Norm::from(&n.n4),
+        l6: Dense::from_linear(&n.l6),
+    }
+}
+
+impl MlpStep {
+    pub(super) fn new(st: &FlowStep, half: usize, h: usize) -> Self {
+        let Coupling::Mlp(m) = &st.coupling else {
+            unreachable!("MLP step built from a non-MLP coupling")
+        };
+        let cdim = m.scale_net.l0.in_dim - half;
+        let first_x = Dense::concat_outputs(&[
+            Dense::from_linear_cols(&m.scale_net.l0, 0, half, false),
+            Dense::from_linear_cols(&m.shift_net.l0, 0, half, false),
+        ]);
+        let first_c = Dense::concat_outputs(&[
+            Dense::from_linear_cols(&m.scale_net.l0, half, cdim, true),
+            Dense::from_linear_cols(&m.shift_net.l0, half, cdim, true),
+        ]);
+        MlpStep {
+            perm: st.perm.clone(),
+            inv_perm: st.inv_perm.clone(),
+            first_x,
+            first_c,
+            nets: [tail(&m.scale_net), tail(&m.shift_net)],
+            plu: st.plu.as_ref().map(PluCpu::new),
+            h,
+            half,
+        }
+    }
+
+    /// Width of this step's per-observation context (2h).
+    pub(super) fn ctx_len(&self) -> usize {
+        2 * self.h
+    }
+
+    pub(super) fn context(&self, c: &[f32], out: &mut [f32]) {
+        out.copy_from_slice(&self.first_c.apply_vec_f64(c));
+    }
+
+    /// s = tanh(scale_net(x1, c)) into `s` and t = shift_net(x1, c) into `t`, [rows, half] each.
+    fn conditioner(&self, x: &[f32], fdim: usize, rows: usize, ctx: &[f32], sc: &mut Scratch) {
+        let (h, half) = (self.h, self.half);
+        ensure(&mut sc.a, rows * 2 * h);
+        ensure(&mut sc.b, rows * 2 * h);
+        ensure(&mut sc.s, rows * half);
+        ensure(&mut sc.t, rows * half);
+        // First layer: x1 W0x^T + (W0c c + b0).
+        self.first_x.apply(x, fdim, rows, &mut sc.a, 2 * h);
+        for r in 0..rows {
+            for (v, cv) in sc.a[r * 2 * h..(r + 1) * 2 * h].iter_mut().zip(ctx) {
+                *v += cv;
+            }
+        }
+        for (j, net) in self.nets.iter().enumerate() {
+            let a = &mut sc.a[j * h..];
+            net.n1.apply(a, 2 * h, rows);
+            gelu_rows(a, 2 * h, rows, h);
+            let b = &mut sc.b[j * h..];
+            net.l3.apply(a, 2 * h, rows, b, 2 * h);
+            net.n4.apply(b, 2 * h, rows);
+            gelu_rows(b, 2 * h, rows, h);
+            let dst = if j == 0 { &mut sc.s } else { &mut sc.t };
+            net.l6.apply(b, 2 * h, rows, dst, half);
+        }
+        for v in &mut sc.s[..rows * half] {
+            *v = v.tanh();
+        }
+    }
+
+    /// One step of the inverse on `rows` rows of `x` ([rows, F]); adds the step's log-det to `ld`.
+    pub(super) fn inverse(
+        &self,
+        x: &mut [f32],
+        fdim: usize,
+        rows: usize,
+        ctx: &[f32],
+        ld: &mut [f64],
+        sc: &mut Scratch,
+    ) {
+        ensure(&mut sc.tmp, rows * fdim);
+        if let Some(p) = &self.plu {
+            matvec_rows(x, &mut sc.tmp, &p.w_inv, fdim, rows);
+        }
+        self.conditioner(x, fdim, rows, ctx, sc);
+        let half = self.half;
+        for r in 0..rows {
+            let x2 = &mut x[r * fdim + half..(r + 1) * fdim];
+            let (s, t) = (
+                &sc.s[r * half..(r + 1) * half],
+                &sc.t[r * half..(r + 1) * half],
+            );
+            let mut sum = 0.0f64;
+            for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
+                *xv = (*xv - tv) * (-sv).exp();
+                sum += sv as f64;
+            }
+            ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
+        }
+        permute_rows(x, &mut sc.tmp, &self.inv_perm, 1, rows);
+    }
+
+    /// One step of the forward (density) direction.
+    pub(super) fn forward(
+        &self,
+        x: &mut [f32],
+        fdim: usize,
+        rows: usize,
+        ctx: &[f32],
+        ld: &mut [f64],
+        sc: &mut Scratch,
+    ) {
+        ensure(&mut sc.tmp, rows * fdim);
+        permute_rows(x, &mut sc.tmp, &self.perm, 1, rows);
+        self.conditioner(x, fdim, rows, ctx, sc);
+        let half = self.half;
+        for r in 0..rows {
+            let x2 = &mut x[r * fdim + half..(r + 1) * fdim];
+            let (s, t) = (
+                &sc.s[r * half..(r + 1) * half],
+                &sc.t[r * half..(r + 1) * half],
+            );
+            let mut sum = 0.0f64;
+            for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
+                *xv = *xv * sv.exp() + tv;
+                sum += sv as f64;
+            }
+            ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
+        }
+        if let Some(p) = &self.plu {
+            matvec_rows(x, &mut sc.tmp, &p.w, fdim, rows);
+        }
+    }
+}

@@ -1,0 +1,234 @@
+//! NinA-Transformer on the CPU. The cross-attention onto the single condition token is exactly
+//! out_proj(v_proj(cond_proj_j(c))) (softmax over one key is 1), so it becomes a per-sub-block bias
+//! computed once per observation; LN2 and the Q/K projections of the cross-attention drop out.
+//! Precomputed at load: transposed weights, the two heads' first layers fused into [h -> 4h].
+
+use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, Dense, Norm};
+use super::{PluCpu, Scratch};
+use crate::config::FlowConfig;
+use crate::model::{Coupling, FlowStep};
+
+struct SubCpu {
+    n1: Norm,
+    /// [h -> 3h]: q, k, v of the self-attention.
+    qkv: Dense,
+    out: Dense,
+    /// Cross-attention pieces, used only for the per-observation bias.
+    cond: Dense,
+    v: Dense,
+    o: Dense,
+}
+
+pub(super) struct TransStep {
+    perm: Vec<usize>,
+    inv_perm: Vec<usize>,
+    input_proj: Dense,
+    subs: Vec<SubCpu>,
+    norm3: Norm,
+    /// [h -> 4h]: ff_mult.0 (first 2h) and ff_shift.0.
+    heads0: Dense,
+    mult3: Dense,
+    shift3: Dense,
+    plu: Option<PluCpu>,
+    h: usize,
+    heads: usize,
+    d: usize,
+    half_tokens: usize,
+}
+
+impl TransStep {
+    pub(super) fn new(st: &FlowStep, cfg: &FlowConfig) -> Self {
+        let Coupling::Trans(t) = &st.coupling else {
+            unreachable!("Transformer step built from a non-Transformer coupling")
+        };
+        let subs = t
+            .subblocks
+            .iter()
+            .map(|sb| SubCpu {
+                n1: Norm::from(&sb.norm1),
+                qkv: Dense::from_rows(
+                    &sb.self_attn.in_proj_weight,
+                    Some(&sb.self_attn.in_proj_bias),
+                    3 * cfg.affine_dim,
+                    cfg.affine_dim,
+                ),
+                out: Dense::from_linear(&sb.self_attn.out_proj),
+                cond: Dense::from_linear(&sb.cond_proj),
+                v: Dense::from_linear(&sb.cross_attn.projection(2)),
+                o: Dense::from_linear(&sb.cross_attn.out_proj),
+            })
+            .collect();
+        TransStep {
+            perm: st.perm.clone(),
+            inv_perm: st.inv_perm.clone(),
+            input_proj: Dense::from_linear(&t.input_proj),
+            subs,
+            norm3: Norm::from(&t.norm3),
+            heads0: Dense::concat_outputs(&[
+                Dense::from_linear(&t.ff_mult.l0),
+                Dense::from_linear(&t.ff_shift.l0),
+            ]),
+            mult3: Dense::from_linear(&t.ff_mult.l3),
+            shift3: Dense::from_linear(&t.ff_shift.l3),
+            plu: st.plu.as_ref().map(PluCpu::new),
+            h: cfg.affine_dim,
+            heads: cfg.n_heads,
+            d: cfg.action_dim,
+            half_tokens: cfg.half_tokens(),
+        }
+    }
+
+    /// One h-vector per sub-block.
+    pub(super) fn ctx_len(&self) -> usize {
+        self.subs.len() * self.h
+    }
+
+    pub(super) fn context(&self, c: &[f32], out: &mut [f32]) {
+        for (j, sb) in self.subs.iter().enumerate() {
+            let kv = sb.cond.apply_vec_f64(c);
+            let v = sb.v.apply_vec_f64(&kv);
+            out[j * self.h..(j + 1) * self.h].copy_from_slice(&sb.o.apply_vec_f64(&v));
+        }
+    }
+
+    /// Self-attention over each sample's `n` tokens: qkv [rows*n, 3h] -> att [rows*n, h].
+    fn attention(&self, qkv: &[f32], att: &mut [f32], samples: usize, sc_scores: &mut [f32]) {
+        let (h, n) = (self.h, self.half_tokens);
+        let hd = h / self.heads;
+        let scale = 1.0 / (hd as f32).sqrt();
+        for r in 0..samples {
+            let base = r * n;
+            for hh in 0..self.heads {
+                let off = hh * hd;
+                for i in 0..n {
+                    let q = &qkv[(base + i) * 3 * h + off..(base + i) * 3 * h + off + hd];
+                    let scores = &mut sc_scores[..n];
+                    let mut mx = f32::NEG_INFINITY;
+                    for (j, sj) in scores.iter_mut().enumerate() {
+                        let k =
+                            &qkv[(base + j) * 3 * h + h + off..(base + j) * 3 * h + h + off + hd];
+                        let dot: f32 = q.iter().zip(k).map(|(a, b)| a * b).sum();
+                        *sj = dot * scale;
+                        mx = mx.max(*sj);
+                    }
+                    let mut sum = 0.0;
+                    for sj in scores.iter_mut() {
+                        *sj = (*sj - mx).exp();
+                        sum += *sj;
+                    }
+                    let o = &mut att[(base + i) * h + off..(base + i) * h + off + hd];
+                    o.fill(0.0);
+                    for (j, &p) in scores.iter().enumerate() {
+                        let v = &qkv[(base + j) * 3 * h + 2 * h + off
+                            ..(base + j) * 3 * h + 2 * h + off + hd];
+                        let w = p / sum;
+                        for (ov, vv) in o.iter_mut().zip(v) {
+                            *ov += w * vv;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// s = tanh(ff_mult(...)) into sc.s and t = ff_shift(...) into sc.t, [rows*n, D] each.
+    fn conditioner(&self, x: &[f32], fdim: usize, samples: usize, ctx: &[f32], sc: &mut Scratch) {
+        let (h, n, d) = (self.h, self.half_tokens, self.d);
+        let m = samples * n;
+        ensure(&mut sc.x1, m * d);
+        ensure(&mut sc.e, m * h);
+        ensure(&mut sc.a, m * 4 * h);
+        ensure(&mut sc.b, m * 3 * h);
+        ensure(&mut sc.s, m * d);
+        ensure(&mut sc.t, m * d);
+        for r in 0..samples {
+            sc.x1[r * n * d..(r + 1) * n * d].copy_from_slice(&x[r * fdim..r * fdim + n * d]);
+        }
+        self.input_proj.apply(&sc.x1, d, m, &mut sc.e, h);
+        for (j, sb) in self.subs.iter().enumerate() {
+            sb.n1.apply_to(&sc.e, &mut sc.a, h, m);
+            sb.qkv.apply(&sc.a, h, m, &mut sc.b, 3 * h);
+            self.attention(&sc.b, &mut sc.a, samples, &mut sc.scores);
+            // e += out_proj(att) + cross-attention bias, accumulated in place.
+            let bias = &ctx[j * h..(j + 1) * h];
+            sb.out.apply_acc(&sc.a, h, m, &mut sc.e, h);
+            for r in 0..m {
+                for ((ev, bv), ob) in sc.e[r * h..(r + 1) * h].iter_mut().zip(bias).zip(&sb.out.b) {
+                    *ev += bv + ob;
+                }
+            }
+        }
+        self.norm3.apply(&mut sc.e, h, m);
+        self.heads0.apply(&sc.e, h, m, &mut sc.a, 4 * h);
+        gelu_rows(&mut sc.a, 4 * h, m, 4 * h);
+        self.mult3.apply(&sc.a, 4 * h, m, &mut sc.s, d);
+        self.shift3.apply(&sc.a[2 * h..], 4 * h, m, &mut sc.t, d);
+        for v in &mut sc.s[..m * d] {
+            *v = v.tanh();
+        }
+    }
+
+    fn couple(
+        &self,
+        x: &mut [f32],
+        fdim: usize,
+        samples: usize,
+        ld: &mut [f64],
+        sc: &Scratch,
+        inverse: bool,
+    ) {
+        let nd = self.half_tokens * self.d;
+        for r in 0..samples {
+            let x2 = &mut x[r * fdim + nd..(r + 1) * fdim];
+            let (s, t) = (&sc.s[r * nd..(r + 1) * nd], &sc.t[r * nd..(r + 1) * nd]);
+            let mut sum = 0.0f64;
+            for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
+                *xv = if inverse {
+                    (*xv - tv) * (-sv).exp()
+                } else {
+                    *xv * sv.exp() + tv
+                };
+                sum += sv as f64;
+            }
+            ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
+        }
+    }
+
+    pub(super) fn inverse(
+        &self,
+        x: &mut [f32],
+        fdim: usize,
+        rows: usize,
+        ctx: &[f32],
+        ld: &mut [f64],
+        sc: &mut Scratch,
+    ) {
+        ensure(&mut sc.tmp, rows * fdim);
+        ensure(&mut sc.scores, self.half_tokens);
+        if let Some(p) = &self.plu {
+            matvec_rows(x, &mut sc.tmp, &p.w_inv, fdim, rows);
+        }
+        self.conditioner(x, fdim, rows, ctx, sc);
+        self.couple(x, fdim, rows, ld, sc, true);
+        permute_rows(x, &mut sc.tmp, &self.inv_perm, self.d, rows);
+    }
+
+    pub(super) fn forward(
+        &self,
+        x: &mut [f32],
+        fdim: usize,
+        rows: usize,
+        ctx: &[f32],
+        ld: &mut [f64],
+        sc: &mut Scratch,
+    ) {
+        ensure(&mut sc.tmp, rows * fdim);
+        ensure(&mut sc.scores, self.half_tokens);
+        permute_rows(x, &mut sc.tmp, &self.perm, self.d, rows);
+        self.conditioner(x, fdim, rows, ctx, sc);
+        self.couple(x, fdim, rows, ld, sc, false);
+        if let Some(p) = &self.plu {
+            matvec_rows(x, &mut sc.tmp, &p.w, fdim, rows);
+        }
+    }
+}

@@ -1,0 +1,213 @@
+//! The ways to run a loaded model. Each implements [`Executor`]; [`crate::policy::Policy`] wraps one
+//! and is what front ends call.
+//!
+//! - [`cpu`]: hand-written f32, no framework, no allocation per call after warm-up; native default
+//!   and the browser's fallback.
+//! - `wgsl` (feature `wgpu`): the fused WGSL kernels in `shaders/`.
+//! - `burn` (feature `burn`): the burn Modules op by op on any burn backend; the reference path.
+
+#[cfg(feature = "burn")]
+pub mod burn;
+pub mod cpu;
+
+use crate::config::FlowConfig;
+use crate::error::{NinaError, Result};
+use serde::Serialize;
+use std::fmt;
+
+/// Which execution path produced a result.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PathKind {
+    /// The hand-written CPU fast path.
+    Cpu,
+    /// The fused WGSL kernels on a wgpu adapter.
+    Wgsl,
+    /// burn op by op on burn-ndarray.
+    BurnNdarray,
+    /// burn op by op on burn-wgpu.
+    BurnWgpu,
+}
+
+impl PathKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PathKind::Cpu => "cpu",
+            PathKind::Wgsl => "wgsl",
+            PathKind::BurnNdarray => "burn-ndarray",
+            PathKind::BurnWgpu => "burn-wgpu",
+        }
+    }
+}
+
+impl fmt::Display for PathKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A GPU adapter as wgpu reports it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct AdapterInfo {
+    pub name: String,
+    /// Vulkan, Metal, Dx12, Gl, BrowserWebGpu.
+    pub backend: String,
+    /// DiscreteGpu, IntegratedGpu, VirtualGpu, Cpu, Other.
+    pub device_type: String,
+    pub driver: String,
+}
+
+impl fmt::Display for AdapterInfo {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} ({}, {}", self.name, self.backend, self.device_type)?;
+        if !self.driver.is_empty() {
+            write!(f, ", driver {}", self.driver)?;
+        }
+        write!(f, ")")
+    }
+}
+
+/// What ran a result, said in plain words: the path, the adapter if any, and why a fallback happened.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BackendInfo {
+    pub path: PathKind,
+    pub adapter: Option<AdapterInfo>,
+    /// Set when this path was chosen because a preferred one was unavailable.
+    pub fallback_reason: Option<String>,
+}
+
+impl BackendInfo {
+    pub fn cpu() -> Self {
+        BackendInfo {
+            path: PathKind::Cpu,
+            adapter: None,
+            fallback_reason: None,
+        }
+    }
+
+    /// The adapter's name, or `cpu` for the CPU paths.
+    pub fn adapter_name(&self) -> String {
+        self.adapter
+            .as_ref()
+            .map_or_else(|| "cpu".to_string(), |a| a.name.clone())
+    }
+}
+
+impl fmt::Display for BackendInfo {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.path)?;
+        match &self.adapter {
+            Some(a) => write!(f, " on {a}")?,
+            None => write!(f, " on the CPU")?,
+        }
+        if let Some(r) = &self.fallback_reason {
+            write!(f, " (fallback: {r})")?;
+        }
+        Ok(())
+    }
+}
+
+/// Counters a path keeps about its device work, for the benchmark.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct ExecStats {
+    /// Compute dispatches (GPU) recorded by the last call.
+    pub dispatches: usize,
+    /// Queue submissions made by the last call.
+    pub submissions: usize,
+}
+
+/// The result of one inverse pass: the unclamped actions and their exact log-likelihood.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InverseOut {
+    /// [rows, T, D] row-major, before the final clamp.
+    pub actions: Vec<f32>,
+    /// log p(actions | h) in nats, one per row (log N(z) plus the forward log-dets, accumulated along
+    /// the inverse: the coupling log-det depends only on the untouched half, so it is exact).
+    pub log_prob: Vec<f32>,
+}
+
+/// The result of one forward (density) pass.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ForwardOut {
+    /// [rows, T, D] row-major.
+    pub latent: Vec<f32>,
+    pub log_prob: Vec<f32>,
+}
+
+/// One way to run a NinA head. Rows are observation-major: the samples of observation `o` are rows
+/// `o * n_samples .. (o + 1) * n_samples`. Inputs are validated by [`check_io`].
+pub trait Executor: Send {
+    fn info(&self) -> &BackendInfo;
+    fn config(&self) -> &FlowConfig;
+    /// x = flow^-1(z | h) for `n_obs` observations and `n_samples` noise rows each.
+    fn inverse(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        z: &[f32],
+        n_samples: usize,
+    ) -> Result<InverseOut>;
+    /// z = flow(x | h) and log p(x | h).
+    fn forward(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        x: &[f32],
+        n_samples: usize,
+    ) -> Result<ForwardOut>;
+    /// Device work of the last call.
+    fn stats(&self) -> ExecStats {
+        ExecStats::default()
+    }
+}
+
+/// Shape and finiteness checks shared by every executor and the policy.
+pub fn check_io(
+    cfg: &FlowConfig,
+    h: &[f32],
+    n_obs: usize,
+    x_name: &str,
+    x: &[f32],
+    n_samples: usize,
+) -> Result<()> {
+    if n_obs == 0 || n_samples == 0 {
+        return Err(NinaError::input(
+            x_name,
+            "batch and sample counts must be positive",
+        ));
+    }
+    let v = cfg.vlm_dim;
+    if h.len() != n_obs * v {
+        return Err(NinaError::input(
+            "h",
+            format!(
+                "expected {n_obs} x {v} = {} values, got {}",
+                n_obs * v,
+                h.len()
+            ),
+        ));
+    }
+    crate::error::check_finite("h", h, &[n_obs, v])?;
+    let (t, d) = (cfg.act_window_size, cfg.action_dim);
+    let rows = n_obs * n_samples;
+    if x.len() != rows * t * d {
+        return Err(NinaError::input(
+            x_name,
+            format!(
+                "expected {rows} x {t} x {d} = {} values ({n_obs} observations x {n_samples} samples), got {}",
+                rows * t * d,
+                x.len()
+            ),
+        ));
+    }
+    crate::error::check_finite(x_name, x, &[rows, t, d])
+}
+
+/// log N(z; 0, I) over one row of F values, in f64.
+pub fn log_normal(z: &[f32]) -> f64 {
+    let ln2pi = (2.0 * std::f64::consts::PI).ln();
+    -0.5 * z
+        .iter()
+        .map(|&v| (v as f64) * (v as f64) + ln2pi)
+        .sum::<f64>()
+}

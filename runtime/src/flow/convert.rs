@@ -1,0 +1,83 @@
+//! Moving weights between the plain [`crate::model`] structs and burn modules. burn's `Linear` stores
+//! its weight as [in, out]; the reference (and our structs) as [out, in].
+
+use crate::model;
+use burn::module::Param;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+
+pub fn tensor1<B: Backend>(v: &[f32], device: &B::Device) -> Tensor<B, 1> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), device)
+}
+
+pub fn tensor2<B: Backend>(
+    v: &[f32],
+    rows: usize,
+    cols: usize,
+    device: &B::Device,
+) -> Tensor<B, 2> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
+}
+
+pub fn int1<B: Backend>(v: &[usize], device: &B::Device) -> Tensor<B, 1, Int> {
+    let data: Vec<i64> = v.iter().map(|&x| x as i64).collect();
+    Tensor::from_data(TensorData::new(data, [v.len()]), device)
+}
+
+/// Reads a float tensor back to the host as f32, whatever the backend's element type.
+pub fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .into_vec::<f32>()
+        .expect("converted to f32")
+}
+
+pub fn linear<B: Backend>(l: &model::Linear, device: &B::Device) -> Linear<B> {
+    let mut out = LinearConfig::new(l.in_dim, l.out_dim)
+        .with_bias(l.bias.is_some())
+        .init(device);
+    // [out, in] -> [in, out]
+    out.weight =
+        Param::from_tensor(tensor2::<B>(&l.weight, l.out_dim, l.in_dim, device).transpose());
+    out.bias = l
+        .bias
+        .as_ref()
+        .map(|b| Param::from_tensor(tensor1(b, device)));
+    out
+}
+
+pub fn linear_back<B: Backend>(l: &Linear<B>) -> model::Linear {
+    let w = l.weight.val();
+    let [inp, out] = w.dims();
+    model::Linear {
+        weight: to_vec(w.transpose()),
+        bias: l.bias.as_ref().map(|b| to_vec(b.val())),
+        out_dim: out,
+        in_dim: inp,
+    }
+}
+
+pub fn layer_norm<B: Backend>(n: &model::LayerNorm, device: &B::Device) -> LayerNorm<B> {
+    let mut out = LayerNormConfig::new(n.weight.len())
+        .with_epsilon(model::LN_EPS as f64)
+        .init(device);
+    out.gamma = Param::from_tensor(tensor1(&n.weight, device));
+    out.beta = Some(Param::from_tensor(tensor1(&n.bias, device)));
+    out
+}
+
+pub fn layer_norm_back<B: Backend>(n: &LayerNorm<B>) -> model::LayerNorm {
+    let weight = to_vec(n.gamma.val());
+    let bias = n
+        .beta
+        .as_ref()
+        .map_or_else(|| vec![0.0; weight.len()], |b| to_vec(b.val()));
+    model::LayerNorm { weight, bias }
+}
+
+/// Exact GELU, x * (1 + erf(x / sqrt 2)) / 2, written with tensor ops so that autodiff differentiates
+/// erf exactly (burn's built-in `gelu` backward uses the tanh approximation's derivative).
+pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    let e = (x.clone() * std::f64::consts::FRAC_1_SQRT_2).erf();
+    x * (e + 1.0) * 0.5
+}

@@ -1,0 +1,273 @@
+//! Affine coupling with the Transformer conditioner (`backbone='trans'`): tokens are timesteps
+//! (D values each), x1 = tokens [0, T/2), x2 = tokens [T/2, T). `TransformerBlock`: input_proj, N pre-LN
+//! sub-blocks (self-attention; cross-attention onto the single projected condition token), norm3,
+//! and two heads Linear(h, 2h) -> GELU -> Dropout -> Linear(2h, D) giving raw s and t.
+//! The cross-attention is computed in full here (training applies attention dropout to its single
+//! weight); the fast paths use its exact shortcut out_proj(v_proj(k)).
+
+use super::convert::{gelu, layer_norm, layer_norm_back, linear, linear_back, tensor2, to_vec};
+use crate::model;
+use burn::module::Param;
+use burn::nn::{Dropout, DropoutConfig, LayerNorm, Linear};
+use burn::prelude::*;
+use burn::tensor::activation::softmax;
+
+/// `nn.MultiheadAttention(h, heads, batch_first=True)` with q, k, v split out of `in_proj_weight`.
+#[derive(Module, Debug)]
+pub struct Attention<B: Backend> {
+    pub q: Linear<B>,
+    pub k: Linear<B>,
+    pub v: Linear<B>,
+    pub out_proj: Linear<B>,
+    pub heads: usize,
+    pub dropout: Dropout,
+}
+
+impl<B: Backend> Attention<B> {
+    pub fn new(m: &model::Mha, heads: usize, dropout: f64, device: &B::Device) -> Self {
+        Attention {
+            q: linear(&m.projection(0), device),
+            k: linear(&m.projection(1), device),
+            v: linear(&m.projection(2), device),
+            out_proj: linear(&m.out_proj, device),
+            heads,
+            dropout: DropoutConfig::new(dropout).init(),
+        }
+    }
+
+    pub fn to_model(&self) -> model::Mha {
+        let (q, k, v) = (
+            linear_back(&self.q),
+            linear_back(&self.k),
+            linear_back(&self.v),
+        );
+        let dim = q.out_dim;
+        let mut w = q.weight;
+        w.extend(k.weight);
+        w.extend(v.weight);
+        let mut b = q.bias.unwrap_or_else(|| vec![0.0; dim]);
+        b.extend(k.bias.unwrap_or_else(|| vec![0.0; dim]));
+        b.extend(v.bias.unwrap_or_else(|| vec![0.0; dim]));
+        model::Mha {
+            in_proj_weight: w,
+            in_proj_bias: b,
+            out_proj: linear_back(&self.out_proj),
+            dim,
+        }
+    }
+
+    fn split_heads(&self, x: Tensor<B, 3>) -> Tensor<B, 4> {
+        let [b, l, h] = x.dims();
+        x.reshape([b, l, self.heads, h / self.heads])
+            .swap_dims(1, 2)
+    }
+
+    /// q_in [B, Lq, h], kv_in [B, Lk, h] -> [B, Lq, h].
+    pub fn forward(&self, q_in: Tensor<B, 3>, kv_in: Tensor<B, 3>) -> Tensor<B, 3> {
+        let [b, lq, h] = q_in.dims();
+        let hd = h / self.heads;
+        let q = self.split_heads(self.q.forward(q_in));
+        let k = self.split_heads(self.k.forward(kv_in.clone()));
+        let v = self.split_heads(self.v.forward(kv_in));
+        let scores = q.matmul(k.swap_dims(2, 3)) / (hd as f64).sqrt();
+        let p = self.dropout.forward(softmax(scores, 3));
+        let o = p.matmul(v).swap_dims(1, 2).reshape([b, lq, h]);
+        self.out_proj.forward(o)
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct SubBlock<B: Backend> {
+    pub self_attn: Attention<B>,
+    pub cross_attn: Attention<B>,
+    pub norm1: LayerNorm<B>,
+    pub norm2: LayerNorm<B>,
+    pub cond_proj: Linear<B>,
+    pub resid_dropout: Dropout,
+}
+
+/// `Linear(h, 2h) -> GELU -> Dropout -> Linear(2h, D)`.
+#[derive(Module, Debug)]
+pub struct Head<B: Backend> {
+    pub l0: Linear<B>,
+    pub l3: Linear<B>,
+}
+
+impl<B: Backend> Head<B> {
+    fn forward(&self, x: Tensor<B, 3>, dropout: &Dropout) -> Tensor<B, 3> {
+        self.l3.forward(dropout.forward(gelu(self.l0.forward(x))))
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct TransformerNet<B: Backend> {
+    pub input_proj: Linear<B>,
+    pub subblocks: Vec<SubBlock<B>>,
+    pub norm3: LayerNorm<B>,
+    pub ff_mult: Head<B>,
+    pub ff_shift: Head<B>,
+    /// `TransformerBlock.cond_proj`: unused by the reference's forward, kept for round trips.
+    pub unused_cond_proj: Param<Tensor<B, 2>>,
+    pub unused_cond_proj_bias: Param<Tensor<B, 1>>,
+    pub mlp_dropout: Dropout,
+}
+
+#[derive(Module, Debug)]
+pub struct TransCoupling<B: Backend> {
+    pub net: TransformerNet<B>,
+    pub half_tokens: usize,
+    pub action_dim: usize,
+}
+
+/// Dropout probabilities of the Transformer conditioner (reference: 0.1 each while training).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TransDropout {
+    pub attn: f64,
+    pub resid: f64,
+    pub mlp: f64,
+}
+
+impl TransDropout {
+    pub const NONE: Self = TransDropout {
+        attn: 0.0,
+        resid: 0.0,
+        mlp: 0.0,
+    };
+    pub const REFERENCE: Self = TransDropout {
+        attn: 0.1,
+        resid: 0.1,
+        mlp: 0.1,
+    };
+}
+
+impl<B: Backend> TransCoupling<B> {
+    pub fn new(
+        m: &model::TransCoupling,
+        cfg: &crate::FlowConfig,
+        dropout: TransDropout,
+        device: &B::Device,
+    ) -> Self {
+        let heads = cfg.n_heads;
+        let subblocks = m
+            .subblocks
+            .iter()
+            .map(|sb| SubBlock {
+                self_attn: Attention::new(&sb.self_attn, heads, dropout.attn, device),
+                cross_attn: Attention::new(&sb.cross_attn, heads, dropout.attn, device),
+                norm1: layer_norm(&sb.norm1, device),
+                norm2: layer_norm(&sb.norm2, device),
+                cond_proj: linear(&sb.cond_proj, device),
+                resid_dropout: DropoutConfig::new(dropout.resid).init(),
+            })
+            .collect();
+        let head = |h: &model::TransHead| Head {
+            l0: linear(&h.l0, device),
+            l3: linear(&h.l3, device),
+        };
+        let u = &m.unused_cond_proj;
+        TransCoupling {
+            net: TransformerNet {
+                input_proj: linear(&m.input_proj, device),
+                subblocks,
+                norm3: layer_norm(&m.norm3, device),
+                ff_mult: head(&m.ff_mult),
+                ff_shift: head(&m.ff_shift),
+                unused_cond_proj: Param::from_tensor(tensor2(
+                    &u.weight, u.out_dim, u.in_dim, device,
+                )),
+                unused_cond_proj_bias: Param::from_tensor(super::convert::tensor1(
+                    u.bias.as_deref().unwrap_or(&vec![0.0; u.out_dim]),
+                    device,
+                )),
+                mlp_dropout: DropoutConfig::new(dropout.mlp).init(),
+            },
+            half_tokens: cfg.half_tokens(),
+            action_dim: cfg.action_dim,
+        }
+    }
+
+    pub fn to_model(&self) -> model::TransCoupling {
+        let n = &self.net;
+        let w = n.unused_cond_proj.val();
+        let [out_dim, in_dim] = w.dims();
+        model::TransCoupling {
+            input_proj: linear_back(&n.input_proj),
+            subblocks: n
+                .subblocks
+                .iter()
+                .map(|sb| model::SubBlock {
+                    self_attn: sb.self_attn.to_model(),
+                    cross_attn: sb.cross_attn.to_model(),
+                    norm1: layer_norm_back(&sb.norm1),
+                    norm2: layer_norm_back(&sb.norm2),
+                    cond_proj: linear_back(&sb.cond_proj),
+                })
+                .collect(),
+            norm3: layer_norm_back(&n.norm3),
+            ff_mult: model::TransHead {
+                l0: linear_back(&n.ff_mult.l0),
+                l3: linear_back(&n.ff_mult.l3),
+            },
+            ff_shift: model::TransHead {
+                l0: linear_back(&n.ff_shift.l0),
+                l3: linear_back(&n.ff_shift.l3),
+            },
+            unused_cond_proj: model::Linear {
+                weight: to_vec(w),
+                bias: Some(to_vec(n.unused_cond_proj_bias.val())),
+                out_dim,
+                in_dim,
+            },
+        }
+    }
+
+    /// Raw (s, t) for the x1 tokens [B, T/2, D] under condition c [B, cond_dim]: each [B, T/2, D].
+    fn st(&self, x1: Tensor<B, 3>, c: Tensor<B, 2>) -> (Tensor<B, 3>, Tensor<B, 3>) {
+        let n = &self.net;
+        let mut x = n.input_proj.forward(x1);
+        for sb in &n.subblocks {
+            let a = sb.norm1.forward(x.clone());
+            x = x + sb.resid_dropout.forward(sb.self_attn.forward(a.clone(), a));
+            let kv = sb.cond_proj.forward(c.clone()).unsqueeze_dim::<3>(1);
+            let a = sb.norm2.forward(x.clone());
+            x = x + sb.resid_dropout.forward(sb.cross_attn.forward(a, kv));
+        }
+        let f = n.norm3.forward(x);
+        let s = n.ff_mult.forward(f.clone(), &n.mlp_dropout).tanh();
+        let t = n.ff_shift.forward(f, &n.mlp_dropout);
+        (s, t)
+    }
+
+    fn split(&self, x: Tensor<B, 2>) -> (Tensor<B, 3>, Tensor<B, 3>) {
+        let [b, f] = x.dims();
+        let d = self.action_dim;
+        let tokens = x.reshape([b, f / d, d]);
+        let t = f / d;
+        (
+            tokens.clone().narrow(1, 0, self.half_tokens),
+            tokens.narrow(1, self.half_tokens, t - self.half_tokens),
+        )
+    }
+
+    fn join(a: Tensor<B, 3>, b: Tensor<B, 3>) -> Tensor<B, 2> {
+        let [n, _, _] = a.dims();
+        Tensor::cat(vec![a, b], 1).reshape([n as i64, -1])
+    }
+
+    /// (y, log-det [B]) on flat chunks x [B, F].
+    pub fn forward(&self, x: Tensor<B, 2>, c: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
+        let (x1, x2) = self.split(x);
+        let (s, t) = self.st(x1.clone(), c);
+        let y2 = x2 * s.clone().exp() + t;
+        let ld = s.sum_dims_squeeze::<1, usize>(&[1, 2]);
+        (Self::join(x1, y2), ld)
+    }
+
+    pub fn inverse(&self, y: Tensor<B, 2>, c: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
+        let (y1, y2) = self.split(y);
+        let (s, t) = self.st(y1.clone(), c);
+        let x2 = (y2 - t) * s.clone().neg().exp();
+        let ld = s.sum_dims_squeeze::<1, usize>(&[1, 2]);
+        (Self::join(y1, x2), ld)
+    }
+}

@@ -1,0 +1,273 @@
+//! A safetensors file opened for typed, checked reads: every accessor names the tensor and the file in
+//! its error, converts f16/bf16/f64 to f32, and records which tensors were used so a loader can report
+//! the rest.
+
+use crate::error::{NinaError, Result};
+use safetensors::{Dtype, SafeTensors};
+use std::cell::RefCell;
+use std::collections::{BTreeSet, HashMap};
+use std::path::Path;
+
+/// An owned safetensors buffer with its parsed header.
+pub struct TensorFile {
+    label: String,
+    bytes: Vec<u8>,
+    metadata: HashMap<String, String>,
+    used: RefCell<BTreeSet<String>>,
+}
+
+fn malformed(label: &str, e: impl std::fmt::Display) -> NinaError {
+    NinaError::Malformed {
+        path: label.to_string(),
+        reason: e.to_string(),
+    }
+}
+
+impl TensorFile {
+    pub fn open(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|source| NinaError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_bytes(path.display().to_string(), bytes)
+    }
+
+    /// Parses a buffer; `label` is how errors name it (a path, or e.g. `"<uploaded model>"`).
+    pub fn from_bytes(label: impl Into<String>, bytes: Vec<u8>) -> Result<Self> {
+        let label = label.into();
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| malformed(&label, e))?;
+        // deserialize() validates offsets against the buffer; also insist on a tensor at all.
+        if st.len() == 0 {
+            return Err(malformed(&label, "the file holds no tensors"));
+        }
+        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| malformed(&label, e))?;
+        let metadata = meta.metadata().clone().unwrap_or_default();
+        Ok(TensorFile {
+            label,
+            bytes,
+            metadata,
+            used: RefCell::new(BTreeSet::new()),
+        })
+    }
+
+    pub fn label(&self) -> &str {
+        &self.label
+    }
+
+    pub fn metadata(&self) -> &HashMap<String, String> {
+        &self.metadata
+    }
+
+    fn st(&self) -> SafeTensors<'_> {
+        // Parsed once in from_bytes; re-parsing the header is cheap and keeps the struct self-owned.
+        SafeTensors::deserialize(&self.bytes).expect("validated in from_bytes")
+    }
+
+    /// All tensor names, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut v: Vec<String> = self
+            .st()
+            .names()
+            .into_iter()
+            .map(|s| s.to_string())
+            .collect();
+        v.sort();
+        v
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.st().tensor(name).is_ok()
+    }
+
+    pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        self.st().tensor(name).ok().map(|t| t.shape().to_vec())
+    }
+
+    /// Names never read through `f32`/`i64`.
+    pub fn unused(&self) -> Vec<String> {
+        let used = self.used.borrow();
+        self.names()
+            .into_iter()
+            .filter(|n| !used.contains(n))
+            .collect()
+    }
+
+    fn view(&self, name: &str, expected: &[usize]) -> Result<(Dtype, Vec<u8>)> {
+        let st = self.st();
+        let t = st.tensor(name).map_err(|_| NinaError::MissingTensor {
+            file: self.label.clone(),
+            name: name.to_string(),
+        })?;
+        if t.shape() != expected {
+            return Err(NinaError::Shape {
+                file: self.label.clone(),
+                name: name.to_string(),
+                expected: expected.to_vec(),
+                found: t.shape().to_vec(),
+            });
+        }
+        self.used.borrow_mut().insert(name.to_string());
+        Ok((t.dtype(), t.data().to_vec()))
+    }
+
+    /// Reads a float tensor of exactly `expected` shape as f32, rejecting NaN and infinity.
+    pub fn f32(&self, name: &str, expected: &[usize]) -> Result<Vec<f32>> {
+        let (dtype, data) = self.view(name, expected)?;
+        let values: Vec<f32> = match dtype {
+            Dtype::F32 => data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+            Dtype::F64 => data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32)
+                .collect(),
+            Dtype::F16 => data
+                .chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            Dtype::BF16 => data
+                .chunks_exact(2)
+                .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            other => {
+                return Err(NinaError::DType {
+                    file: self.label.clone(),
+                    name: name.to_string(),
+                    expected: "a float type (f32, f64, f16, bf16)",
+                    found: format!("{other:?}"),
+                })
+            }
+        };
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(NinaError::NonFiniteWeight {
+                file: self.label.clone(),
+                name: name.to_string(),
+                index: i,
+                value: values[i],
+            });
+        }
+        Ok(values)
+    }
+
+    /// Reads a float tensor as f64 (the fixtures' expected outputs are f64).
+    pub fn f64(&self, name: &str, expected: &[usize]) -> Result<Vec<f64>> {
+        let (dtype, data) = self.view(name, expected)?;
+        match dtype {
+            Dtype::F64 => Ok(data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+                .collect()),
+            _ => Ok(self
+                .f32(name, expected)?
+                .into_iter()
+                .map(f64::from)
+                .collect()),
+        }
+    }
+
+    /// Reads an integer tensor (i64, or i32) of exactly `expected` shape.
+    pub fn i64(&self, name: &str, expected: &[usize]) -> Result<Vec<i64>> {
+        let (dtype, data) = self.view(name, expected)?;
+        match dtype {
+            Dtype::I64 => Ok(data
+                .chunks_exact(8)
+                .map(|b| i64::from_le_bytes(b.try_into().unwrap()))
+                .collect()),
+            Dtype::I32 => Ok(data
+                .chunks_exact(4)
+                .map(|b| i32::from_le_bytes(b.try_into().unwrap()) as i64)
+                .collect()),
+            other => Err(NinaError::DType {
+                file: self.label.clone(),
+                name: name.to_string(),
+                expected: "i64",
+                found: format!("{other:?}"),
+            }),
+        }
+    }
+
+    /// A float tensor whose shape is read from the file, checked only for rank.
+    pub fn f32_any(&self, name: &str, rank: usize) -> Result<(Vec<f32>, Vec<usize>)> {
+        let shape = self.shape(name).ok_or_else(|| NinaError::MissingTensor {
+            file: self.label.clone(),
+            name: name.to_string(),
+        })?;
+        if shape.len() != rank {
+            return Err(NinaError::Model {
+                file: self.label.clone(),
+                reason: format!(
+                    "tensor `{name}` has rank {} (shape {shape:?}), expected rank {rank}",
+                    shape.len()
+                ),
+            });
+        }
+        Ok((self.f32(name, &shape)?, shape))
+    }
+}
+
+/// An owned tensor to be written.
+pub struct OutTensor {
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+impl OutTensor {
+    pub fn f32(shape: &[usize], values: &[f32]) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), values.len());
+        OutTensor {
+            dtype: Dtype::F32,
+            shape: shape.to_vec(),
+            data: bytemuck::cast_slice(values).to_vec(),
+        }
+    }
+
+    pub fn i64(shape: &[usize], values: &[i64]) -> Self {
+        OutTensor {
+            dtype: Dtype::I64,
+            shape: shape.to_vec(),
+            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+}
+
+impl safetensors::View for &OutTensor {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.data)
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+/// Serialises named tensors with string metadata into safetensors bytes.
+pub fn serialize(
+    tensors: &[(String, OutTensor)],
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let items = tensors.iter().map(|(n, t)| (n.as_str(), t));
+    let meta = if metadata.is_empty() {
+        None
+    } else {
+        Some(metadata)
+    };
+    safetensors::serialize(items, meta).map_err(|e| NinaError::Malformed {
+        path: "<output>".into(),
+        reason: e.to_string(),
+    })
+}
+
+/// Writes bytes to a file, naming the path on failure.
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).map_err(|source| NinaError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}

@@ -1,0 +1,23 @@
+//! nina-runtime: NinA normalizing-flow action decoders (RealNVP couplings with tanh-bounded scales and
+//! PLU layers, conditioned on an observation embedding), loaded from safetensors and run on the CPU,
+//! on any wgpu adapter through fused WGSL kernels, or op by op through burn.
+//!
+//! Data flows one way: a model file -> [`io`] -> [`model::NinaModel`] -> an [`exec`] path ->
+//! [`policy::Policy`] -> a front end.
+
+pub mod config;
+pub mod encoder;
+pub mod error;
+pub mod exec;
+#[cfg(feature = "burn")]
+pub mod flow;
+pub mod io;
+mod linalg;
+pub mod model;
+pub mod policy;
+
+pub use config::{Backbone, FlowConfig};
+pub use error::{NinaError, Result};
+pub use exec::{BackendInfo, Executor, PathKind};
+pub use model::NinaModel;
+pub use policy::{Policy, Samples};

@@ -1,0 +1,54 @@
+//! Parity with the reference: every fixture in tests/fixtures/nina, through the CPU fast path and the
+//! burn (ndarray) path, against the f64 outputs of the reference PyTorch code.
+
+mod common;
+
+use common::*;
+use nina_runtime::exec::burn::BurnExec;
+use nina_runtime::exec::cpu::CpuExec;
+use nina_runtime::Executor;
+
+fn check(path: &str, case: &Case, exec: &mut dyn Executor) {
+    let inv = exec.inverse(&case.h, case.batch, &case.z, 1).unwrap();
+    let fwd = exec.forward(&case.h, case.batch, &case.actions, 1).unwrap();
+    let e_sample = worst_rel(&inv.actions, &case.sample);
+    let e_latent = worst_rel(&fwd.latent, &case.latent);
+    let e_logp = worst_rel(&fwd.log_prob, &case.log_prob);
+    // log p along the inverse, checked against a forward pass at the sampled point (f64 reference
+    // log_prob is only given for `actions`).
+    println!(
+        "{:<12} {:<13} worst rel err: sample {:.2e}  latent {:.2e}  log_prob {:.2e}",
+        case.name, path, e_sample, e_latent, e_logp
+    );
+    assert!(
+        e_sample <= TOL_CHUNK,
+        "{} {path}: sample error {e_sample:.3e}",
+        case.name
+    );
+    assert!(
+        e_latent <= TOL_CHUNK,
+        "{} {path}: latent error {e_latent:.3e}",
+        case.name
+    );
+    assert!(
+        e_logp <= TOL_LOGP,
+        "{} {path}: log_prob error {e_logp:.3e}",
+        case.name
+    );
+}
+
+#[test]
+fn cpu_path_matches_reference_on_every_fixture() {
+    for name in cases() {
+        let case = load_case(&name);
+        check("cpu", &case, &mut CpuExec::new(&case.model));
+    }
+}
+
+#[test]
+fn burn_ndarray_matches_reference_on_every_fixture() {
+    for name in cases() {
+        let case = load_case(&name);
+        check("burn-ndarray", &case, &mut BurnExec::ndarray(&case.model));
+    }
+}
