@@ -1,0 +1,180 @@
+#!/usr/bin/env python3
+"""MetaWorld MT10 benchmark client for `nina serve` (issue "MetaWorld MT10 benchmark").
+
+For each task and each held-out seed 1000+k (k < --episodes), builds the goal-observable env with that
+seed (tools/metaworld/mw_common.py; training demos use seeds 0..19), resets it, resets the connection's
+noise stream with the same seed (so a run is reproducible), then loops: send the 39-d observation and the
+task id (`infer` with `obs` and `task`), execute the returned chunk of T actions open loop (T =
+act_window_size from `metadata`; --exec-steps k executes only the first k), until info["success"] or
+the step limit (--max-steps, default the env's max path length, 500). Records success, episode length
+(steps taken) and the round-trip latency of every request, writes a JSON report and prints a table.
+
+The model must have an observation encoder (state_dim 39) trained with the task ids of mw_common.MT10_TASKS.
+If the model's metadata carries `action_stats`, actions are mapped from [-1, 1] with them; actions are
+clipped to [-1, 1] before they reach the env.
+
+    python tools/metaworld/eval_client.py --url ws://127.0.0.1:8000/ws --episodes 50 --out mt10_eval.json
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.append(os.path.dirname(HERE))  # tools/ (for nina_client); appended so it never shadows packages
+import mw_common  # noqa: E402
+from nina_client import NinaClient  # noqa: E402
+
+
+def pct(xs, q):
+    return float(np.percentile(np.asarray(xs, dtype=np.float64), q)) if len(xs) else None
+
+
+def lat_stats(xs):
+    return {"n": len(xs), "median_ms": pct(xs, 50), "p90_ms": pct(xs, 90), "mean_ms": float(np.mean(xs)) if xs else None,
+            "max_ms": float(np.max(xs)) if xs else None}
+
+
+def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperature, num_samples, action_map):
+    env = mw_common.make_env(task, seed)
+    limit = env.max_path_length if max_steps is None else min(max_steps, env.max_path_length)
+    obs, _ = env.reset()
+    client.reset(seed)
+    steps, success, latencies, server_ms = 0, False, [], []
+    while steps < limit and not success:
+        t0 = time.perf_counter()
+        chunk = client.infer(obs=np.asarray(obs, dtype=np.float32), task=task_id, num_samples=num_samples,
+                             temperature=temperature)
+        latencies.append((time.perf_counter() - t0) * 1e3)
+        tm = (client.last_reply or {}).get("timing_ms") or {}
+        if "server" in tm:
+            server_ms.append(float(tm["server"]))
+        if chunk.shape[2] != T:
+            raise RuntimeError(f"server returned a chunk of {chunk.shape[2]} steps, metadata says {T}")
+        actions = chunk[0, 0]  # first observation, first sample: [T, D]
+        for a in actions[:exec_steps]:
+            a = np.clip(action_map(a), -1.0, 1.0)
+            obs, _r, terminated, truncated, info = env.step(a)
+            steps += 1
+            if info["success"]:
+                success = True
+                break
+            if terminated or truncated or steps >= limit:
+                break
+    env.close()
+    return {"seed": seed, "success": bool(success), "length": steps, "requests": len(latencies),
+            "latency_ms": latencies, "server_ms": server_ms}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--url", default="ws://127.0.0.1:8000/ws")
+    ap.add_argument("--episodes", type=int, default=50, help="episodes per task (seeds seed_base + k)")
+    ap.add_argument("--tasks", default=",".join(mw_common.MT10_TASKS), help="comma-separated MT10 task names")
+    ap.add_argument("--out", default="mt10_eval.json")
+    ap.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: env max, 500)")
+    ap.add_argument("--exec-steps", type=int, default=None, help="execute only the first k actions of a chunk")
+    ap.add_argument("--seed-base", type=int, default=mw_common.EVAL_SEED_BASE)
+    ap.add_argument("--temperature", type=float, default=1.0)
+    ap.add_argument("--num-samples", type=int, default=1, help="samples per request (the first one is executed)")
+    args = ap.parse_args()
+
+    mw_common.quiet_warnings()
+    task_ids = mw_common.mt10_task_ids([t for t in args.tasks.split(",") if t])
+    client = NinaClient(args.url)
+    meta = client.metadata()
+    cfg = meta.get("config") or {}
+    T = int(cfg["act_window_size"])
+    D = int(cfg["action_dim"])
+    if D != 4:
+        print(f"warning: model action_dim {D}, MetaWorld needs 4", file=sys.stderr)
+    enc = meta.get("encoder")
+    if not enc:
+        raise SystemExit("the served model has no observation encoder; MT10 evaluation sends raw 39-d obs")
+    if int(enc.get("state_dim", 39)) != 39:
+        raise SystemExit(f"the model's encoder expects state_dim {enc.get('state_dim')}, MetaWorld obs are 39-d")
+    exec_steps = T if args.exec_steps is None else max(1, min(args.exec_steps, T))
+    stats = meta.get("action_stats")
+    if stats:
+        low, high = np.asarray(stats["low"], np.float64), np.asarray(stats["high"], np.float64)
+
+        def action_map(a):
+            return low + (np.asarray(a, np.float64) + 1.0) * 0.5 * (high - low)
+    else:
+        def action_map(a):
+            return np.asarray(a, np.float64)
+
+    t_start = time.time()
+    per_task = {}
+    all_lat = []
+    for tid in task_ids:
+        task = mw_common.MT10_TASKS[tid]
+        eps = []
+        for k in range(args.episodes):
+            eps.append(run_episode(client, task, tid, args.seed_base + k, T, exec_steps, args.max_steps,
+                                   args.temperature, args.num_samples, action_map))
+        lat = [x for e in eps for x in e["latency_ms"]]
+        srv = [x for e in eps for x in e["server_ms"]]
+        all_lat += lat
+        per_task[task] = {
+            "task_id": tid,
+            "episodes": len(eps),
+            "successes": sum(e["success"] for e in eps),
+            "success_rate": sum(e["success"] for e in eps) / max(1, len(eps)),
+            "mean_length": float(np.mean([e["length"] for e in eps])),
+            "mean_length_success": (float(np.mean([e["length"] for e in eps if e["success"]]))
+                                    if any(e["success"] for e in eps) else None),
+            "latency": lat_stats(lat),
+            "server_latency": lat_stats(srv),
+            "per_episode": [{k: e[k] for k in ("seed", "success", "length", "requests")} for e in eps],
+        }
+        r = per_task[task]
+        print(f"{task:24s} {r['successes']:3d}/{r['episodes']:<3d} len {r['mean_length']:6.1f} "
+              f"rtt p50 {r['latency']['median_ms'] or 0:7.2f} ms p90 {r['latency']['p90_ms'] or 0:7.2f} ms",
+              flush=True)
+    client.close()
+    wall = time.time() - t_start
+
+    rates = [r["success_rate"] for r in per_task.values()]
+    report = {
+        "benchmark": "metaworld-mt10",
+        "url": args.url,
+        "model": meta.get("model"),
+        "backend": meta.get("backend"),
+        "adapter": meta.get("adapter"),
+        "config": cfg,
+        "act_window_size": T,
+        "exec_steps": exec_steps,
+        "episodes_per_task": args.episodes,
+        "seeds": f"{args.seed_base}..{args.seed_base + args.episodes - 1}",
+        "max_steps": args.max_steps,
+        "temperature": args.temperature,
+        "num_samples": args.num_samples,
+        "mean_success_rate": float(np.mean(rates)) if rates else None,
+        "latency": lat_stats(all_lat),
+        "tasks": per_task,
+        "versions": mw_common.versions(),
+        "wall_seconds": round(wall, 1),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    with open(args.out, "w") as f:
+        json.dump(report, f, indent=1)
+
+    print()
+    print(f"{'task':24s} {'success':>9s} {'len':>6s} {'rtt p50':>9s} {'rtt p90':>9s}")
+    for task, r in per_task.items():
+        print(f"{task:24s} {r['success_rate']*100:8.1f}% {r['mean_length']:6.1f} "
+              f"{r['latency']['median_ms'] or 0:7.2f}ms {r['latency']['p90_ms'] or 0:7.2f}ms")
+    L = report["latency"]
+    print(f"{'mean':24s} {report['mean_success_rate']*100:8.1f}% {'':6s} "
+          f"{L['median_ms'] or 0:7.2f}ms {L['p90_ms'] or 0:7.2f}ms")
+    print(f"wrote {args.out} ({wall:.1f}s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
