@@ -1,1 +1,40 @@
-fn main() {}
+//! `nina`: inspect, run, benchmark and serve NinA flow policies.
+
+mod convert;
+mod infer;
+mod info;
+mod load;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "nina",
+    version,
+    about = "NinA normalizing-flow action decoders: inspect, run, benchmark, serve"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Config, parameter count, file format and tensor count of a model file.
+    Info(info::Args),
+    /// Run a model on the vectors of a fixture-shaped safetensors file (h, z, actions) and write
+    /// `sample` (inverse of z, unclamped), `latent` and `log_prob`.
+    Infer(infer::Args),
+    /// Write a model in our self-describing format (e.g. a reference state_dict plus its config.json).
+    Convert(convert::Args),
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Info(a) => info::run(a),
+        Cmd::Infer(a) => infer::run(a),
+        Cmd::Convert(a) => convert::run(a),
+    }
+}

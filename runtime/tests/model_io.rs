@@ -31,7 +31,10 @@ fn every_layer_inverts_and_log_dets_cancel() {
         let mut x = tensor2::<NdArray>(&case.actions, b, f, &dev);
         for st in &head.nf.steps {
             let p = st.perm.forward(x.clone());
-            worst = worst.max(max_abs_diff(&to_vec(st.perm.inverse(p.clone())), &to_vec(x.clone())));
+            worst = worst.max(max_abs_diff(
+                &to_vec(st.perm.inverse(p.clone())),
+                &to_vec(x.clone()),
+            ));
             let (y, ld_f) = st.coupling.forward(p.clone(), c.clone());
             let (back, ld_i) = st.coupling.inverse(y.clone(), c.clone());
             worst = worst.max(max_abs_diff(&to_vec(back), &to_vec(p)));
@@ -46,7 +49,10 @@ fn every_layer_inverts_and_log_dets_cancel() {
                 let w = plu.to_model().weight_f64();
                 let det = lu_log_abs_det(&w, f);
                 let ld: f32 = to_vec(plu.log_det())[0];
-                assert!((det - ld as f64).abs() < 1e-3, "{name}: PLU log-det {ld} vs {det}");
+                assert!(
+                    (det - ld as f64).abs() < 1e-3,
+                    "{name}: PLU log-det {ld} vs {det}"
+                );
                 x = z;
             }
         }
@@ -60,7 +66,9 @@ fn lu_log_abs_det(a: &[f64], n: usize) -> f64 {
     let mut m = a.to_vec();
     let mut ld = 0.0;
     for k in 0..n {
-        let p = (k..n).max_by(|&i, &j| m[i * n + k].abs().total_cmp(&m[j * n + k].abs())).unwrap();
+        let p = (k..n)
+            .max_by(|&i, &j| m[i * n + k].abs().total_cmp(&m[j * n + k].abs()))
+            .unwrap();
         for j in 0..n {
             m.swap(k * n + j, p * n + j);
         }
@@ -87,7 +95,10 @@ fn whole_flow_round_trips_on_both_paths() {
         for (path, mut exec) in paths {
             let inv = exec.inverse(&case.h, case.batch, &case.z, 1).unwrap();
             let fwd = exec.forward(&case.h, case.batch, &inv.actions, 1).unwrap();
-            let err_z = worst_rel(&fwd.latent, &case.z.iter().map(|&v| v as f64).collect::<Vec<_>>());
+            let err_z = worst_rel(
+                &fwd.latent,
+                &case.z.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+            );
             let lp_f: Vec<f64> = fwd.log_prob.iter().map(|&v| v as f64).collect();
             let err_lp = worst_rel(&inv.log_prob, &lp_f);
             println!("{name:<12} {path:<13} z->x->z worst rel {err_z:.2e}, log p inverse vs forward {err_lp:.2e}");
@@ -114,9 +125,17 @@ fn our_format_round_trips_bit_for_bit() {
         assert_eq!(loaded.cond_proj, m.cond_proj);
         assert_eq!(loaded.meta.model_card, m.meta.model_card);
         assert_eq!(loaded.meta.format.as_str(), "nina/1");
-        assert!(loaded.meta.unused_tensors.is_empty(), "{:?}", loaded.meta.unused_tensors);
-        let a = CpuExec::new(&case.model).inverse(&case.h, case.batch, &case.z, 1).unwrap();
-        let b = CpuExec::new(&loaded).inverse(&case.h, case.batch, &case.z, 1).unwrap();
+        assert!(
+            loaded.meta.unused_tensors.is_empty(),
+            "{:?}",
+            loaded.meta.unused_tensors
+        );
+        let a = CpuExec::new(&case.model)
+            .inverse(&case.h, case.batch, &case.z, 1)
+            .unwrap();
+        let b = CpuExec::new(&loaded)
+            .inverse(&case.h, case.batch, &case.z, 1)
+            .unwrap();
         assert_eq!(a, b, "{name}: outputs differ after save/load");
         // Every tensor the reference stored is kept, under the same name.
         let orig = TensorFile::open(&fixtures_dir().join(&name).join("model.safetensors")).unwrap();
@@ -132,7 +151,11 @@ fn paper_sizes_have_the_reference_parameter_counts_and_load() {
     assert_eq!(mlp.param_counts(), (2_234_384, 1_959_984));
     let tr = NinaModel::random(FlowConfig::nina_transformer(), 2).unwrap();
     assert_eq!(tr.param_counts(), (38_743_304, 38_566_904));
-    assert_eq!(tr.tensors().len() - 2, 1134, "flow state_dict keys (spec section 5)");
+    assert_eq!(
+        tr.tensors().len() - 2,
+        1134,
+        "flow state_dict keys (spec section 5)"
+    );
     // The paper's NinA-Transformer file (about 154 MB) loads and runs.
     let path = tmp("nina-transformer.safetensors");
     io::save_model(&tr, &path).unwrap();
@@ -165,19 +188,33 @@ fn bad_files_give_typed_errors_naming_the_problem() {
     let bytes = fixture_bytes("mlp-small");
     let cfg = cfg_of("mlp-small");
     // Truncated.
-    let err = io::load_model_bytes("truncated.safetensors", bytes[..bytes.len() / 2].to_vec(), Some(cfg.clone()))
-        .unwrap_err();
+    let err = io::load_model_bytes(
+        "truncated.safetensors",
+        bytes[..bytes.len() / 2].to_vec(),
+        Some(cfg.clone()),
+    )
+    .unwrap_err();
     assert!(matches!(err, NinaError::Malformed { .. }), "{err}");
     assert!(err.to_string().contains("truncated.safetensors"), "{err}");
     // Not safetensors at all.
-    let err = io::load_model_bytes("junk", b"hello world, not a model".to_vec(), Some(cfg.clone())).unwrap_err();
+    let err = io::load_model_bytes(
+        "junk",
+        b"hello world, not a model".to_vec(),
+        Some(cfg.clone()),
+    )
+    .unwrap_err();
     assert!(matches!(err, NinaError::Malformed { .. }), "{err}");
     // Wrong shape: the config says h=32 but the file holds h=16.
     let mut wrong = cfg.clone();
     wrong.affine_dim = 32;
     let err = io::load_model_bytes("m", bytes.clone(), Some(wrong)).unwrap_err();
     match &err {
-        NinaError::Shape { name, expected, found, .. } => {
+        NinaError::Shape {
+            name,
+            expected,
+            found,
+            ..
+        } => {
             assert!(name.contains("nf.layers.1.scale_net.net.0.weight"), "{err}");
             assert_eq!(expected, &vec![32, 291]);
             assert_eq!(found, &vec![16, 291]);
@@ -193,7 +230,8 @@ fn bad_files_give_typed_errors_naming_the_problem() {
         "{err}"
     );
     // Unknown backbone in a config.json.
-    let err = FlowConfig::from_json(r#"{"backbone":"lstm","n_layers":4,"affine_dim":16}"#).unwrap_err();
+    let err =
+        FlowConfig::from_json(r#"{"backbone":"lstm","n_layers":4,"affine_dim":16}"#).unwrap_err();
     assert!(err.to_string().contains("unknown backbone `lstm`"), "{err}");
     // No config anywhere.
     let err = io::load_model_bytes("m", bytes.clone(), None).unwrap_err();
@@ -238,13 +276,28 @@ fn bad_inputs_are_rejected_by_every_path() {
     ];
     for mut exec in paths {
         let err = exec.inverse(&h, case.batch, &case.z, 1).unwrap_err();
-        assert!(err.to_string().contains("input `h`") && err.to_string().contains("[0, 5]"), "{err}");
-        let err = exec.forward(&case.h, case.batch, &case.actions[1..], 1).unwrap_err();
-        assert!(err.to_string().contains("input `actions`") && err.to_string().contains("got 279"), "{err}");
-        let err = exec.inverse(&case.h, case.batch + 1, &case.z, 1).unwrap_err();
+        assert!(
+            err.to_string().contains("input `h`") && err.to_string().contains("[0, 5]"),
+            "{err}"
+        );
+        let err = exec
+            .forward(&case.h, case.batch, &case.actions[1..], 1)
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("input `actions`") && err.to_string().contains("got 279"),
+            "{err}"
+        );
+        let err = exec
+            .inverse(&case.h, case.batch + 1, &case.z, 1)
+            .unwrap_err();
         assert!(err.to_string().contains("input `h`"), "{err}");
     }
-    let mut p = Policy::new(Arc::new(case.model.clone()), Box::new(CpuExec::new(&case.model)));
-    let err = p.sample(&case.h, case.batch, 2, f32::INFINITY, Some(1)).unwrap_err();
+    let mut p = Policy::new(
+        Arc::new(case.model.clone()),
+        Box::new(CpuExec::new(&case.model)),
+    );
+    let err = p
+        .sample(&case.h, case.batch, 2, f32::INFINITY, Some(1))
+        .unwrap_err();
     assert!(err.to_string().contains("temperature"), "{err}");
 }

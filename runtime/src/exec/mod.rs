@@ -9,6 +9,8 @@
 #[cfg(feature = "burn")]
 pub mod burn;
 pub mod cpu;
+pub mod pack;
+pub mod select;
 
 use crate::config::FlowConfig;
 use crate::error::{NinaError, Result};

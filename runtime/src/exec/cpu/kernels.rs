@@ -105,18 +105,6 @@ impl Dense {
             }
         }
     }
-
-    /// One vector, computed in f64 (load-time and per-observation context work).
-    pub fn apply_vec_f64(&self, x: &[f32]) -> Vec<f32> {
-        let mut acc: Vec<f64> = self.b.iter().map(|&v| v as f64).collect();
-        for (i, &xi) in x.iter().enumerate().take(self.inp) {
-            let w = &self.wt[i * self.out..(i + 1) * self.out];
-            for (a, &wo) in acc.iter_mut().zip(w) {
-                *a += xi as f64 * wo as f64;
-            }
-        }
-        acc.into_iter().map(|v| v as f32).collect()
-    }
 }
 
 /// LayerNorm parameters in a flat form.

@@ -1,6 +1,6 @@
 //! NinA-MLP on the CPU. Precomputed at load: transposed weights, the scale and shift nets' first
-//! layers fused into one [half -> 2h] matrix, W and W^-1 of every PLU. Per observation: c = cond_proj(h)
-//! and each coupling's conditioning term W0[:, half:] c + b0 (the same for all its samples).
+//! layers fused into one [half -> 2h] matrix, W and W^-1 of every PLU. Per observation (see
+//! `exec::pack::ContextPack`): c = cond_proj(h) and each coupling's conditioning term W0[:, half:] c + b0.
 
 use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, Dense, Norm};
 use super::{PluCpu, Scratch};
@@ -17,10 +17,9 @@ struct NetTail {
 pub(super) struct MlpStep {
     perm: Vec<usize>,
     inv_perm: Vec<usize>,
-    /// [half -> 2h]: the x1 part of both nets' first layer (scale first), no bias.
+    /// [half -> 2h]: the x1 part of both nets' first layer (scale first), no bias; the conditioning
+    /// part with the biases is in the per-observation context (`ContextPack`).
     first_x: Dense,
-    /// [c -> 2h]: the conditioning part of both first layers, with both biases.
-    first_c: Dense,
     nets: [NetTail; 2],
     plu: Option<PluCpu>,
     h: usize,
@@ -41,34 +40,19 @@ impl MlpStep {
         let Coupling::Mlp(m) = &st.coupling else {
             unreachable!("MLP step built from a non-MLP coupling")
         };
-        let cdim = m.scale_net.l0.in_dim - half;
         let first_x = Dense::concat_outputs(&[
             Dense::from_linear_cols(&m.scale_net.l0, 0, half, false),
             Dense::from_linear_cols(&m.shift_net.l0, 0, half, false),
-        ]);
-        let first_c = Dense::concat_outputs(&[
-            Dense::from_linear_cols(&m.scale_net.l0, half, cdim, true),
-            Dense::from_linear_cols(&m.shift_net.l0, half, cdim, true),
         ]);
         MlpStep {
             perm: st.perm.clone(),
             inv_perm: st.inv_perm.clone(),
             first_x,
-            first_c,
             nets: [tail(&m.scale_net), tail(&m.shift_net)],
             plu: st.plu.as_ref().map(PluCpu::new),
             h,
             half,
         }
-    }
-
-    /// Width of this step's per-observation context (2h).
-    pub(super) fn ctx_len(&self) -> usize {
-        2 * self.h
-    }
-
-    pub(super) fn context(&self, c: &[f32], out: &mut [f32]) {
-        out.copy_from_slice(&self.first_c.apply_vec_f64(c));
     }
 
     /// s = tanh(scale_net(x1, c)) into `s` and t = shift_net(x1, c) into `t`, [rows, half] each.

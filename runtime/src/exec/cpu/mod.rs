@@ -9,11 +9,11 @@ mod trans;
 
 pub use kernels::gelu;
 
+use super::pack::ContextPack;
 use super::{check_io, log_normal, BackendInfo, Executor, ForwardOut, InverseOut};
 use crate::config::{Backbone, FlowConfig};
 use crate::error::Result;
 use crate::model::{NinaModel, Plu};
-use kernels::Dense;
 
 /// A PLU layer's matrices in f32, computed once in f64.
 pub(crate) struct PluCpu {
@@ -44,6 +44,7 @@ pub(crate) struct Scratch {
     pub tmp: Vec<f32>,
     pub scores: Vec<f32>,
     pub ctx: Vec<f32>,
+    pub c: Vec<f32>,
     pub x: Vec<f32>,
     pub ld: Vec<f64>,
 }
@@ -56,7 +57,7 @@ enum Steps {
 /// The CPU executor.
 pub struct CpuExec {
     cfg: FlowConfig,
-    cond_proj: Dense,
+    context: ContextPack,
     steps: Steps,
     ctx_len: usize,
     scratch: Scratch,
@@ -82,15 +83,12 @@ impl CpuExec {
                     .collect(),
             ),
         };
-        let ctx_len = match &steps {
-            Steps::Mlp(v) => v.first().map_or(0, |s| s.ctx_len()),
-            Steps::Trans(v) => v.first().map_or(0, |s| s.ctx_len()),
-        };
+        let context = ContextPack::new(model);
         CpuExec {
-            cond_proj: Dense::from_linear(&model.cond_proj),
+            ctx_len: context.per_step,
+            context,
             cfg,
             steps,
-            ctx_len,
             scratch: Scratch::default(),
             info: BackendInfo::cpu(),
         }
@@ -102,29 +100,11 @@ impl CpuExec {
         self
     }
 
-    fn n_steps(&self) -> usize {
-        match &self.steps {
-            Steps::Mlp(v) => v.len(),
-            Steps::Trans(v) => v.len(),
-        }
-    }
-
     /// Per-observation context for every step: [K, ctx_len], into scratch.ctx.
     fn context(&mut self, h: &[f32]) {
-        let c = self.cond_proj.apply_vec_f64(h);
-        let (k, n) = (self.n_steps(), self.ctx_len);
-        kernels::ensure(&mut self.scratch.ctx, k * n);
-        let ctx = &mut self.scratch.ctx;
-        match &self.steps {
-            Steps::Mlp(v) => v
-                .iter()
-                .enumerate()
-                .for_each(|(i, s)| s.context(&c, &mut ctx[i * n..(i + 1) * n])),
-            Steps::Trans(v) => v
-                .iter()
-                .enumerate()
-                .for_each(|(i, s)| s.context(&c, &mut ctx[i * n..(i + 1) * n])),
-        }
+        kernels::ensure(&mut self.scratch.ctx, self.context.nctx);
+        self.context
+            .apply(h, &mut self.scratch.c, &mut self.scratch.ctx);
     }
 
     fn run(

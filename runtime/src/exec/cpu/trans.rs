@@ -1,6 +1,7 @@
 //! NinA-Transformer on the CPU. The cross-attention onto the single condition token is exactly
 //! out_proj(v_proj(cond_proj_j(c))) (softmax over one key is 1), so it becomes a per-sub-block bias
-//! computed once per observation; LN2 and the Q/K projections of the cross-attention drop out.
+//! computed once per observation (folded into one matrix by `exec::pack::ContextPack`); LN2 and the Q/K
+//! projections of the cross-attention drop out.
 //! Precomputed at load: transposed weights, the two heads' first layers fused into [h -> 4h].
 
 use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, Dense, Norm};
@@ -13,10 +14,6 @@ struct SubCpu {
     /// [h -> 3h]: q, k, v of the self-attention.
     qkv: Dense,
     out: Dense,
-    /// Cross-attention pieces, used only for the per-observation bias.
-    cond: Dense,
-    v: Dense,
-    o: Dense,
 }
 
 pub(super) struct TransStep {
@@ -53,9 +50,6 @@ impl TransStep {
                     cfg.affine_dim,
                 ),
                 out: Dense::from_linear(&sb.self_attn.out_proj),
-                cond: Dense::from_linear(&sb.cond_proj),
-                v: Dense::from_linear(&sb.cross_attn.projection(2)),
-                o: Dense::from_linear(&sb.cross_attn.out_proj),
             })
             .collect();
         TransStep {
@@ -75,19 +69,6 @@ impl TransStep {
             heads: cfg.n_heads,
             d: cfg.action_dim,
             half_tokens: cfg.half_tokens(),
-        }
-    }
-
-    /// One h-vector per sub-block.
-    pub(super) fn ctx_len(&self) -> usize {
-        self.subs.len() * self.h
-    }
-
-    pub(super) fn context(&self, c: &[f32], out: &mut [f32]) {
-        for (j, sb) in self.subs.iter().enumerate() {
-            let kv = sb.cond.apply_vec_f64(c);
-            let v = sb.v.apply_vec_f64(&kv);
-            out[j * self.h..(j + 1) * self.h].copy_from_slice(&sb.o.apply_vec_f64(&v));
         }
     }
 

@@ -1,0 +1,249 @@
+//! Load-time packing shared by the CPU path and the WGSL kernels: everything that depends only on the
+//! observation folded into one matrix (the "context"), and the flat weight blocks the fused kernels
+//! read. One place owns each layout; the kernels get the offsets as constants from here.
+
+use crate::config::{Backbone, FlowConfig};
+use crate::model::{Coupling, Linear, NinaModel};
+
+/// Transposes a PyTorch-layout [out, inp] matrix into [inp][out].
+pub fn transpose(w: &[f32], out: usize, inp: usize) -> Vec<f32> {
+    let mut t = vec![0.0; w.len()];
+    for o in 0..out {
+        for i in 0..inp {
+            t[i * out + o] = w[o * inp + i];
+        }
+    }
+    t
+}
+
+/// C = A B for row-major A [n][m], B [m][p], accumulated in f32 (i-k-j order, vectorisable).
+fn matmul(a: &[f32], b: &[f32], n: usize, m: usize, p: usize) -> Vec<f32> {
+    let mut c = vec![0.0f32; n * p];
+    for i in 0..n {
+        let crow = &mut c[i * p..(i + 1) * p];
+        for k in 0..m {
+            let aik = a[i * m + k];
+            for (cv, bv) in crow.iter_mut().zip(&b[k * p..(k + 1) * p]) {
+                *cv += aik * bv;
+            }
+        }
+    }
+    c
+}
+
+/// y = W x + b for a PyTorch-layout Linear, f64 accumulation.
+fn linear_vec(l: &Linear, x: &[f32]) -> Vec<f32> {
+    l.apply(x)
+}
+
+/// The per-observation context: `c = cond_proj(h)`, then `ctx = M^T c + m_bias` with `NCTX` outputs:
+/// - NinA-MLP: for each coupling k, the conditioning columns of both nets' first layers (with their
+///   biases): 2h values per coupling;
+/// - NinA-Transformer: for each coupling k and sub-block j, the cross-attention output
+///   out_proj(v_proj(cond_proj_kj(c))): h values, with the three maps folded into one [h, C] matrix
+///   (single-key attention is exactly this affine map).
+#[derive(Clone, Debug)]
+pub struct ContextPack {
+    pub v: usize,
+    pub c: usize,
+    /// Per-step context width (2h or N*h).
+    pub per_step: usize,
+    pub nctx: usize,
+    /// cond_proj^T [V][C] followed by its bias [C].
+    pub wp: Vec<f32>,
+    /// M [C][NCTX] followed by the bias [NCTX].
+    pub m: Vec<f32>,
+}
+
+impl ContextPack {
+    pub fn new(model: &NinaModel) -> Self {
+        let cfg = &model.config;
+        let (v, c, h) = (cfg.vlm_dim, cfg.cond_dim, cfg.affine_dim);
+        let mut wp = transpose(&model.cond_proj.weight, c, v);
+        wp.extend_from_slice(model.cond_proj.bias.as_deref().unwrap_or(&vec![0.0; c]));
+        // Rows of M^T (one per context output, [C] each) and their biases, built step by step.
+        let mut rows: Vec<f32> = Vec::new();
+        let mut bias: Vec<f32> = Vec::new();
+        let half = cfg.half_dim();
+        for st in &model.steps {
+            match &st.coupling {
+                Coupling::Mlp(m) => {
+                    for net in [&m.scale_net, &m.shift_net] {
+                        let l = &net.l0;
+                        for o in 0..h {
+                            rows.extend_from_slice(
+                                &l.weight[o * l.in_dim + half..(o + 1) * l.in_dim],
+                            );
+                        }
+                        bias.extend_from_slice(l.bias.as_deref().unwrap_or(&vec![0.0; h]));
+                    }
+                }
+                Coupling::Trans(t) => {
+                    for sb in &t.subblocks {
+                        let wv = sb.cross_attn.projection(2);
+                        let wo = &sb.cross_attn.out_proj;
+                        // Wo Wv Wcp: [h,h] [h,h] [h,C]; bias Wo (Wv b_cp + b_v) + b_o.
+                        let wvc = matmul(&wv.weight, &sb.cond_proj.weight, h, h, c);
+                        rows.extend_from_slice(&matmul(&wo.weight, &wvc, h, h, c));
+                        let zero = vec![0.0; h];
+                        let kv_bias = sb.cond_proj.bias.as_deref().unwrap_or(&zero);
+                        bias.extend_from_slice(&linear_vec(wo, &linear_vec(&wv, kv_bias)));
+                    }
+                }
+            }
+        }
+        let nctx = bias.len();
+        let mut m = transpose(&rows, nctx, c);
+        m.extend_from_slice(&bias);
+        ContextPack {
+            v,
+            c,
+            per_step: if model.steps.is_empty() {
+                0
+            } else {
+                nctx / model.steps.len()
+            },
+            nctx,
+            wp,
+            m,
+        }
+    }
+
+    /// The context of one observation into `out` [NCTX]; `c_buf` is scratch of C values.
+    pub fn apply(&self, h: &[f32], c_buf: &mut Vec<f32>, out: &mut [f32]) {
+        let (v, c, n) = (self.v, self.c, self.nctx);
+        c_buf.clear();
+        c_buf.extend_from_slice(&self.wp[v * c..v * c + c]);
+        for (i, &hi) in h.iter().enumerate().take(v) {
+            for (cv, wv) in c_buf.iter_mut().zip(&self.wp[i * c..(i + 1) * c]) {
+                *cv += hi * wv;
+            }
+        }
+        out[..n].copy_from_slice(&self.m[c * n..c * n + n]);
+        for (i, &ci) in c_buf.iter().enumerate() {
+            for (ov, mv) in out[..n].iter_mut().zip(&self.m[i * n..(i + 1) * n]) {
+                *ov += ci * mv;
+            }
+        }
+    }
+}
+
+/// Offsets (in f32) of one NinA-MLP coupling block for `mlp_flow.wgsl`; every matrix is [in][out].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MlpLayout {
+    pub wx: usize,
+    pub n1g: usize,
+    pub n1b: usize,
+    pub w3: usize,
+    pub b3: usize,
+    pub n4g: usize,
+    pub n4b: usize,
+    pub w6: usize,
+    pub b6: usize,
+    pub winv: usize,
+    pub wfwd: usize,
+    pub blk: usize,
+    /// Start of the K PLU log-dets after the K blocks.
+    pub pld: usize,
+}
+
+impl MlpLayout {
+    pub fn new(cfg: &FlowConfig) -> Self {
+        let (h, half, f) = (cfg.affine_dim, cfg.half_dim(), cfg.flat_dim());
+        let wx = 0;
+        let n1g = wx + half * 2 * h;
+        let n1b = n1g + 2 * h;
+        let w3 = n1b + 2 * h;
+        let b3 = w3 + 2 * h * h;
+        let n4g = b3 + 2 * h;
+        let n4b = n4g + 2 * h;
+        let w6 = n4b + 2 * h;
+        let b6 = w6 + 2 * h * half;
+        let winv = b6 + f;
+        let plu = if cfg.use_plu { f * f } else { 0 };
+        let wfwd = winv + plu;
+        let blk = wfwd + plu;
+        MlpLayout {
+            wx,
+            n1g,
+            n1b,
+            w3,
+            b3,
+            n4g,
+            n4b,
+            w6,
+            b6,
+            winv,
+            wfwd,
+            blk,
+            pld: blk * cfg.n_layers,
+        }
+    }
+}
+
+/// The NinA-MLP weights for `mlp_flow.wgsl`: K blocks then the PLU log-dets; and the index table
+/// (inv_perm [K][F] then perm [K][F]).
+pub struct MlpPack {
+    pub layout: MlpLayout,
+    pub w: Vec<f32>,
+    pub idx: Vec<u32>,
+}
+
+impl MlpPack {
+    pub fn new(model: &NinaModel) -> Self {
+        let cfg = &model.config;
+        assert_eq!(cfg.backbone, Backbone::Mlp);
+        let lay = MlpLayout::new(cfg);
+        let (h, half, f) = (cfg.affine_dim, cfg.half_dim(), cfg.flat_dim());
+        let mut w = vec![0.0f32; lay.blk * cfg.n_layers + cfg.n_layers];
+        let mut idx = vec![0u32; 2 * cfg.n_layers * f];
+        for (k, st) in model.steps.iter().enumerate() {
+            let Coupling::Mlp(m) = &st.coupling else {
+                unreachable!()
+            };
+            let b = &mut w[k * lay.blk..(k + 1) * lay.blk];
+            for (j, net) in [&m.scale_net, &m.shift_net].into_iter().enumerate() {
+                // First layer, x1 columns: [half][2h], net j in columns j*h..
+                for i in 0..half {
+                    for o in 0..h {
+                        b[lay.wx + i * 2 * h + j * h + o] = net.l0.weight[o * net.l0.in_dim + i];
+                    }
+                }
+                b[lay.n1g + j * h..lay.n1g + (j + 1) * h].copy_from_slice(&net.n1.weight);
+                b[lay.n1b + j * h..lay.n1b + (j + 1) * h].copy_from_slice(&net.n1.bias);
+                b[lay.w3 + j * h * h..lay.w3 + (j + 1) * h * h].copy_from_slice(&transpose(
+                    &net.l3.weight,
+                    h,
+                    h,
+                ));
+                b[lay.b3 + j * h..lay.b3 + (j + 1) * h]
+                    .copy_from_slice(net.l3.bias.as_deref().unwrap_or(&vec![0.0; h]));
+                b[lay.n4g + j * h..lay.n4g + (j + 1) * h].copy_from_slice(&net.n4.weight);
+                b[lay.n4b + j * h..lay.n4b + (j + 1) * h].copy_from_slice(&net.n4.bias);
+                b[lay.w6 + j * h * half..lay.w6 + (j + 1) * h * half].copy_from_slice(&transpose(
+                    &net.l6.weight,
+                    half,
+                    h,
+                ));
+                b[lay.b6 + j * half..lay.b6 + (j + 1) * half]
+                    .copy_from_slice(net.l6.bias.as_deref().unwrap_or(&vec![0.0; half]));
+            }
+            if let Some(p) = &st.plu {
+                let inv: Vec<f32> = p.inverse_f64().iter().map(|&v| v as f32).collect();
+                let fwd: Vec<f32> = p.weight_f64().iter().map(|&v| v as f32).collect();
+                b[lay.winv..lay.winv + f * f].copy_from_slice(&inv);
+                b[lay.wfwd..lay.wfwd + f * f].copy_from_slice(&fwd);
+                w[lay.pld + k] = p.log_det() as f32;
+            }
+            for j in 0..f {
+                idx[k * f + j] = st.inv_perm[j] as u32;
+                idx[cfg.n_layers * f + k * f + j] = st.perm[j] as u32;
+            }
+        }
+        MlpPack {
+            layout: lay,
+            w,
+            idx,
+        }
+    }
+}

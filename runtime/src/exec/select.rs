@@ -1,0 +1,67 @@
+//! Choosing an execution path by name (`--backend` on every `nina` command).
+
+use super::cpu::CpuExec;
+use super::{Executor, PathKind};
+use crate::error::{NinaError, Result};
+use crate::model::NinaModel;
+use std::fmt;
+use std::str::FromStr;
+
+/// What the user asked for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendChoice {
+    /// A GPU adapter through the fused WGSL kernels if there is one, else the CPU path (with the reason).
+    Auto,
+    Path(PathKind),
+}
+
+impl FromStr for BackendChoice {
+    type Err = NinaError;
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s {
+            "auto" => BackendChoice::Auto,
+            "cpu" => BackendChoice::Path(PathKind::Cpu),
+            "wgpu" | "wgsl" => BackendChoice::Path(PathKind::Wgsl),
+            "burn-ndarray" | "ndarray" => BackendChoice::Path(PathKind::BurnNdarray),
+            "burn-wgpu" => BackendChoice::Path(PathKind::BurnWgpu),
+            other => {
+                return Err(NinaError::config(
+                    "backend",
+                    format!("unknown backend `{other}` (expected auto, cpu, wgpu, burn-ndarray or burn-wgpu)"),
+                ))
+            }
+        })
+    }
+}
+
+impl fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            BackendChoice::Auto => f.write_str("auto"),
+            BackendChoice::Path(p) => f.write_str(match p {
+                PathKind::Wgsl => "wgpu",
+                other => other.as_str(),
+            }),
+        }
+    }
+}
+
+/// Builds the executor for `choice`. Explicit GPU choices fail with the adapter error; `auto` falls
+/// back to the CPU path and records why.
+pub fn build(model: &NinaModel, choice: BackendChoice) -> Result<Box<dyn Executor>> {
+    match choice {
+        BackendChoice::Path(PathKind::Cpu) => Ok(Box::new(CpuExec::new(model))),
+        #[cfg(feature = "burn")]
+        BackendChoice::Path(PathKind::BurnNdarray) => {
+            Ok(Box::new(super::burn::BurnExec::ndarray(model)))
+        }
+        BackendChoice::Auto => Ok(Box::new(
+            CpuExec::new(model).with_fallback_reason("the fused WGSL path is not built yet"),
+        )),
+        #[allow(unreachable_patterns)]
+        BackendChoice::Path(p) => Err(NinaError::backend(
+            p.as_str(),
+            "not compiled into this build",
+        )),
+    }
+}
