@@ -8,10 +8,19 @@ use std::cell::RefCell;
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 
-/// An owned safetensors buffer with its parsed header.
+/// Where one tensor lives in the buffer.
+struct Entry {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    start: usize,
+    end: usize,
+}
+
+/// An owned safetensors buffer with its header parsed once into an index.
 pub struct TensorFile {
     label: String,
     bytes: Vec<u8>,
+    index: HashMap<String, Entry>,
     metadata: HashMap<String, String>,
     used: RefCell<BTreeSet<String>>,
 }
@@ -42,9 +51,24 @@ impl TensorFile {
         }
         let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| malformed(&label, e))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
+        let base = bytes.as_ptr() as usize;
+        let index = st
+            .iter()
+            .map(|(name, t)| {
+                let start = t.data().as_ptr() as usize - base;
+                let entry = Entry {
+                    dtype: t.dtype(),
+                    shape: t.shape().to_vec(),
+                    start,
+                    end: start + t.data().len(),
+                };
+                (name.to_string(), entry)
+            })
+            .collect();
         Ok(TensorFile {
             label,
             bytes,
+            index,
             metadata,
             used: RefCell::new(BTreeSet::new()),
         })
@@ -58,29 +82,19 @@ impl TensorFile {
         &self.metadata
     }
 
-    fn st(&self) -> SafeTensors<'_> {
-        // Parsed once in from_bytes; re-parsing the header is cheap and keeps the struct self-owned.
-        SafeTensors::deserialize(&self.bytes).expect("validated in from_bytes")
-    }
-
     /// All tensor names, sorted.
     pub fn names(&self) -> Vec<String> {
-        let mut v: Vec<String> = self
-            .st()
-            .names()
-            .into_iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut v: Vec<String> = self.index.keys().cloned().collect();
         v.sort();
         v
     }
 
     pub fn contains(&self, name: &str) -> bool {
-        self.st().tensor(name).is_ok()
+        self.index.contains_key(name)
     }
 
     pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
-        self.st().tensor(name).ok().map(|t| t.shape().to_vec())
+        self.index.get(name).map(|e| e.shape.clone())
     }
 
     /// Names never read through `f32`/`i64`.
@@ -92,22 +106,24 @@ impl TensorFile {
             .collect()
     }
 
-    fn view(&self, name: &str, expected: &[usize]) -> Result<(Dtype, Vec<u8>)> {
-        let st = self.st();
-        let t = st.tensor(name).map_err(|_| NinaError::MissingTensor {
-            file: self.label.clone(),
-            name: name.to_string(),
-        })?;
-        if t.shape() != expected {
+    fn view(&self, name: &str, expected: &[usize]) -> Result<(Dtype, &[u8])> {
+        let t = self
+            .index
+            .get(name)
+            .ok_or_else(|| NinaError::MissingTensor {
+                file: self.label.clone(),
+                name: name.to_string(),
+            })?;
+        if t.shape != expected {
             return Err(NinaError::Shape {
                 file: self.label.clone(),
                 name: name.to_string(),
                 expected: expected.to_vec(),
-                found: t.shape().to_vec(),
+                found: t.shape.clone(),
             });
         }
         self.used.borrow_mut().insert(name.to_string());
-        Ok((t.dtype(), t.data().to_vec()))
+        Ok((t.dtype, &self.bytes[t.start..t.end]))
     }
 
     /// Reads a float tensor of exactly `expected` shape as f32, rejecting NaN and infinity.
