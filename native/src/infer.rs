@@ -22,6 +22,9 @@ pub struct Args {
     /// Execution path: auto, cpu, wgpu, burn-ndarray, burn-wgpu.
     #[arg(long, default_value = "auto")]
     backend: String,
+    /// Which GPU adapter (a substring of its name or API, or `#N` from `nina adapters`).
+    #[arg(long)]
+    adapter: Option<String>,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -56,7 +59,7 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     let t0 = Instant::now();
-    let mut exec = crate::load::executor(&model, &a.backend)?;
+    let mut exec = crate::load::executor(&model, &a.backend, a.adapter.as_deref())?;
     let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
     let info = exec.info().clone();
     let mut out: Vec<(String, OutTensor)> = Vec::new();

@@ -21,9 +21,13 @@ pub fn model(spec: &str, config: Option<&Path>, seed: u64) -> Result<NinaModel> 
     io::load_model(&path, config).with_context(|| format!("loading model {spec}"))
 }
 
-pub fn executor(model: &NinaModel, backend: &str) -> Result<Box<dyn Executor>> {
+pub fn executor(
+    model: &NinaModel,
+    backend: &str,
+    adapter: Option<&str>,
+) -> Result<Box<dyn Executor>> {
     let choice: BackendChoice = backend.parse()?;
-    let exec =
-        select::build(model, choice).with_context(|| format!("starting backend {choice}"))?;
+    let exec = select::build(model, choice, adapter)
+        .with_context(|| format!("starting backend {choice}"))?;
     Ok(exec)
 }

@@ -67,6 +67,20 @@ impl BurnExec<NdArray> {
     }
 }
 
+#[cfg(feature = "wgpu")]
+impl BurnExec<Wgpu> {
+    /// burn-wgpu on the adapter chosen by `filter` (the same wgpu device the fused kernels use).
+    pub fn wgpu(model: &NinaModel, filter: Option<&str>) -> Result<Self> {
+        let gpu = super::wgsl::gpu::shared(filter, true)?;
+        let info = BackendInfo {
+            path: PathKind::BurnWgpu,
+            adapter: Some(gpu.info.clone()),
+            fallback_reason: None,
+        };
+        Ok(Self::new(model, gpu.burn_device(), info))
+    }
+}
+
 impl<B: Backend> Executor for BurnExec<B>
 where
     B::Device: Send,

@@ -11,6 +11,8 @@ pub mod burn;
 pub mod cpu;
 pub mod pack;
 pub mod select;
+#[cfg(feature = "wgpu")]
+pub mod wgsl;
 
 use crate::config::FlowConfig;
 use crate::error::{NinaError, Result};

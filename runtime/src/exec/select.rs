@@ -46,22 +46,62 @@ impl fmt::Display for BackendChoice {
     }
 }
 
-/// Builds the executor for `choice`. Explicit GPU choices fail with the adapter error; `auto` falls
-/// back to the CPU path and records why.
-pub fn build(model: &NinaModel, choice: BackendChoice) -> Result<Box<dyn Executor>> {
+/// Builds the executor for `choice` on the adapter matching `adapter` (a name substring or `#N`).
+/// Explicit GPU choices fail with the adapter error; `auto` falls back to the CPU path and records why.
+pub fn build(
+    model: &NinaModel,
+    choice: BackendChoice,
+    adapter: Option<&str>,
+) -> Result<Box<dyn Executor>> {
     match choice {
         BackendChoice::Path(PathKind::Cpu) => Ok(Box::new(CpuExec::new(model))),
         #[cfg(feature = "burn")]
         BackendChoice::Path(PathKind::BurnNdarray) => {
             Ok(Box::new(super::burn::BurnExec::ndarray(model)))
         }
+        #[cfg(feature = "wgpu")]
+        BackendChoice::Path(PathKind::Wgsl) => Ok(Box::new(super::wgsl::WgslExec::new_blocking(
+            model, adapter,
+        )?)),
+        #[cfg(all(feature = "burn", feature = "wgpu"))]
+        BackendChoice::Path(PathKind::BurnWgpu) => {
+            Ok(Box::new(super::burn::BurnExec::wgpu(model, adapter)?))
+        }
+        #[cfg(feature = "wgpu")]
+        BackendChoice::Auto => {
+            // A hardware adapter through the fused kernels; otherwise the CPU path, saying why.
+            let gpu = match super::wgsl::gpu::shared(adapter, false) {
+                Ok(g) => g,
+                Err(e) => {
+                    return Ok(Box::new(
+                        CpuExec::new(model).with_fallback_reason(reason(&e)),
+                    ))
+                }
+            };
+            match pollster::block_on(super::wgsl::WgslExec::new(model, gpu)) {
+                Ok(e) => Ok(Box::new(e)),
+                Err(e) => Ok(Box::new(
+                    CpuExec::new(model).with_fallback_reason(reason(&e)),
+                )),
+            }
+        }
+        #[cfg(not(feature = "wgpu"))]
         BackendChoice::Auto => Ok(Box::new(
-            CpuExec::new(model).with_fallback_reason("the fused WGSL path is not built yet"),
+            CpuExec::new(model)
+                .with_fallback_reason("this build has no GPU support (feature `wgpu` off)"),
         )),
         #[allow(unreachable_patterns)]
         BackendChoice::Path(p) => Err(NinaError::backend(
             p.as_str(),
             "not compiled into this build",
         )),
+    }
+}
+
+#[cfg(feature = "wgpu")]
+fn reason(e: &NinaError) -> String {
+    match e {
+        NinaError::Backend { reason, .. } => reason.clone(),
+        other => other.to_string(),
     }
 }

@@ -1,0 +1,469 @@
+//! The fused WGSL path (kernels in `shaders/`) on plain wgpu: on native on the same device as burn-wgpu,
+//! in the browser on `navigator.gpu`. A call uploads h and the noise, records the context dispatch and
+//! the flow dispatch(es) into one command buffer, submits once and reads back asynchronously
+//! (`map_async`; native polls the device, the browser drives the callback itself).
+
+pub mod gpu;
+mod mlp;
+pub mod shaders;
+mod trans;
+
+use super::pack::ContextPack;
+use super::{check_io, BackendInfo, ExecStats, ForwardOut, InverseOut, PathKind};
+use crate::config::{Backbone, FlowConfig};
+use crate::error::{NinaError, Result};
+use crate::model::NinaModel;
+use gpu::Gpu;
+use shaders::Value;
+use std::sync::Arc;
+use wgpu::util::DeviceExt;
+
+/// The uniform every kernel reads (16 bytes; `step` selects a layer in multi-dispatch kernels).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct Params {
+    pub n_obs: u32,
+    pub n_samples: u32,
+    pub rows: u32,
+    pub step: u32,
+}
+
+pub(crate) fn storage(device: &wgpu::Device, label: &str, data: &[f32]) -> wgpu::Buffer {
+    // Zero-length bindings are invalid; keep at least one element.
+    let data: &[f32] = if data.is_empty() { &[0.0] } else { data };
+    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents: bytemuck::cast_slice(data),
+        usage: wgpu::BufferUsages::STORAGE,
+    })
+}
+
+pub(crate) fn storage_u32(device: &wgpu::Device, label: &str, data: &[u32]) -> wgpu::Buffer {
+    let data: &[u32] = if data.is_empty() { &[0] } else { data };
+    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents: bytemuck::cast_slice(data),
+        usage: wgpu::BufferUsages::STORAGE,
+    })
+}
+
+/// Compiles one specialised kernel, capturing validation errors instead of panicking.
+pub(crate) async fn pipeline(
+    gpu: &Gpu,
+    name: &str,
+    source: String,
+) -> Result<wgpu::ComputePipeline> {
+    let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let module = gpu
+        .device
+        .create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(name),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+    let p = gpu
+        .device
+        .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(name),
+            layout: None,
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+    if let Some(e) = scope.pop().await {
+        return Err(NinaError::backend(
+            "wgsl",
+            format!("{name} failed to compile on {}: {e}", gpu.info),
+        ));
+    }
+    Ok(p)
+}
+
+/// Invocations per workgroup for a kernel whose widest layer has `n` outputs: a multiple of 32,
+/// at most 256 (the WebGPU default limit).
+pub(crate) fn workgroup_size(n: usize) -> usize {
+    n.div_ceil(32).clamp(1, 8) * 32
+}
+
+pub(crate) fn bind(
+    gpu: &Gpu,
+    p: &wgpu::ComputePipeline,
+    buffers: &[&wgpu::Buffer],
+) -> wgpu::BindGroup {
+    let entries: Vec<wgpu::BindGroupEntry> = buffers
+        .iter()
+        .enumerate()
+        .map(|(i, b)| wgpu::BindGroupEntry {
+            binding: i as u32,
+            resource: b.as_entire_binding(),
+        })
+        .collect();
+    gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: None,
+        layout: &p.get_bind_group_layout(0),
+        entries: &entries,
+    })
+}
+
+/// The context kernel (shaders/context.wgsl) and its weights.
+pub(crate) struct ContextKernel {
+    pipeline: wgpu::ComputePipeline,
+    wp: wgpu::Buffer,
+    m: wgpu::Buffer,
+    pub nctx: usize,
+    wg: usize,
+}
+
+impl ContextKernel {
+    async fn new(gpu: &Gpu, pack: &ContextPack) -> Result<Self> {
+        let wg = 256;
+        let src = shaders::specialize(
+            "context.wgsl",
+            shaders::CONTEXT,
+            &[
+                ("V", Value::U32(pack.v)),
+                ("C", Value::U32(pack.c)),
+                ("NCTX", Value::U32(pack.nctx)),
+                ("WG", Value::U32(wg)),
+            ],
+        )?;
+        Ok(ContextKernel {
+            pipeline: pipeline(gpu, "context.wgsl", src).await?,
+            wp: storage(&gpu.device, "cond_proj", &pack.wp),
+            m: storage(&gpu.device, "context matrix", &pack.m),
+            nctx: pack.nctx,
+            wg,
+        })
+    }
+
+    fn record(&self, gpu: &Gpu, pass: &mut wgpu::ComputePass, io: &Io, n_obs: usize) {
+        let bg = bind(
+            gpu,
+            &self.pipeline,
+            &[&io.params, &self.wp, &self.m, &io.h, &io.ctx],
+        );
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &bg, &[]);
+        pass.dispatch_workgroups(self.nctx.div_ceil(self.wg) as u32, n_obs as u32, 1);
+    }
+}
+
+/// Per-call buffers, grown when a bigger batch arrives.
+pub(crate) struct Io {
+    pub params: wgpu::Buffer,
+    pub h: wgpu::Buffer,
+    pub input: wgpu::Buffer,
+    pub output: wgpu::Buffer,
+    pub log_prob: wgpu::Buffer,
+    pub ctx: wgpu::Buffer,
+    pub staging: wgpu::Buffer,
+    /// Scratch for multi-dispatch kernels (the Transformer's activations), per row.
+    pub scratch: wgpu::Buffer,
+    cap_obs: usize,
+    cap_rows: usize,
+}
+
+impl Io {
+    fn new(
+        gpu: &Gpu,
+        cfg: &FlowConfig,
+        nctx: usize,
+        scratch_per_row: usize,
+        obs: usize,
+        rows: usize,
+    ) -> Self {
+        let f = cfg.flat_dim();
+        let mk = |label: &str, floats: usize, usage: wgpu::BufferUsages| {
+            gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: (floats.max(1) * 4) as u64,
+                usage,
+                mapped_at_creation: false,
+            })
+        };
+        use wgpu::BufferUsages as U;
+        Io {
+            params: mk("params", 4, U::UNIFORM | U::COPY_DST),
+            h: mk("h", obs * cfg.vlm_dim, U::STORAGE | U::COPY_DST),
+            input: mk("input", rows * f, U::STORAGE | U::COPY_DST),
+            output: mk("output", rows * f, U::STORAGE | U::COPY_SRC),
+            log_prob: mk("log_prob", rows, U::STORAGE | U::COPY_SRC),
+            ctx: mk("ctx", obs * nctx, U::STORAGE),
+            staging: mk("staging", rows * (f + 1), U::MAP_READ | U::COPY_DST),
+            scratch: mk("scratch", rows * scratch_per_row, U::STORAGE),
+            cap_obs: obs,
+            cap_rows: rows,
+        }
+    }
+}
+
+enum Kernels {
+    Mlp(mlp::MlpKernels),
+    Trans(trans::TransKernels),
+}
+
+/// The fused-kernel executor.
+pub struct WgslExec {
+    gpu: Arc<Gpu>,
+    cfg: FlowConfig,
+    context: ContextKernel,
+    kernels: Kernels,
+    io: Io,
+    info: BackendInfo,
+    stats: ExecStats,
+}
+
+/// WebGPU's guaranteed limit on workgroups per dimension.
+const MAX_ROWS_PER_DISPATCH: usize = 65535;
+
+impl WgslExec {
+    /// Uploads the model and compiles every pipeline (so the first call pays no compile).
+    pub async fn new(model: &NinaModel, gpu: Arc<Gpu>) -> Result<Self> {
+        let cfg = model.config.clone();
+        let pack = ContextPack::new(model);
+        let context = ContextKernel::new(&gpu, &pack).await?;
+        let (kernels, scratch) = match cfg.backbone {
+            Backbone::Mlp => (Kernels::Mlp(mlp::MlpKernels::new(&gpu, model).await?), 0),
+            Backbone::Trans => {
+                let k = trans::TransKernels::new(&gpu, model).await?;
+                let s = k.scratch_per_row();
+                (Kernels::Trans(k), s)
+            }
+        };
+        let io = Io::new(&gpu, &cfg, pack.nctx, scratch, 1, 1);
+        let info = BackendInfo {
+            path: PathKind::Wgsl,
+            adapter: Some(gpu.info.clone()),
+            fallback_reason: None,
+        };
+        let mut exec = WgslExec {
+            gpu,
+            cfg,
+            context,
+            kernels,
+            io,
+            info,
+            stats: ExecStats::default(),
+        };
+        // One tiny call so drivers that compile lazily (at first dispatch) do it now, not on the
+        // first user request.
+        let (v, f) = (exec.cfg.vlm_dim, exec.cfg.flat_dim());
+        exec.inverse_async(&vec![0.0; v], 1, &vec![0.0; f], 1)
+            .await?;
+        Ok(exec)
+    }
+
+    /// Native: opens (or reuses) the adapter chosen by `filter` (any adapter, software included).
+    #[cfg(not(target_arch = "wasm32"))]
+    pub fn new_blocking(model: &NinaModel, filter: Option<&str>) -> Result<Self> {
+        let gpu = gpu::shared(filter, true)?;
+        pollster::block_on(Self::new(model, gpu))
+    }
+
+    pub fn gpu(&self) -> &Arc<Gpu> {
+        &self.gpu
+    }
+
+    fn ensure_io(&mut self, n_obs: usize, rows: usize) {
+        if n_obs > self.io.cap_obs || rows > self.io.cap_rows {
+            let scratch = match &self.kernels {
+                Kernels::Mlp(_) => 0,
+                Kernels::Trans(k) => k.scratch_per_row(),
+            };
+            let obs = n_obs.max(self.io.cap_obs).next_power_of_two();
+            let r = rows.max(self.io.cap_rows).next_power_of_two();
+            self.io = Io::new(&self.gpu, &self.cfg, self.context.nctx, scratch, obs, r);
+        }
+    }
+
+    async fn run(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        input: &[f32],
+        n_samples: usize,
+        forward: bool,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let f = self.cfg.flat_dim();
+        let v = self.cfg.vlm_dim;
+        // Split very large batches at observation boundaries so no dispatch exceeds the limit.
+        let obs_per_call = (MAX_ROWS_PER_DISPATCH / n_samples).max(1);
+        if n_samples > MAX_ROWS_PER_DISPATCH {
+            return Err(NinaError::input(
+                "n_samples",
+                format!("at most {MAX_ROWS_PER_DISPATCH} samples per observation on the GPU path"),
+            ));
+        }
+        let mut out = Vec::with_capacity(n_obs * n_samples * f);
+        let mut lp = Vec::with_capacity(n_obs * n_samples);
+        let mut o0 = 0;
+        let mut stats = ExecStats::default();
+        while o0 < n_obs {
+            let o1 = (o0 + obs_per_call).min(n_obs);
+            let (x, l) = self
+                .run_chunk(
+                    &h[o0 * v..o1 * v],
+                    o1 - o0,
+                    &input[o0 * n_samples * f..o1 * n_samples * f],
+                    n_samples,
+                    forward,
+                    &mut stats,
+                )
+                .await?;
+            out.extend_from_slice(&x);
+            lp.extend_from_slice(&l);
+            o0 = o1;
+        }
+        self.stats = stats;
+        Ok((out, lp))
+    }
+
+    async fn run_chunk(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        input: &[f32],
+        n_samples: usize,
+        forward: bool,
+        stats: &mut ExecStats,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let f = self.cfg.flat_dim();
+        let rows = n_obs * n_samples;
+        self.ensure_io(n_obs, rows);
+        let gpu = self.gpu.clone();
+        let q = &gpu.queue;
+        let params = Params {
+            n_obs: n_obs as u32,
+            n_samples: n_samples as u32,
+            rows: rows as u32,
+            step: 0,
+        };
+        q.write_buffer(&self.io.params, 0, bytemuck::bytes_of(&params));
+        q.write_buffer(&self.io.h, 0, bytemuck::cast_slice(h));
+        q.write_buffer(&self.io.input, 0, bytemuck::cast_slice(input));
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        let mut dispatches = 0;
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            self.context.record(&gpu, &mut pass, &self.io, n_obs);
+            dispatches += 1;
+            dispatches += match &self.kernels {
+                Kernels::Mlp(k) => k.record(&gpu, &mut pass, &self.io, rows, forward),
+                Kernels::Trans(k) => {
+                    k.record(&gpu, &mut pass, &self.io, rows, n_samples, n_obs, forward)
+                }
+            };
+        }
+        let xbytes = (rows * f * 4) as u64;
+        enc.copy_buffer_to_buffer(&self.io.output, 0, &self.io.staging, 0, xbytes);
+        enc.copy_buffer_to_buffer(
+            &self.io.log_prob,
+            0,
+            &self.io.staging,
+            xbytes,
+            (rows * 4) as u64,
+        );
+        let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        q.submit(Some(enc.finish()));
+        if let Some(e) = scope.pop().await {
+            return Err(NinaError::backend(
+                "wgsl",
+                format!("submission failed on {}: {e}", gpu.info),
+            ));
+        }
+        stats.dispatches += dispatches;
+        stats.submissions += 1;
+        let all = read(&gpu, &self.io.staging, xbytes + (rows * 4) as u64).await?;
+        let (x, l) = all.split_at(rows * f);
+        Ok((x.to_vec(), l.to_vec()))
+    }
+
+    pub async fn inverse_async(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        z: &[f32],
+        n_samples: usize,
+    ) -> Result<InverseOut> {
+        check_io(&self.cfg, h, n_obs, "z", z, n_samples)?;
+        let (actions, log_prob) = self.run(h, n_obs, z, n_samples, false).await?;
+        Ok(InverseOut { actions, log_prob })
+    }
+
+    pub async fn forward_async(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        x: &[f32],
+        n_samples: usize,
+    ) -> Result<ForwardOut> {
+        check_io(&self.cfg, h, n_obs, "actions", x, n_samples)?;
+        let (latent, log_prob) = self.run(h, n_obs, x, n_samples, true).await?;
+        Ok(ForwardOut { latent, log_prob })
+    }
+
+    pub fn backend_info(&self) -> &BackendInfo {
+        &self.info
+    }
+
+    pub fn last_stats(&self) -> ExecStats {
+        self.stats
+    }
+}
+
+/// Maps `bytes` of a MAP_READ buffer and copies them out as f32.
+async fn read(gpu: &Gpu, buf: &wgpu::Buffer, bytes: u64) -> Result<Vec<f32>> {
+    let slice = buf.slice(..bytes);
+    let (tx, rx) = futures_channel::oneshot::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    #[cfg(not(target_arch = "wasm32"))]
+    gpu.device
+        .poll(wgpu::PollType::wait_indefinitely())
+        .map_err(|e| NinaError::backend("wgsl", format!("waiting for {}: {e}", gpu.info)))?;
+    rx.await
+        .map_err(|_| NinaError::backend("wgsl", "readback was cancelled"))?
+        .map_err(|e| NinaError::backend("wgsl", format!("readback failed: {e}")))?;
+    let out = {
+        let view = slice.get_mapped_range();
+        bytemuck::cast_slice::<u8, f32>(&view).to_vec()
+    };
+    buf.unmap();
+    Ok(out)
+}
+
+#[cfg(not(target_arch = "wasm32"))]
+impl super::Executor for WgslExec {
+    fn info(&self) -> &BackendInfo {
+        &self.info
+    }
+
+    fn config(&self) -> &FlowConfig {
+        &self.cfg
+    }
+
+    fn inverse(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        z: &[f32],
+        n_samples: usize,
+    ) -> Result<InverseOut> {
+        pollster::block_on(self.inverse_async(h, n_obs, z, n_samples))
+    }
+
+    fn forward(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        x: &[f32],
+        n_samples: usize,
+    ) -> Result<ForwardOut> {
+        pollster::block_on(self.forward_async(h, n_obs, x, n_samples))
+    }
+
+    fn stats(&self) -> ExecStats {
+        self.stats
+    }
+}

@@ -1,0 +1,88 @@
+//! The WGSL sources of `shaders/` (compiled in with include_str!) and their specialisation: each
+//! kernel declares its shapes in a `// @constants` ... `// @end-constants` block of `const`s (the
+//! paper's sizes by default, so every file is valid WGSL as it stands); the host rewrites that block
+//! for the loaded model. Every constant must be given, and no other, so host and shader cannot drift.
+
+use crate::error::{NinaError, Result};
+
+pub const COMMON: &str = include_str!("../../../../shaders/common.wgsl");
+pub const CONTEXT: &str = include_str!("../../../../shaders/context.wgsl");
+pub const MLP_FLOW: &str = include_str!("../../../../shaders/mlp_flow.wgsl");
+
+/// Every kernel file (name, source); `common.wgsl` is the prelude prepended to each of them.
+pub const KERNELS: &[(&str, &str)] = &[("context.wgsl", CONTEXT), ("mlp_flow.wgsl", MLP_FLOW)];
+
+const BEGIN: &str = "// @constants";
+const END: &str = "// @end-constants";
+
+/// A constant's WGSL literal.
+pub enum Value {
+    U32(usize),
+    F32(f32),
+    Bool(bool),
+}
+
+impl Value {
+    fn literal(&self) -> (&'static str, String) {
+        match self {
+            Value::U32(v) => ("u32", format!("{v}u")),
+            Value::F32(v) => ("f32", format!("{v:?}")),
+            Value::Bool(v) => ("bool", v.to_string()),
+        }
+    }
+}
+
+/// The names declared in a kernel's constants block.
+pub fn declared(name: &str, src: &str) -> Result<Vec<String>> {
+    let (block, _, _) = split(name, src)?;
+    Ok(block
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("const "))
+        .filter_map(|l| l.split(':').next())
+        .map(|n| n.trim().to_string())
+        .collect())
+}
+
+fn split<'a>(name: &str, src: &'a str) -> Result<(&'a str, &'a str, &'a str)> {
+    let err = |what: &str| NinaError::backend("wgsl", format!("{name}: {what}"));
+    let b = src
+        .find(BEGIN)
+        .ok_or_else(|| err("no `// @constants` block"))?;
+    let e = src
+        .find(END)
+        .ok_or_else(|| err("no `// @end-constants` line"))?;
+    let body_start = b + src[b..].find('\n').map_or(src.len() - b, |n| n + 1);
+    Ok((&src[body_start..e], &src[..b], &src[e..]))
+}
+
+/// The prelude plus `src` with its constants replaced by `values`.
+pub fn specialize(name: &str, src: &str, values: &[(&str, Value)]) -> Result<String> {
+    let want = declared(name, src)?;
+    for w in &want {
+        if !values.iter().any(|(n, _)| n == w) {
+            return Err(NinaError::backend(
+                "wgsl",
+                format!("{name}: the host sets no value for `{w}`"),
+            ));
+        }
+    }
+    let mut block = String::from(BEGIN);
+    block.push_str(" (specialised by the host)\n");
+    for (n, v) in values {
+        if !want.iter().any(|w| w == n) {
+            return Err(NinaError::backend(
+                "wgsl",
+                format!("{name}: the kernel declares no constant `{n}`"),
+            ));
+        }
+        let (ty, lit) = v.literal();
+        block.push_str(&format!("const {n}: {ty} = {lit};\n"));
+    }
+    let (_, before, after) = split(name, src)?;
+    Ok(format!("{COMMON}\n{before}{block}{after}"))
+}
+
+/// The prelude plus `src` as written (the defaults), for validation.
+pub fn with_prelude(src: &str) -> String {
+    format!("{COMMON}\n{src}")
+}
