@@ -247,3 +247,179 @@ impl MlpPack {
         }
     }
 }
+
+/// Offsets (in f32) of the NinA-Transformer kernels' weight blocks and per-row scratch
+/// (`trans_*.wgsl`); every matrix is [in][out].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TransLayout {
+    /// trans_embed: per coupling, WIN [D][H] | BIN [H] | WINV [F][F] (PLU only).
+    pub eblk: usize,
+    pub e_win: usize,
+    pub e_bin: usize,
+    pub e_winv: usize,
+    /// trans_ln_linear (qkv): per (coupling, sub-block), LN1G | LN1B | WQKV [H][3H] | BQKV [3H].
+    pub qblk: usize,
+    /// trans_attn: per (coupling, sub-block), WOUT [H][H] | BOUT [H].
+    pub ablk: usize,
+    pub a_w: usize,
+    pub a_b: usize,
+    /// trans_ln_linear (ffn): per coupling, LN3G | LN3B | W0 [H][4H] | B0 [4H].
+    pub fblk: usize,
+    /// trans_out: per coupling, WM [2H][D] | BM [D] | WS [2H][D] | BS [D] | WFWD [F][F] (PLU only);
+    /// then the K PLU log-dets at `o_pld`.
+    pub oblk: usize,
+    pub o_wm: usize,
+    pub o_bm: usize,
+    pub o_ws: usize,
+    pub o_bs: usize,
+    pub o_wfwd: usize,
+    pub o_pld: usize,
+    /// Scratch per row: E [T2][H] at 0, QKV [T2][3H] at s_qkv, G [T2][4H] at s_g.
+    pub scr: usize,
+    pub s_qkv: usize,
+    pub s_g: usize,
+}
+
+/// Offsets of an LN + Linear block (LNG [H] | LNB [H] | W [H][out] | BIAS [out]).
+pub fn ln_linear_offsets(h: usize, out: usize) -> (usize, usize, usize, usize, usize) {
+    (0, h, 2 * h, 2 * h + h * out, 2 * h + h * out + out)
+}
+
+impl TransLayout {
+    pub fn new(cfg: &FlowConfig) -> Self {
+        let (h, d, f, t2) = (
+            cfg.affine_dim,
+            cfg.action_dim,
+            cfg.flat_dim(),
+            cfg.half_tokens(),
+        );
+        let plu = if cfg.use_plu { f * f } else { 0 };
+        let e_bin = d * h;
+        let e_winv = e_bin + h;
+        let o_bm = 2 * h * d;
+        let o_ws = o_bm + d;
+        let o_bs = o_ws + 2 * h * d;
+        let o_wfwd = o_bs + d;
+        let oblk = o_wfwd + plu;
+        TransLayout {
+            eblk: e_winv + plu,
+            e_win: 0,
+            e_bin,
+            e_winv,
+            qblk: ln_linear_offsets(h, 3 * h).4,
+            ablk: h * h + h,
+            a_w: 0,
+            a_b: h * h,
+            fblk: ln_linear_offsets(h, 4 * h).4,
+            oblk,
+            o_wm: 0,
+            o_bm,
+            o_ws,
+            o_bs,
+            o_wfwd,
+            o_pld: oblk * cfg.n_layers,
+            scr: 8 * t2 * h,
+            s_qkv: t2 * h,
+            s_g: 4 * t2 * h,
+        }
+    }
+}
+
+/// The NinA-Transformer weights for the `trans_*.wgsl` kernels, one buffer per kernel.
+pub struct TransPack {
+    pub layout: TransLayout,
+    pub embed: Vec<f32>,
+    pub qkv: Vec<f32>,
+    pub attn: Vec<f32>,
+    pub ffn: Vec<f32>,
+    pub out: Vec<f32>,
+    /// inv_perm [K][T] then perm [K][T].
+    pub idx: Vec<u32>,
+}
+
+fn ln_linear_block(
+    ln: &crate::model::LayerNorm,
+    w: &[f32],
+    b: &[f32],
+    h: usize,
+    out: usize,
+) -> Vec<f32> {
+    let mut v = Vec::with_capacity(ln_linear_offsets(h, out).4);
+    v.extend_from_slice(&ln.weight);
+    v.extend_from_slice(&ln.bias);
+    v.extend_from_slice(&transpose(w, out, h));
+    v.extend_from_slice(b);
+    v
+}
+
+impl TransPack {
+    pub fn new(model: &NinaModel) -> Self {
+        let cfg = &model.config;
+        assert_eq!(cfg.backbone, Backbone::Trans);
+        let lay = TransLayout::new(cfg);
+        let (h, d, t) = (cfg.affine_dim, cfg.action_dim, cfg.act_window_size);
+        let k_n = cfg.n_layers;
+        let mut p = TransPack {
+            layout: lay,
+            embed: Vec::with_capacity(lay.eblk * k_n),
+            qkv: Vec::new(),
+            attn: Vec::new(),
+            ffn: Vec::new(),
+            out: Vec::with_capacity(lay.oblk * k_n + k_n),
+            idx: vec![0; 2 * k_n * t],
+        };
+        let mut plds = Vec::with_capacity(k_n);
+        for (k, st) in model.steps.iter().enumerate() {
+            let Coupling::Trans(tc) = &st.coupling else {
+                unreachable!()
+            };
+            let zero = |n: usize| vec![0.0f32; n];
+            p.embed
+                .extend_from_slice(&transpose(&tc.input_proj.weight, h, d));
+            p.embed
+                .extend_from_slice(tc.input_proj.bias.as_deref().unwrap_or(&zero(h)));
+            for sb in &tc.subblocks {
+                let a = &sb.self_attn;
+                p.qkv.extend(ln_linear_block(
+                    &sb.norm1,
+                    &a.in_proj_weight,
+                    &a.in_proj_bias,
+                    h,
+                    3 * h,
+                ));
+                p.attn
+                    .extend_from_slice(&transpose(&a.out_proj.weight, h, h));
+                p.attn
+                    .extend_from_slice(a.out_proj.bias.as_deref().unwrap_or(&zero(h)));
+            }
+            // Both heads' first layers as one [4h, h] matrix (mult rows first).
+            let mut w0 = tc.ff_mult.l0.weight.clone();
+            w0.extend_from_slice(&tc.ff_shift.l0.weight);
+            let mut b0 = tc.ff_mult.l0.bias.clone().unwrap_or_else(|| zero(2 * h));
+            b0.extend(tc.ff_shift.l0.bias.clone().unwrap_or_else(|| zero(2 * h)));
+            p.ffn.extend(ln_linear_block(&tc.norm3, &w0, &b0, h, 4 * h));
+            p.out
+                .extend_from_slice(&transpose(&tc.ff_mult.l3.weight, d, 2 * h));
+            p.out
+                .extend_from_slice(tc.ff_mult.l3.bias.as_deref().unwrap_or(&zero(d)));
+            p.out
+                .extend_from_slice(&transpose(&tc.ff_shift.l3.weight, d, 2 * h));
+            p.out
+                .extend_from_slice(tc.ff_shift.l3.bias.as_deref().unwrap_or(&zero(d)));
+            match &st.plu {
+                Some(plu) => {
+                    p.embed.extend(plu.inverse_f64().iter().map(|&v| v as f32));
+                    p.out.extend(plu.weight_f64().iter().map(|&v| v as f32));
+                    plds.push(plu.log_det() as f32);
+                }
+                None => plds.push(0.0),
+            }
+            for j in 0..t {
+                p.idx[k * t + j] = st.inv_perm[j] as u32;
+                p.idx[k_n * t + k * t + j] = st.perm[j] as u32;
+            }
+        }
+        p.out.extend(plds);
+        p
+    }
+}

@@ -185,8 +185,8 @@ impl Io {
         Io {
             params: mk("params", 4, U::UNIFORM | U::COPY_DST),
             h: mk("h", obs * cfg.vlm_dim, U::STORAGE | U::COPY_DST),
-            input: mk("input", rows * f, U::STORAGE | U::COPY_DST),
-            output: mk("output", rows * f, U::STORAGE | U::COPY_SRC),
+            input: mk("input", rows * f, U::STORAGE | U::COPY_DST | U::COPY_SRC),
+            output: mk("output", rows * f, U::STORAGE | U::COPY_SRC | U::COPY_DST),
             log_prob: mk("log_prob", rows, U::STORAGE | U::COPY_SRC),
             ctx: mk("ctx", obs * nctx, U::STORAGE),
             staging: mk("staging", rows * (f + 1), U::MAP_READ | U::COPY_DST),
@@ -342,6 +342,10 @@ impl WgslExec {
         q.write_buffer(&self.io.h, 0, bytemuck::cast_slice(h));
         q.write_buffer(&self.io.input, 0, bytemuck::cast_slice(input));
         let mut enc = gpu.device.create_command_encoder(&Default::default());
+        if matches!(self.kernels, Kernels::Trans(_)) {
+            // The Transformer kernels update the state in place in `output`.
+            enc.copy_buffer_to_buffer(&self.io.input, 0, &self.io.output, 0, (rows * f * 4) as u64);
+        }
         let mut dispatches = 0;
         {
             let mut pass = enc.begin_compute_pass(&Default::default());

@@ -8,9 +8,20 @@ use crate::error::{NinaError, Result};
 pub const COMMON: &str = include_str!("../../../../shaders/common.wgsl");
 pub const CONTEXT: &str = include_str!("../../../../shaders/context.wgsl");
 pub const MLP_FLOW: &str = include_str!("../../../../shaders/mlp_flow.wgsl");
+pub const TRANS_EMBED: &str = include_str!("../../../../shaders/trans_embed.wgsl");
+pub const TRANS_LN_LINEAR: &str = include_str!("../../../../shaders/trans_ln_linear.wgsl");
+pub const TRANS_ATTN: &str = include_str!("../../../../shaders/trans_attn.wgsl");
+pub const TRANS_OUT: &str = include_str!("../../../../shaders/trans_out.wgsl");
 
 /// Every kernel file (name, source); `common.wgsl` is the prelude prepended to each of them.
-pub const KERNELS: &[(&str, &str)] = &[("context.wgsl", CONTEXT), ("mlp_flow.wgsl", MLP_FLOW)];
+pub const KERNELS: &[(&str, &str)] = &[
+    ("context.wgsl", CONTEXT),
+    ("mlp_flow.wgsl", MLP_FLOW),
+    ("trans_embed.wgsl", TRANS_EMBED),
+    ("trans_ln_linear.wgsl", TRANS_LN_LINEAR),
+    ("trans_attn.wgsl", TRANS_ATTN),
+    ("trans_out.wgsl", TRANS_OUT),
+];
 
 const BEGIN: &str = "// @constants";
 const END: &str = "// @end-constants";
