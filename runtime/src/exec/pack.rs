@@ -109,6 +109,15 @@ impl ContextPack {
         }
     }
 
+    /// (V, C, NCTX) for a config, without building the matrices (for specialising the kernel).
+    pub fn sizes(cfg: &FlowConfig) -> (usize, usize, usize) {
+        let per_step = match cfg.backbone {
+            Backbone::Mlp => 2 * cfg.affine_dim,
+            Backbone::Trans => cfg.block_depth * cfg.affine_dim,
+        };
+        (cfg.vlm_dim, cfg.cond_dim, per_step * cfg.n_layers)
+    }
+
     /// The context of one observation into `out` [NCTX]; `c_buf` is scratch of C values.
     pub fn apply(&self, h: &[f32], c_buf: &mut Vec<f32>, out: &mut [f32]) {
         let (v, c, n) = (self.v, self.c, self.nctx);

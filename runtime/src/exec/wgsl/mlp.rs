@@ -46,20 +46,30 @@ pub(crate) fn constants(
     ]
 }
 
+/// The specialised sources: (inverse, forward).
+pub(crate) fn sources(cfg: &crate::FlowConfig) -> Result<Vec<(String, String)>> {
+    let lay = MlpLayout::new(cfg);
+    let src = |fwd| {
+        shaders::specialize(
+            "mlp_flow.wgsl",
+            shaders::MLP_FLOW,
+            &constants(cfg, &lay, fwd),
+        )
+    };
+    Ok(vec![
+        ("mlp_flow.wgsl (inverse)".to_string(), src(false)?),
+        ("mlp_flow.wgsl (forward)".to_string(), src(true)?),
+    ])
+}
+
 impl MlpKernels {
     pub(crate) async fn new(gpu: &Gpu, model: &NinaModel) -> Result<Self> {
         let pack = MlpPack::new(model);
-        let cfg = &model.config;
-        let src = |fwd| {
-            shaders::specialize(
-                "mlp_flow.wgsl",
-                shaders::MLP_FLOW,
-                &constants(cfg, &pack.layout, fwd),
-            )
-        };
+        let mut src = sources(&model.config)?.into_iter();
+        let (inv, fwd) = (src.next().unwrap(), src.next().unwrap());
         Ok(MlpKernels {
-            inverse: pipeline(gpu, "mlp_flow.wgsl (inverse)", src(false)?).await?,
-            forward: pipeline(gpu, "mlp_flow.wgsl (forward)", src(true)?).await?,
+            inverse: pipeline(gpu, &inv.0, inv.1).await?,
+            forward: pipeline(gpu, &fwd.0, fwd.1).await?,
             w: storage(&gpu.device, "mlp weights", &pack.w),
             idx: storage_u32(&gpu.device, "mlp permutations", &pack.idx),
         })

@@ -115,17 +115,24 @@ pub(crate) struct ContextKernel {
 }
 
 impl ContextKernel {
+    const WG: usize = 256;
+
+    fn constants(sizes: &(usize, usize, usize)) -> Vec<(&'static str, Value)> {
+        let (v, c, nctx) = *sizes;
+        vec![
+            ("V", Value::U32(v)),
+            ("C", Value::U32(c)),
+            ("NCTX", Value::U32(nctx)),
+            ("WG", Value::U32(Self::WG)),
+        ]
+    }
+
     async fn new(gpu: &Gpu, pack: &ContextPack) -> Result<Self> {
-        let wg = 256;
+        let wg = Self::WG;
         let src = shaders::specialize(
             "context.wgsl",
             shaders::CONTEXT,
-            &[
-                ("V", Value::U32(pack.v)),
-                ("C", Value::U32(pack.c)),
-                ("NCTX", Value::U32(pack.nctx)),
-                ("WG", Value::U32(wg)),
-            ],
+            &Self::constants(&(pack.v, pack.c, pack.nctx)),
         )?;
         Ok(ContextKernel {
             pipeline: pipeline(gpu, "context.wgsl", src).await?,
@@ -413,6 +420,25 @@ impl WgslExec {
     pub fn last_stats(&self) -> ExecStats {
         self.stats
     }
+}
+
+/// Every kernel source as the host specialises it for `cfg` (name, WGSL): what the parity tests and
+/// the shader validation test check.
+pub fn specialised_sources(cfg: &FlowConfig) -> Result<Vec<(String, String)>> {
+    let model_free = crate::exec::pack::ContextPack::sizes(cfg);
+    let mut out = vec![(
+        "context.wgsl".to_string(),
+        shaders::specialize(
+            "context.wgsl",
+            shaders::CONTEXT,
+            &ContextKernel::constants(&model_free),
+        )?,
+    )];
+    match cfg.backbone {
+        Backbone::Mlp => out.extend(mlp::sources(cfg)?),
+        Backbone::Trans => out.extend(trans::sources(cfg)?),
+    }
+    Ok(out)
 }
 
 /// Maps `bytes` of a MAP_READ buffer and copies them out as f32.

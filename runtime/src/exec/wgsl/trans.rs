@@ -120,6 +120,156 @@ async fn kernel(
     })
 }
 
+/// One kernel to build: its file, its constants and the kinds of its bindings after the uniform.
+struct Spec {
+    name: &'static str,
+    src: &'static str,
+    consts: Vec<(&'static str, Value)>,
+    bindings: Vec<B>,
+}
+
+/// The seven pipelines, in the order `TransKernels::new` takes them: embed (inverse, forward), qkv,
+/// attention, ffn, out (inverse, forward).
+fn specs(cfg: &FlowConfig) -> Vec<Spec> {
+    let lay = TransLayout::new(cfg);
+    let (h, t, t2, d, f) = (
+        cfg.affine_dim,
+        cfg.act_window_size,
+        cfg.half_tokens(),
+        cfg.action_dim,
+        cfg.flat_dim(),
+    );
+    let u = Value::U32;
+    let row_wg = super::workgroup_size(f.max(t2 * h));
+    let embed = |fwd: bool| Spec {
+        name: if fwd {
+            "trans_embed.wgsl (forward)"
+        } else {
+            "trans_embed.wgsl (inverse)"
+        },
+        src: shaders::TRANS_EMBED,
+        consts: vec![
+            ("K", u(cfg.n_layers)),
+            ("H", u(h)),
+            ("T", u(t)),
+            ("T2", u(t2)),
+            ("D", u(d)),
+            ("F", u(f)),
+            ("WG", u(row_wg)),
+            ("PLU", Value::Bool(cfg.use_plu)),
+            ("FORWARD", Value::Bool(fwd)),
+            ("EBLK", u(lay.eblk)),
+            ("E_WIN", u(lay.e_win)),
+            ("E_BIN", u(lay.e_bin)),
+            ("E_WINV", u(lay.e_winv)),
+            ("SCR", u(lay.scr)),
+        ],
+        bindings: vec![B::Read, B::Read, B::ReadWrite, B::ReadWrite, B::ReadWrite],
+    };
+    let ln_linear = |name: &'static str, out: usize, per_sub: bool, gelu: bool, s_out: usize| {
+        let (g, b, w, bias, blk) = ln_linear_offsets(h, out);
+        Spec {
+            name,
+            src: shaders::TRANS_LN_LINEAR,
+            consts: vec![
+                ("N", u(cfg.block_depth)),
+                ("H", u(h)),
+                ("T2", u(t2)),
+                ("OUT", u(out)),
+                ("PER_SUB", Value::Bool(per_sub)),
+                ("GELU", Value::Bool(gelu)),
+                ("WG", u(TILE)),
+                ("BLK", u(blk)),
+                ("O_G", u(g)),
+                ("O_B", u(b)),
+                ("O_W", u(w)),
+                ("O_BIAS", u(bias)),
+                ("SCR", u(lay.scr)),
+                ("S_OUT", u(s_out)),
+                ("LN_EPS", Value::F32(crate::model::LN_EPS)),
+            ],
+            bindings: vec![B::Read, B::ReadWrite],
+        }
+    };
+    let attn = Spec {
+        name: "trans_attn.wgsl",
+        src: shaders::TRANS_ATTN,
+        consts: vec![
+            ("K", u(cfg.n_layers)),
+            ("N", u(cfg.block_depth)),
+            ("H", u(h)),
+            ("T2", u(t2)),
+            ("HEADS", u(cfg.n_heads)),
+            ("HD", u(cfg.head_dim())),
+            ("WG", u(TILE)),
+            ("ABLK", u(lay.ablk)),
+            ("A_W", u(lay.a_w)),
+            ("A_B", u(lay.a_b)),
+            ("SCR", u(lay.scr)),
+            ("S_QKV", u(lay.s_qkv)),
+        ],
+        bindings: vec![B::Read, B::Read, B::ReadWrite],
+    };
+    let out = |fwd: bool| Spec {
+        name: if fwd {
+            "trans_out.wgsl (forward)"
+        } else {
+            "trans_out.wgsl (inverse)"
+        },
+        src: shaders::TRANS_OUT,
+        consts: vec![
+            ("K", u(cfg.n_layers)),
+            ("H", u(h)),
+            ("T", u(t)),
+            ("T2", u(t2)),
+            ("D", u(d)),
+            ("F", u(f)),
+            ("WG", u(super::workgroup_size(f))),
+            ("PLU", Value::Bool(cfg.use_plu)),
+            ("FORWARD", Value::Bool(fwd)),
+            ("OBLK", u(lay.oblk)),
+            ("O_WM", u(lay.o_wm)),
+            ("O_BM", u(lay.o_bm)),
+            ("O_WS", u(lay.o_ws)),
+            ("O_BS", u(lay.o_bs)),
+            ("O_WFWD", u(lay.o_wfwd)),
+            ("O_PLD", u(lay.o_pld)),
+            ("SCR", u(lay.scr)),
+            ("S_G", u(lay.s_g)),
+        ],
+        bindings: vec![
+            B::Read,
+            B::Read,
+            B::ReadWrite,
+            B::ReadWrite,
+            B::ReadWrite,
+            B::Read,
+        ],
+    };
+    vec![
+        embed(false),
+        embed(true),
+        ln_linear("trans_ln_linear.wgsl (qkv)", 3 * h, true, false, lay.s_qkv),
+        attn,
+        ln_linear("trans_ln_linear.wgsl (ffn)", 4 * h, false, true, lay.s_g),
+        out(false),
+        out(true),
+    ]
+}
+
+/// The specialised sources of every Transformer kernel.
+pub(crate) fn sources(cfg: &FlowConfig) -> Result<Vec<(String, String)>> {
+    specs(cfg)
+        .into_iter()
+        .map(|s| {
+            Ok((
+                s.name.to_string(),
+                shaders::specialize(s.name, s.src, &s.consts)?,
+            ))
+        })
+        .collect()
+}
+
 pub(crate) struct TransKernels {
     cfg: FlowConfig,
     lay: TransLayout,
@@ -150,98 +300,12 @@ impl TransKernels {
         let cfg = model.config.clone();
         let pack = TransPack::new(model);
         let lay = pack.layout;
-        let (h, t, t2, d, f) = (
-            cfg.affine_dim,
-            cfg.act_window_size,
-            cfg.half_tokens(),
-            cfg.action_dim,
-            cfg.flat_dim(),
-        );
-        let u = Value::U32;
-        let row_wg = super::workgroup_size(f.max(t2 * h));
-        let embed_consts = |fwd: bool| {
-            vec![
-                ("K", u(cfg.n_layers)),
-                ("H", u(h)),
-                ("T", u(t)),
-                ("T2", u(t2)),
-                ("D", u(d)),
-                ("F", u(f)),
-                ("WG", u(row_wg)),
-                ("PLU", Value::Bool(cfg.use_plu)),
-                ("FORWARD", Value::Bool(fwd)),
-                ("EBLK", u(lay.eblk)),
-                ("E_WIN", u(lay.e_win)),
-                ("E_BIN", u(lay.e_bin)),
-                ("E_WINV", u(lay.e_winv)),
-                ("SCR", u(lay.scr)),
-            ]
-        };
-        let ln_consts = |out: usize, per_sub: bool, gelu: bool, s_out: usize| {
-            let (g, b, w, bias, blk) = ln_linear_offsets(h, out);
-            vec![
-                ("N", u(cfg.block_depth)),
-                ("H", u(h)),
-                ("T2", u(t2)),
-                ("OUT", u(out)),
-                ("PER_SUB", Value::Bool(per_sub)),
-                ("GELU", Value::Bool(gelu)),
-                ("WG", u(TILE)),
-                ("BLK", u(blk)),
-                ("O_G", u(g)),
-                ("O_B", u(b)),
-                ("O_W", u(w)),
-                ("O_BIAS", u(bias)),
-                ("SCR", u(lay.scr)),
-                ("S_OUT", u(s_out)),
-                ("LN_EPS", Value::F32(crate::model::LN_EPS)),
-            ]
-        };
-        let out_consts = |fwd: bool| {
-            vec![
-                ("K", u(cfg.n_layers)),
-                ("H", u(h)),
-                ("T", u(t)),
-                ("T2", u(t2)),
-                ("D", u(d)),
-                ("F", u(f)),
-                ("WG", u(super::workgroup_size(f))),
-                ("PLU", Value::Bool(cfg.use_plu)),
-                ("FORWARD", Value::Bool(fwd)),
-                ("OBLK", u(lay.oblk)),
-                ("O_WM", u(lay.o_wm)),
-                ("O_BM", u(lay.o_bm)),
-                ("O_WS", u(lay.o_ws)),
-                ("O_BS", u(lay.o_bs)),
-                ("O_WFWD", u(lay.o_wfwd)),
-                ("O_PLD", u(lay.o_pld)),
-                ("SCR", u(lay.scr)),
-                ("S_G", u(lay.s_g)),
-            ]
-        };
-        let attn_consts = vec![
-            ("K", u(cfg.n_layers)),
-            ("N", u(cfg.block_depth)),
-            ("H", u(h)),
-            ("T2", u(t2)),
-            ("HEADS", u(cfg.n_heads)),
-            ("HD", u(cfg.head_dim())),
-            ("WG", u(TILE)),
-            ("ABLK", u(lay.ablk)),
-            ("A_W", u(lay.a_w)),
-            ("A_B", u(lay.a_b)),
-            ("SCR", u(lay.scr)),
-            ("S_QKV", u(lay.s_qkv)),
-        ];
-        use B::*;
-        let embed_b = [Read, Read, ReadWrite, ReadWrite, ReadWrite];
-        let out_b = [Read, Read, ReadWrite, ReadWrite, ReadWrite, Read];
-        let (emb, ln, att, out) = (
-            shaders::TRANS_EMBED,
-            shaders::TRANS_LN_LINEAR,
-            shaders::TRANS_ATTN,
-            shaders::TRANS_OUT,
-        );
+        let mut ks = Vec::new();
+        for s in specs(&cfg) {
+            ks.push(kernel(gpu, s.name, s.src, s.consts, &s.bindings).await?);
+        }
+        let mut ks = ks.into_iter();
+        let mut next = || ks.next().expect("seven kernels");
         let align = gpu
             .device
             .limits()
@@ -255,66 +319,11 @@ impl TransKernels {
         });
         let dev = &gpu.device;
         Ok(TransKernels {
-            embed: [
-                kernel(
-                    gpu,
-                    "trans_embed.wgsl (inverse)",
-                    emb,
-                    embed_consts(false),
-                    &embed_b,
-                )
-                .await?,
-                kernel(
-                    gpu,
-                    "trans_embed.wgsl (forward)",
-                    emb,
-                    embed_consts(true),
-                    &embed_b,
-                )
-                .await?,
-            ],
-            qkv: kernel(
-                gpu,
-                "trans_ln_linear.wgsl (qkv)",
-                ln,
-                ln_consts(3 * h, true, false, lay.s_qkv),
-                &[Read, ReadWrite],
-            )
-            .await?,
-            attn: kernel(
-                gpu,
-                "trans_attn.wgsl",
-                att,
-                attn_consts,
-                &[Read, Read, ReadWrite],
-            )
-            .await?,
-            ffn: kernel(
-                gpu,
-                "trans_ln_linear.wgsl (ffn)",
-                ln,
-                ln_consts(4 * h, false, true, lay.s_g),
-                &[Read, ReadWrite],
-            )
-            .await?,
-            out: [
-                kernel(
-                    gpu,
-                    "trans_out.wgsl (inverse)",
-                    out,
-                    out_consts(false),
-                    &out_b,
-                )
-                .await?,
-                kernel(
-                    gpu,
-                    "trans_out.wgsl (forward)",
-                    out,
-                    out_consts(true),
-                    &out_b,
-                )
-                .await?,
-            ],
+            embed: [next(), next()],
+            qkv: next(),
+            attn: next(),
+            ffn: next(),
+            out: [next(), next()],
             w_embed: storage(dev, "transformer embed weights", &pack.embed),
             w_qkv: storage(dev, "transformer qkv weights", &pack.qkv),
             w_attn: storage(dev, "transformer attention weights", &pack.attn),
