@@ -1,5 +1,6 @@
 //! `nina`: inspect, run, benchmark and serve NinA flow policies.
 
+mod bench;
 mod convert;
 mod infer;
 mod info;
@@ -28,6 +29,8 @@ enum Cmd {
     Infer(infer::Args),
     /// Write a model in our self-describing format (e.g. a reference state_dict plus its config.json).
     Convert(convert::Args),
+    /// Time every execution path (and adapter) on the paper's model sizes, checking outputs.
+    Bench(bench::Args),
 }
 
 fn main() -> Result<()> {
@@ -36,5 +39,6 @@ fn main() -> Result<()> {
         Cmd::Info(a) => info::run(a),
         Cmd::Infer(a) => infer::run(a),
         Cmd::Convert(a) => convert::run(a),
+        Cmd::Bench(a) => bench::run(a),
     }
 }

@@ -16,7 +16,7 @@ pub mod wgsl;
 
 use crate::config::FlowConfig;
 use crate::error::{NinaError, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::fmt;
 
 /// Which execution path produced a result.
@@ -51,7 +51,7 @@ impl fmt::Display for PathKind {
 }
 
 /// A GPU adapter as wgpu reports it.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AdapterInfo {
     pub name: String,
     /// Vulkan, Metal, Dx12, Gl, BrowserWebGpu.
