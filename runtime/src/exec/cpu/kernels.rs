@@ -1,34 +1,63 @@
 //! The CPU path's building blocks: a dense layer with transposed weights (the inner loop runs along the
 //! output, contiguous, so it vectorises), LayerNorm, exact GELU. Plain f32, no allocation.
 
+use super::fastmath;
+use super::gemm::{self, Weights};
 use crate::model::{LayerNorm, Linear, LN_EPS};
 
-/// Rows of the activation matrix processed together, so each weight row is loaded once per tile.
-const ROW_TILE: usize = 8;
-
-/// y = x W^T + b with W stored transposed: `wt` is [inp][out].
+/// y = x W^T + b with W stored transposed and padded: `wt` is [inp][ws], `ws` = `out` rounded up to
+/// a multiple of 16 (zeros beyond `out`), so the register-blocked kernel in `gemm.rs` never needs a
+/// ragged edge.
 #[derive(Clone, Debug)]
 pub struct Dense {
     pub wt: Vec<f32>,
+    /// [ws], zeros beyond `out`.
     pub b: Vec<f32>,
     pub inp: usize,
     pub out: usize,
+    pub ws: usize,
 }
 
 impl Dense {
     /// From a PyTorch-layout weight [out, inp] (and optional bias).
     pub fn from_rows(w: &[f32], b: Option<&[f32]>, out: usize, inp: usize) -> Self {
-        let mut wt = vec![0.0; inp * out];
+        let ws = gemm::padded(out);
+        let mut wt = vec![0.0; inp * ws];
         for o in 0..out {
             for i in 0..inp {
-                wt[i * out + o] = w[o * inp + i];
+                wt[i * ws + o] = w[o * inp + i];
             }
+        }
+        let mut bias = vec![0.0; ws];
+        if let Some(b) = b {
+            bias[..out].copy_from_slice(b);
         }
         Dense {
             wt,
-            b: b.map_or_else(|| vec![0.0; out], |b| b.to_vec()),
+            b: bias,
             inp,
             out,
+            ws,
+        }
+    }
+
+    /// From a matrix already in [inp][out] layout (and optional bias).
+    pub fn from_cols(w: &[f32], b: Option<&[f32]>, inp: usize, out: usize) -> Self {
+        let ws = gemm::padded(out);
+        let mut wt = vec![0.0; inp * ws];
+        for i in 0..inp {
+            wt[i * ws..i * ws + out].copy_from_slice(&w[i * out..(i + 1) * out]);
+        }
+        let mut bias = vec![0.0; ws];
+        if let Some(b) = b {
+            bias[..out].copy_from_slice(b);
+        }
+        Dense {
+            wt,
+            b: bias,
+            inp,
+            out,
+            ws,
         }
     }
 
@@ -36,8 +65,8 @@ impl Dense {
         Self::from_rows(&l.weight, l.bias.as_deref(), l.out_dim, l.in_dim)
     }
 
-    /// The columns `[from, from + n)` of the input side of `l` (e.g. the x1 or the c part of the
-    /// first conditioner layer), with or without the bias.
+    /// The columns `[from, from + n)` of the input side of `l` (e.g. the x1 part of the first
+    /// conditioner layer), with or without the bias.
     pub fn from_linear_cols(l: &Linear, from: usize, n: usize, bias: bool) -> Self {
         let mut w = Vec::with_capacity(l.out_dim * n);
         for o in 0..l.out_dim {
@@ -51,59 +80,54 @@ impl Dense {
     pub fn concat_outputs(parts: &[Dense]) -> Self {
         let inp = parts[0].inp;
         let out: usize = parts.iter().map(|p| p.out).sum();
-        let mut wt = vec![0.0; inp * out];
+        let mut w = vec![0.0; inp * out];
         let mut b = Vec::with_capacity(out);
         let mut off = 0;
         for p in parts {
             assert_eq!(p.inp, inp, "concat_outputs: input widths differ");
             for i in 0..inp {
-                wt[i * out + off..i * out + off + p.out]
-                    .copy_from_slice(&p.wt[i * p.out..(i + 1) * p.out]);
+                w[i * out + off..i * out + off + p.out]
+                    .copy_from_slice(&p.wt[i * p.ws..i * p.ws + p.out]);
             }
-            b.extend_from_slice(&p.b);
+            b.extend_from_slice(&p.b[..p.out]);
             off += p.out;
         }
-        Dense { wt, b, inp, out }
+        Self::from_cols(&w, Some(&b), inp, out)
+    }
+
+    fn weights(&self) -> Weights<'_> {
+        Weights {
+            w: &self.wt,
+            ws: self.ws,
+            inp: self.inp,
+            out: self.out,
+        }
     }
 
     /// `rows` rows: y[r, 0..out] = b + x[r, 0..inp] W^T, with row strides `xs` and `ys`.
-    #[inline]
-    pub fn apply(&self, x: &[f32], xs: usize, rows: usize, y: &mut [f32], ys: usize) {
-        let (inp, out) = (self.inp, self.out);
-        let mut r0 = 0;
-        while r0 < rows {
-            let r1 = (r0 + ROW_TILE).min(rows);
-            for r in r0..r1 {
-                y[r * ys..r * ys + out].copy_from_slice(&self.b);
-            }
-            for i in 0..inp {
-                let w = &self.wt[i * out..(i + 1) * out];
-                for r in r0..r1 {
-                    let xi = x[r * xs + i];
-                    let yr = &mut y[r * ys..r * ys + out];
-                    for (yo, wo) in yr.iter_mut().zip(w) {
-                        *yo += xi * wo;
-                    }
-                }
-            }
-            r0 = r1;
-        }
+    #[inline(always)]
+    pub fn apply<const FMA: bool>(
+        &self,
+        x: &[f32],
+        xs: usize,
+        rows: usize,
+        y: &mut [f32],
+        ys: usize,
+    ) {
+        gemm::gemm::<FMA>(x, xs, rows, self.weights(), Some(&self.b), y, ys, false);
     }
 
-    /// y[r] += x[r] W^T (no bias), for accumulating a second input part.
-    #[inline]
-    pub fn apply_acc(&self, x: &[f32], xs: usize, rows: usize, y: &mut [f32], ys: usize) {
-        let out = self.out;
-        for i in 0..self.inp {
-            let w = &self.wt[i * out..(i + 1) * out];
-            for r in 0..rows {
-                let xi = x[r * xs + i];
-                let yr = &mut y[r * ys..r * ys + out];
-                for (yo, wo) in yr.iter_mut().zip(w) {
-                    *yo += xi * wo;
-                }
-            }
-        }
+    /// y[r] += x[r] W^T (no bias), for accumulating into a residual stream.
+    #[inline(always)]
+    pub fn apply_acc<const FMA: bool>(
+        &self,
+        x: &[f32],
+        xs: usize,
+        rows: usize,
+        y: &mut [f32],
+        ys: usize,
+    ) {
+        gemm::gemm::<FMA>(x, xs, rows, self.weights(), None, y, ys, true);
     }
 }
 
@@ -123,7 +147,7 @@ impl Norm {
     }
 
     /// In place over `rows` rows of width `g.len()` at stride `s`.
-    #[inline]
+    #[inline(always)]
     pub fn apply(&self, x: &mut [f32], s: usize, rows: usize) {
         let n = self.g.len();
         for r in 0..rows {
@@ -133,7 +157,7 @@ impl Norm {
     }
 
     /// Normalises `src` into `dst` (same width), leaving `src` unchanged.
-    #[inline]
+    #[inline(always)]
     pub fn apply_to(&self, src: &[f32], dst: &mut [f32], s: usize, rows: usize) {
         let n = self.g.len();
         for r in 0..rows {
@@ -142,7 +166,7 @@ impl Norm {
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn apply_row(&self, row: &mut [f32]) {
         let n = row.len() as f32;
         let mean = row.iter().sum::<f32>() / n;
@@ -154,49 +178,53 @@ impl Norm {
     }
 }
 
-/// Exact (erf) GELU, as PyTorch's default `nn.GELU()`.
-#[inline]
+/// Exact (erf) GELU, as PyTorch's default `nn.GELU()`, with libm's erff (one value at a time).
 pub fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
-#[inline]
-pub fn gelu_rows(x: &mut [f32], s: usize, rows: usize, n: usize) {
+/// GELU in place over `rows` rows of `n` values at stride `s` (vectorisable approximation).
+#[inline(always)]
+pub fn gelu_rows<const FMA: bool>(x: &mut [f32], s: usize, rows: usize, n: usize) {
     for r in 0..rows {
         for v in &mut x[r * s..r * s + n] {
-            *v = gelu(*v);
+            *v = fastmath::gelu::<FMA>(*v);
         }
     }
 }
 
+/// tanh in place.
+#[inline(always)]
+pub fn tanh_all<const FMA: bool>(x: &mut [f32]) {
+    for v in x {
+        *v = fastmath::tanh::<FMA>(*v);
+    }
+}
+
 /// Grows a scratch buffer to at least `n` values (allocates only when a bigger batch first arrives).
-#[inline]
+#[inline(always)]
 pub fn ensure(buf: &mut Vec<f32>, n: usize) {
     if buf.len() < n {
         buf.resize(n, 0.0);
     }
 }
 
-/// x[r, :] = x[r, :] W (row vector times an F x F row-major matrix), through `tmp`.
-#[inline]
-pub fn matvec_rows(x: &mut [f32], tmp: &mut [f32], w: &[f32], n: usize, rows: usize) {
-    for r in 0..rows {
-        let xr = &x[r * n..(r + 1) * n];
-        let tr = &mut tmp[r * n..(r + 1) * n];
-        tr.fill(0.0);
-        for (i, &xi) in xr.iter().enumerate() {
-            let wr = &w[i * n..(i + 1) * n];
-            for (t, &wv) in tr.iter_mut().zip(wr) {
-                *t += xi * wv;
-            }
-        }
-    }
+/// x[r, :] = x[r, :] W for an F x F matrix held as a Dense (no bias), through `tmp`.
+#[inline(always)]
+pub fn matvec_rows<const FMA: bool>(
+    x: &mut [f32],
+    tmp: &mut [f32],
+    w: &Dense,
+    n: usize,
+    rows: usize,
+) {
+    w.apply::<FMA>(x, n, rows, tmp, n);
     x[..rows * n].copy_from_slice(&tmp[..rows * n]);
 }
 
 /// Gathers each row's `group`-sized blocks by `idx`: out[r, j] = x[r, idx[j]] (blocks of `group`
 /// scalars: 1 for the MLP's flat permutation, D for the Transformer's token permutation).
-#[inline]
+#[inline(always)]
 pub fn permute_rows(x: &mut [f32], tmp: &mut [f32], idx: &[usize], group: usize, rows: usize) {
     let n = idx.len() * group;
     for r in 0..rows {

@@ -2,7 +2,8 @@
 //! layers fused into one [half -> 2h] matrix, W and W^-1 of every PLU. Per observation (see
 //! `exec::pack::ContextPack`): c = cond_proj(h) and each coupling's conditioning term W0[:, half:] c + b0.
 
-use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, Dense, Norm};
+use super::fastmath::{exp_unit, madd as madd_fwd};
+use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm};
 use super::{PluCpu, Scratch};
 use crate::model::{Coupling, FlowStep, MlpNet};
 
@@ -56,14 +57,22 @@ impl MlpStep {
     }
 
     /// s = tanh(scale_net(x1, c)) into `s` and t = shift_net(x1, c) into `t`, [rows, half] each.
-    fn conditioner(&self, x: &[f32], fdim: usize, rows: usize, ctx: &[f32], sc: &mut Scratch) {
+    #[inline(always)]
+    fn conditioner<const FMA: bool>(
+        &self,
+        x: &[f32],
+        fdim: usize,
+        rows: usize,
+        ctx: &[f32],
+        sc: &mut Scratch,
+    ) {
         let (h, half) = (self.h, self.half);
         ensure(&mut sc.a, rows * 2 * h);
         ensure(&mut sc.b, rows * 2 * h);
         ensure(&mut sc.s, rows * half);
         ensure(&mut sc.t, rows * half);
         // First layer: x1 W0x^T + (W0c c + b0).
-        self.first_x.apply(x, fdim, rows, &mut sc.a, 2 * h);
+        self.first_x.apply::<FMA>(x, fdim, rows, &mut sc.a, 2 * h);
         for r in 0..rows {
             for (v, cv) in sc.a[r * 2 * h..(r + 1) * 2 * h].iter_mut().zip(ctx) {
                 *v += cv;
@@ -72,21 +81,20 @@ impl MlpStep {
         for (j, net) in self.nets.iter().enumerate() {
             let a = &mut sc.a[j * h..];
             net.n1.apply(a, 2 * h, rows);
-            gelu_rows(a, 2 * h, rows, h);
+            gelu_rows::<FMA>(a, 2 * h, rows, h);
             let b = &mut sc.b[j * h..];
-            net.l3.apply(a, 2 * h, rows, b, 2 * h);
+            net.l3.apply::<FMA>(a, 2 * h, rows, b, 2 * h);
             net.n4.apply(b, 2 * h, rows);
-            gelu_rows(b, 2 * h, rows, h);
+            gelu_rows::<FMA>(b, 2 * h, rows, h);
             let dst = if j == 0 { &mut sc.s } else { &mut sc.t };
-            net.l6.apply(b, 2 * h, rows, dst, half);
+            net.l6.apply::<FMA>(b, 2 * h, rows, dst, half);
         }
-        for v in &mut sc.s[..rows * half] {
-            *v = v.tanh();
-        }
+        tanh_all::<FMA>(&mut sc.s[..rows * half]);
     }
 
     /// One step of the inverse on `rows` rows of `x` ([rows, F]); adds the step's log-det to `ld`.
-    pub(super) fn inverse(
+    #[inline(always)]
+    pub(super) fn inverse<const FMA: bool>(
         &self,
         x: &mut [f32],
         fdim: usize,
@@ -97,9 +105,9 @@ impl MlpStep {
     ) {
         ensure(&mut sc.tmp, rows * fdim);
         if let Some(p) = &self.plu {
-            matvec_rows(x, &mut sc.tmp, &p.w_inv, fdim, rows);
+            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w_inv, fdim, rows);
         }
-        self.conditioner(x, fdim, rows, ctx, sc);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
         let half = self.half;
         for r in 0..rows {
             let x2 = &mut x[r * fdim + half..(r + 1) * fdim];
@@ -109,7 +117,7 @@ impl MlpStep {
             );
             let mut sum = 0.0f64;
             for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
-                *xv = (*xv - tv) * (-sv).exp();
+                *xv = (*xv - tv) * exp_unit::<FMA>(-sv);
                 sum += sv as f64;
             }
             ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
@@ -118,7 +126,8 @@ impl MlpStep {
     }
 
     /// One step of the forward (density) direction.
-    pub(super) fn forward(
+    #[inline(always)]
+    pub(super) fn forward<const FMA: bool>(
         &self,
         x: &mut [f32],
         fdim: usize,
@@ -129,7 +138,7 @@ impl MlpStep {
     ) {
         ensure(&mut sc.tmp, rows * fdim);
         permute_rows(x, &mut sc.tmp, &self.perm, 1, rows);
-        self.conditioner(x, fdim, rows, ctx, sc);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
         let half = self.half;
         for r in 0..rows {
             let x2 = &mut x[r * fdim + half..(r + 1) * fdim];
@@ -139,13 +148,13 @@ impl MlpStep {
             );
             let mut sum = 0.0f64;
             for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
-                *xv = *xv * sv.exp() + tv;
+                *xv = madd_fwd::<FMA>(*xv, exp_unit::<FMA>(sv), tv);
                 sum += sv as f64;
             }
             ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
         }
         if let Some(p) = &self.plu {
-            matvec_rows(x, &mut sc.tmp, &p.w, fdim, rows);
+            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);
         }
     }
 }

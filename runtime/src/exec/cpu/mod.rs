@@ -3,6 +3,8 @@
 //! coupling's conditioning term), batched over samples. Scratch buffers live in the executor, so a call
 //! allocates nothing once a batch size has been seen. Builds for wasm32 (the browser fallback).
 
+pub mod fastmath;
+mod gemm;
 mod kernels;
 mod mlp;
 mod trans;
@@ -14,21 +16,34 @@ use super::{check_io, log_normal, BackendInfo, Executor, ForwardOut, InverseOut}
 use crate::config::{Backbone, FlowConfig};
 use crate::error::Result;
 use crate::model::{NinaModel, Plu};
+use kernels::Dense;
 
 /// A PLU layer's matrices in f32, computed once in f64.
 pub(crate) struct PluCpu {
-    pub w: Vec<f32>,
-    pub w_inv: Vec<f32>,
+    pub w: Dense,
+    pub w_inv: Dense,
     pub log_det: f64,
 }
 
 impl PluCpu {
     fn new(p: &Plu) -> Self {
+        let f32s = |m: Vec<f64>| m.into_iter().map(|v| v as f32).collect::<Vec<_>>();
         PluCpu {
-            w: p.weight_f64().iter().map(|&v| v as f32).collect(),
-            w_inv: p.inverse_f64().iter().map(|&v| v as f32).collect(),
+            w: Dense::from_cols(&f32s(p.weight_f64()), None, p.dim, p.dim),
+            w_inv: Dense::from_cols(&f32s(p.inverse_f64()), None, p.dim, p.dim),
             log_det: p.log_det(),
         }
+    }
+}
+
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -43,10 +58,6 @@ pub(crate) struct Scratch {
     pub x1: Vec<f32>,
     pub tmp: Vec<f32>,
     pub scores: Vec<f32>,
-    pub ctx: Vec<f32>,
-    pub c: Vec<f32>,
-    pub x: Vec<f32>,
-    pub ld: Vec<f64>,
 }
 
 enum Steps {
@@ -54,14 +65,114 @@ enum Steps {
     Trans(Vec<trans::TransStep>),
 }
 
+/// The precomputed model, shared read-only by the worker threads.
+struct Plan {
+    cfg: FlowConfig,
+    /// cond_proj, then every step's conditioning term: `exec::pack::ContextPack` in the padded layout.
+    cond_proj: Dense,
+    context: Dense,
+    nctx: usize,
+    /// Context values per step.
+    ctx_len: usize,
+    steps: Steps,
+}
+
+impl Plan {
+    /// The per-observation context for every step, [K, ctx_len], into `ctx`.
+    #[inline(always)]
+    fn context<const FMA: bool>(&self, h: &[f32], c: &mut Vec<f32>, ctx: &mut Vec<f32>) {
+        kernels::ensure(c, self.cond_proj.out);
+        kernels::ensure(ctx, self.nctx);
+        self.cond_proj
+            .apply::<FMA>(h, h.len(), 1, c, self.cond_proj.out);
+        self.context
+            .apply::<FMA>(c, self.cond_proj.out, 1, ctx, self.nctx);
+    }
+
+    /// Every step, in the direction asked, on `rows` rows of `x`; log-dets accumulate into `ld`.
+    #[inline(always)]
+    fn flow<const FMA: bool>(
+        &self,
+        x: &mut [f32],
+        ld: &mut [f64],
+        rows: usize,
+        ctx: &[f32],
+        sc: &mut Scratch,
+        inverse: bool,
+    ) {
+        let (f, n) = (self.cfg.flat_dim(), self.ctx_len);
+        match &self.steps {
+            Steps::Mlp(steps) => {
+                if inverse {
+                    for (k, s) in steps.iter().enumerate().rev() {
+                        s.inverse::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc);
+                    }
+                } else {
+                    for (k, s) in steps.iter().enumerate() {
+                        s.forward::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc);
+                    }
+                }
+            }
+            Steps::Trans(steps) => {
+                if inverse {
+                    for (k, s) in steps.iter().enumerate().rev() {
+                        s.inverse::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc);
+                    }
+                } else {
+                    for (k, s) in steps.iter().enumerate() {
+                        s.forward::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One worker's rows and scratch.
+#[derive(Default)]
+struct Worker {
+    sc: Scratch,
+    x: Vec<f32>,
+    ld: Vec<f64>,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn context_fma(plan: &Plan, h: &[f32], c: &mut Vec<f32>, ctx: &mut Vec<f32>) {
+    plan.context::<true>(h, c, ctx)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn flow_fma(plan: &Plan, w: &mut Worker, rows: usize, ctx: &[f32], inverse: bool) {
+    plan.flow::<true>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse)
+}
+
+/// Runs one worker's rows on the best instruction set available.
+fn flow(plan: &Plan, w: &mut Worker, rows: usize, ctx: &[f32], inverse: bool, fma: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if fma {
+        // SAFETY: `fma` is true only when the CPU reported AVX2 and FMA.
+        return unsafe { flow_fma(plan, w, rows, ctx, inverse) };
+    }
+    let _ = fma;
+    plan.flow::<false>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse)
+}
+
+/// Rows per observation from which the samples are split across threads (below it, spawning costs
+/// more than it saves: docs/performance.md).
+const PAR_MIN_ROWS: usize = 16;
+
 /// The CPU executor.
 pub struct CpuExec {
-    cfg: FlowConfig,
-    context: ContextPack,
-    steps: Steps,
-    ctx_len: usize,
-    scratch: Scratch,
+    plan: Plan,
+    workers: Vec<Worker>,
+    c: Vec<f32>,
+    ctx: Vec<f32>,
+    threads: usize,
     info: BackendInfo,
+    /// AVX2 + FMA available (x86_64), detected at construction.
+    fma: bool,
 }
 
 impl CpuExec {
@@ -83,14 +194,24 @@ impl CpuExec {
                     .collect(),
             ),
         };
-        let context = ContextPack::new(model);
-        CpuExec {
-            ctx_len: context.per_step,
-            context,
+        let pack = ContextPack::new(model);
+        let (v, c, n) = (pack.v, pack.c, pack.nctx);
+        let plan = Plan {
+            cond_proj: Dense::from_cols(&pack.wp[..v * c], Some(&pack.wp[v * c..]), v, c),
+            context: Dense::from_cols(&pack.m[..c * n], Some(&pack.m[c * n..]), c, n),
+            nctx: n,
+            ctx_len: pack.per_step,
             cfg,
             steps,
-            scratch: Scratch::default(),
+        };
+        CpuExec {
+            plan,
+            workers: Vec::new(),
+            c: Vec::new(),
+            ctx: Vec::new(),
+            threads: default_threads(),
             info: BackendInfo::cpu(),
+            fma: has_avx2_fma(),
         }
     }
 
@@ -100,11 +221,23 @@ impl CpuExec {
         self
     }
 
-    /// Per-observation context for every step: [K, ctx_len], into scratch.ctx.
+    /// Worker threads for large sample batches (default: the available cores; 1 on wasm32).
+    pub fn with_threads(mut self, n: usize) -> Self {
+        self.threads = n.max(1);
+        self
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
     fn context(&mut self, h: &[f32]) {
-        kernels::ensure(&mut self.scratch.ctx, self.context.nctx);
-        self.context
-            .apply(h, &mut self.scratch.c, &mut self.scratch.ctx);
+        #[cfg(target_arch = "x86_64")]
+        if self.fma {
+            // SAFETY: `fma` is true only when the CPU reported AVX2 and FMA.
+            return unsafe { context_fma(&self.plan, h, &mut self.c, &mut self.ctx) };
+        }
+        self.plan.context::<false>(h, &mut self.c, &mut self.ctx)
     }
 
     fn run(
@@ -115,62 +248,75 @@ impl CpuExec {
         n_samples: usize,
         inverse: bool,
     ) -> (Vec<f32>, Vec<f32>) {
-        let fdim = self.cfg.flat_dim();
-        let v = self.cfg.vlm_dim;
-        let rows_total = n_obs * n_samples;
-        let mut out = vec![0.0f32; rows_total * fdim];
-        let mut lp = vec![0.0f32; rows_total];
+        let f = self.plan.cfg.flat_dim();
+        let v = self.plan.cfg.vlm_dim;
+        let rows = n_samples;
+        let parts = if rows >= PAR_MIN_ROWS {
+            self.threads.min(rows / 4).max(1)
+        } else {
+            1
+        };
+        if self.workers.len() < parts {
+            self.workers.resize_with(parts, Worker::default);
+        }
+        let chunk = rows.div_ceil(parts);
+        let mut out = vec![0.0f32; n_obs * rows * f];
+        let mut lp = vec![0.0f32; n_obs * rows];
         for o in 0..n_obs {
             self.context(&h[o * v..(o + 1) * v]);
-            let rows = n_samples;
-            let sc = &mut self.scratch;
-            kernels::ensure(&mut sc.x, rows * fdim);
-            sc.x[..rows * fdim].copy_from_slice(&input[o * rows * fdim..(o + 1) * rows * fdim]);
-            sc.ld.clear();
-            sc.ld.resize(rows, 0.0);
-            let mut x = std::mem::take(&mut sc.x);
-            let mut ld = std::mem::take(&mut sc.ld);
-            let ctx = std::mem::take(&mut sc.ctx);
-            let n = self.ctx_len;
-            match &self.steps {
-                Steps::Mlp(steps) => {
-                    if inverse {
-                        for (k, s) in steps.iter().enumerate().rev() {
-                            s.inverse(&mut x, fdim, rows, &ctx[k * n..(k + 1) * n], &mut ld, sc);
-                        }
-                    } else {
-                        for (k, s) in steps.iter().enumerate() {
-                            s.forward(&mut x, fdim, rows, &ctx[k * n..(k + 1) * n], &mut ld, sc);
-                        }
+            let obs_in = &input[o * rows * f..(o + 1) * rows * f];
+            for (p, w) in self.workers[..parts].iter_mut().enumerate() {
+                let (r0, r1) = (p * chunk, ((p + 1) * chunk).min(rows));
+                kernels::ensure(&mut w.x, (r1 - r0) * f);
+                w.x[..(r1 - r0) * f].copy_from_slice(&obs_in[r0 * f..r1 * f]);
+                w.ld.clear();
+                w.ld.resize(r1 - r0, 0.0);
+            }
+            let (plan, ctx, fma) = (&self.plan, &self.ctx[..], self.fma);
+            let n_rows = |p: usize| ((p + 1) * chunk).min(rows).saturating_sub(p * chunk);
+            let (first, rest) = self.workers[..parts].split_at_mut(1);
+            if rest.is_empty() {
+                flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma);
+            } else {
+                std::thread::scope(|s| {
+                    for (i, w) in rest.iter_mut().enumerate() {
+                        let r = n_rows(i + 1);
+                        s.spawn(move || flow(plan, w, r, ctx, inverse, fma));
                     }
-                }
-                Steps::Trans(steps) => {
-                    if inverse {
-                        for (k, s) in steps.iter().enumerate().rev() {
-                            s.inverse(&mut x, fdim, rows, &ctx[k * n..(k + 1) * n], &mut ld, sc);
-                        }
+                    flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma);
+                });
+            }
+            for (p, w) in self.workers[..parts].iter().enumerate() {
+                let (r0, r1) = (p * chunk, ((p + 1) * chunk).min(rows));
+                for r in r0..r1 {
+                    let row = o * rows + r;
+                    let xr = &w.x[(r - r0) * f..(r - r0 + 1) * f];
+                    let z = if inverse {
+                        &input[row * f..(row + 1) * f]
                     } else {
-                        for (k, s) in steps.iter().enumerate() {
-                            s.forward(&mut x, fdim, rows, &ctx[k * n..(k + 1) * n], &mut ld, sc);
-                        }
-                    }
+                        xr
+                    };
+                    lp[row] = (log_normal(z) + w.ld[r - r0]) as f32;
+                    out[row * f..(row + 1) * f].copy_from_slice(xr);
                 }
             }
-            for r in 0..rows {
-                let row = o * rows + r;
-                let z = if inverse {
-                    &input[row * fdim..(row + 1) * fdim]
-                } else {
-                    &x[r * fdim..(r + 1) * fdim]
-                };
-                lp[row] = (log_normal(z) + ld[r]) as f32;
-            }
-            out[o * rows * fdim..(o + 1) * rows * fdim].copy_from_slice(&x[..rows * fdim]);
-            sc.x = x;
-            sc.ld = ld;
-            sc.ctx = ctx;
         }
         (out, lp)
+    }
+}
+
+fn default_threads() -> usize {
+    #[cfg(target_arch = "wasm32")]
+    {
+        1
+    }
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        std::env::var("NINA_CPU_THREADS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+            .max(1)
     }
 }
 
@@ -180,7 +326,7 @@ impl Executor for CpuExec {
     }
 
     fn config(&self) -> &FlowConfig {
-        &self.cfg
+        &self.plan.cfg
     }
 
     fn inverse(
@@ -190,7 +336,7 @@ impl Executor for CpuExec {
         z: &[f32],
         n_samples: usize,
     ) -> Result<InverseOut> {
-        check_io(&self.cfg, h, n_obs, "z", z, n_samples)?;
+        check_io(&self.plan.cfg, h, n_obs, "z", z, n_samples)?;
         let (actions, log_prob) = self.run(h, n_obs, z, n_samples, true);
         Ok(InverseOut { actions, log_prob })
     }
@@ -202,7 +348,7 @@ impl Executor for CpuExec {
         x: &[f32],
         n_samples: usize,
     ) -> Result<ForwardOut> {
-        check_io(&self.cfg, h, n_obs, "actions", x, n_samples)?;
+        check_io(&self.plan.cfg, h, n_obs, "actions", x, n_samples)?;
         let (latent, log_prob) = self.run(h, n_obs, x, n_samples, false);
         Ok(ForwardOut { latent, log_prob })
     }

@@ -4,7 +4,8 @@
 //! projections of the cross-attention drop out.
 //! Precomputed at load: transposed weights, the two heads' first layers fused into [h -> 4h].
 
-use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, Dense, Norm};
+use super::fastmath::{exp_unit, madd};
+use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm};
 use super::{PluCpu, Scratch};
 use crate::config::FlowConfig;
 use crate::model::{Coupling, FlowStep};
@@ -73,7 +74,14 @@ impl TransStep {
     }
 
     /// Self-attention over each sample's `n` tokens: qkv [rows*n, 3h] -> att [rows*n, h].
-    fn attention(&self, qkv: &[f32], att: &mut [f32], samples: usize, sc_scores: &mut [f32]) {
+    #[inline(always)]
+    fn attention<const FMA: bool>(
+        &self,
+        qkv: &[f32],
+        att: &mut [f32],
+        samples: usize,
+        sc_scores: &mut [f32],
+    ) {
         let (h, n) = (self.h, self.half_tokens);
         let hd = h / self.heads;
         let scale = 1.0 / (hd as f32).sqrt();
@@ -88,7 +96,10 @@ impl TransStep {
                     for (j, sj) in scores.iter_mut().enumerate() {
                         let k =
                             &qkv[(base + j) * 3 * h + h + off..(base + j) * 3 * h + h + off + hd];
-                        let dot: f32 = q.iter().zip(k).map(|(a, b)| a * b).sum();
+                        let dot: f32 = q
+                            .iter()
+                            .zip(k)
+                            .fold(0.0, |acc, (a, b)| madd::<FMA>(*a, *b, acc));
                         *sj = dot * scale;
                         mx = mx.max(*sj);
                     }
@@ -104,7 +115,7 @@ impl TransStep {
                             ..(base + j) * 3 * h + 2 * h + off + hd];
                         let w = p / sum;
                         for (ov, vv) in o.iter_mut().zip(v) {
-                            *ov += w * vv;
+                            *ov = madd::<FMA>(w, *vv, *ov);
                         }
                     }
                 }
@@ -113,7 +124,15 @@ impl TransStep {
     }
 
     /// s = tanh(ff_mult(...)) into sc.s and t = ff_shift(...) into sc.t, [rows*n, D] each.
-    fn conditioner(&self, x: &[f32], fdim: usize, samples: usize, ctx: &[f32], sc: &mut Scratch) {
+    #[inline(always)]
+    fn conditioner<const FMA: bool>(
+        &self,
+        x: &[f32],
+        fdim: usize,
+        samples: usize,
+        ctx: &[f32],
+        sc: &mut Scratch,
+    ) {
         let (h, n, d) = (self.h, self.half_tokens, self.d);
         let m = samples * n;
         ensure(&mut sc.x1, m * d);
@@ -125,14 +144,14 @@ impl TransStep {
         for r in 0..samples {
             sc.x1[r * n * d..(r + 1) * n * d].copy_from_slice(&x[r * fdim..r * fdim + n * d]);
         }
-        self.input_proj.apply(&sc.x1, d, m, &mut sc.e, h);
+        self.input_proj.apply::<FMA>(&sc.x1, d, m, &mut sc.e, h);
         for (j, sb) in self.subs.iter().enumerate() {
             sb.n1.apply_to(&sc.e, &mut sc.a, h, m);
-            sb.qkv.apply(&sc.a, h, m, &mut sc.b, 3 * h);
-            self.attention(&sc.b, &mut sc.a, samples, &mut sc.scores);
+            sb.qkv.apply::<FMA>(&sc.a, h, m, &mut sc.b, 3 * h);
+            self.attention::<FMA>(&sc.b, &mut sc.a, samples, &mut sc.scores);
             // e += out_proj(att) + cross-attention bias, accumulated in place.
             let bias = &ctx[j * h..(j + 1) * h];
-            sb.out.apply_acc(&sc.a, h, m, &mut sc.e, h);
+            sb.out.apply_acc::<FMA>(&sc.a, h, m, &mut sc.e, h);
             for r in 0..m {
                 for ((ev, bv), ob) in sc.e[r * h..(r + 1) * h].iter_mut().zip(bias).zip(&sb.out.b) {
                     *ev += bv + ob;
@@ -140,16 +159,16 @@ impl TransStep {
             }
         }
         self.norm3.apply(&mut sc.e, h, m);
-        self.heads0.apply(&sc.e, h, m, &mut sc.a, 4 * h);
-        gelu_rows(&mut sc.a, 4 * h, m, 4 * h);
-        self.mult3.apply(&sc.a, 4 * h, m, &mut sc.s, d);
-        self.shift3.apply(&sc.a[2 * h..], 4 * h, m, &mut sc.t, d);
-        for v in &mut sc.s[..m * d] {
-            *v = v.tanh();
-        }
+        self.heads0.apply::<FMA>(&sc.e, h, m, &mut sc.a, 4 * h);
+        gelu_rows::<FMA>(&mut sc.a, 4 * h, m, 4 * h);
+        self.mult3.apply::<FMA>(&sc.a, 4 * h, m, &mut sc.s, d);
+        self.shift3
+            .apply::<FMA>(&sc.a[2 * h..], 4 * h, m, &mut sc.t, d);
+        tanh_all::<FMA>(&mut sc.s[..m * d]);
     }
 
-    fn couple(
+    #[inline(always)]
+    fn couple<const FMA: bool>(
         &self,
         x: &mut [f32],
         fdim: usize,
@@ -165,9 +184,9 @@ impl TransStep {
             let mut sum = 0.0f64;
             for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
                 *xv = if inverse {
-                    (*xv - tv) * (-sv).exp()
+                    (*xv - tv) * exp_unit::<FMA>(-sv)
                 } else {
-                    *xv * sv.exp() + tv
+                    madd::<FMA>(*xv, exp_unit::<FMA>(sv), tv)
                 };
                 sum += sv as f64;
             }
@@ -175,7 +194,8 @@ impl TransStep {
         }
     }
 
-    pub(super) fn inverse(
+    #[inline(always)]
+    pub(super) fn inverse<const FMA: bool>(
         &self,
         x: &mut [f32],
         fdim: usize,
@@ -187,14 +207,15 @@ impl TransStep {
         ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
         if let Some(p) = &self.plu {
-            matvec_rows(x, &mut sc.tmp, &p.w_inv, fdim, rows);
+            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w_inv, fdim, rows);
         }
-        self.conditioner(x, fdim, rows, ctx, sc);
-        self.couple(x, fdim, rows, ld, sc, true);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
+        self.couple::<FMA>(x, fdim, rows, ld, sc, true);
         permute_rows(x, &mut sc.tmp, &self.inv_perm, self.d, rows);
     }
 
-    pub(super) fn forward(
+    #[inline(always)]
+    pub(super) fn forward<const FMA: bool>(
         &self,
         x: &mut [f32],
         fdim: usize,
@@ -206,10 +227,10 @@ impl TransStep {
         ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
         permute_rows(x, &mut sc.tmp, &self.perm, self.d, rows);
-        self.conditioner(x, fdim, rows, ctx, sc);
-        self.couple(x, fdim, rows, ld, sc, false);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
+        self.couple::<FMA>(x, fdim, rows, ld, sc, false);
         if let Some(p) = &self.plu {
-            matvec_rows(x, &mut sc.tmp, &p.w, fdim, rows);
+            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);
         }
     }
 }
