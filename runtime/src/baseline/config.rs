@@ -1,0 +1,109 @@
+//! FLOWER action-expert hyperparameters (spec section 8.1) and the two presets of the comparison.
+
+use crate::error::{NinaError, Result};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FlowerConfig {
+    /// d, the DiT width.
+    pub dit_dim: usize,
+    pub n_layers: usize,
+    pub n_heads: usize,
+    pub act_window_size: usize,
+    pub action_dim: usize,
+    /// Florence hidden size (the width of the context tokens).
+    pub vlm_dim: usize,
+    /// SwiGLU hidden width: round-up-to-256 of floor(2 * 4d / 3).
+    pub mlp_hidden: usize,
+    pub rope_theta: f64,
+    /// Rows of the RoPE tables (`query_seq_len`).
+    pub rope_max_len: usize,
+    pub num_sampling_steps: usize,
+    /// Context tokens used by benchmarks and random inputs (the VLM's sequence length).
+    #[serde(default = "default_context")]
+    pub context_len: usize,
+}
+
+fn default_context() -> usize {
+    80
+}
+
+impl FlowerConfig {
+    pub fn new(dit_dim: usize, n_layers: usize, n_heads: usize) -> Self {
+        let h = 2 * 4 * dit_dim / 3;
+        FlowerConfig {
+            dit_dim,
+            n_layers,
+            n_heads,
+            act_window_size: 10,
+            action_dim: 7,
+            vlm_dim: 1024,
+            mlp_hidden: h.div_ceil(256) * 256,
+            rope_theta: 32.0,
+            rope_max_len: 100,
+            num_sampling_steps: 4,
+            context_len: 80,
+        }
+    }
+
+    /// The original FLOWER expert: width 1024, 18 blocks, 16 heads (354M parameters on the eef path).
+    pub fn flower_330m() -> Self {
+        Self::new(1024, 18, 16)
+    }
+
+    /// The paper's downscaled FLOWER (31M): width 512, 4 blocks, 8 heads.
+    pub fn flower_31m() -> Self {
+        Self::new(512, 4, 8)
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "flower-330m" => Some(Self::flower_330m()),
+            "flower-31m" => Some(Self::flower_31m()),
+            _ => None,
+        }
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.dit_dim / self.n_heads
+    }
+
+    pub fn from_json(text: &str) -> Result<Self> {
+        let c: FlowerConfig = serde_json::from_str(text).map_err(|e| {
+            NinaError::config(
+                "<flower config>",
+                format!("invalid FLOWER config JSON: {e}"),
+            )
+        })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.dit_dim == 0 || self.n_heads == 0 || self.dit_dim % self.n_heads != 0 {
+            return Err(NinaError::config(
+                "n_heads",
+                format!(
+                    "{} heads do not divide dit_dim {}",
+                    self.n_heads, self.dit_dim
+                ),
+            ));
+        }
+        if self.head_dim() % 2 != 0 {
+            return Err(NinaError::config(
+                "n_heads",
+                "RoPE needs an even head dimension",
+            ));
+        }
+        if self.act_window_size > self.rope_max_len {
+            return Err(NinaError::config(
+                "rope_max_len",
+                "shorter than the action chunk",
+            ));
+        }
+        if self.num_sampling_steps == 0 {
+            return Err(NinaError::config("num_sampling_steps", "must be positive"));
+        }
+        Ok(())
+    }
+}
