@@ -1,9 +1,13 @@
-//! `nina bench`: the same work on every available (path, adapter) pair, timed, with every result checked
-//! against the reference path (burn-ndarray) on the same inputs. Records keep stable names (see
-//! docs/benchmarks.md) so files from different machines can be merged.
+//! `nina bench`: the same work on every available (path, adapter) pair, timed, with every result
+//! checked against the reference path (burn-ndarray) on the same inputs. NinA models run on the CPU
+//! fast path, the fused WGSL kernels and burn op by op; the FLOWER diffusion baseline runs on burn
+//! (ndarray on the CPU, wgpu on each adapter) with its context K/V cached across the Euler steps.
+//! Records keep stable names (docs/benchmarks.md) so files from several machines merge.
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use nina_runtime::baseline::{FlowerConfig, FlowerRunner, FlowerWeights};
+use nina_runtime::exec::burn::{NdArray, Wgpu};
 use nina_runtime::exec::select::{self, BackendChoice};
 use nina_runtime::exec::{Executor, PathKind};
 use nina_runtime::{FlowConfig, NinaModel};
@@ -14,17 +18,18 @@ use std::time::{Duration, Instant};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Models: presets nina-mlp, nina-transformer (seeded random weights at the paper's sizes).
+    /// Models: nina-mlp, nina-transformer (NinA at the paper's sizes), flower-330m, flower-31m (the
+    /// diffusion baseline); seeded random weights.
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "nina-mlp,nina-transformer"
+        default_value = "nina-mlp,nina-transformer,flower-31m,flower-330m"
     )]
     models: Vec<String>,
-    /// Benchmark a model file instead of the presets (named by its file stem).
+    /// Benchmark a NinA model file instead of the presets (named by its file stem).
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Paths: cpu, wgsl, burn-ndarray, burn-wgpu.
+    /// Paths: cpu, wgsl, burn-ndarray, burn-wgpu (FLOWER runs on the burn paths only).
     #[arg(
         long,
         value_delimiter = ',',
@@ -34,18 +39,25 @@ pub struct Args {
     /// Samples of one observation per call.
     #[arg(long, value_delimiter = ',', default_value = "1,64")]
     batch: Vec<usize>,
-    /// Timed runs per record (after 3 warm-up calls); 0 = as many as fit in --seconds (10..1000).
+    /// Timed runs per record (after warm-up); 0 = as many as fit in --seconds (at least 10, or 3 for
+    /// calls slower than a quarter of the budget).
     #[arg(long, default_value_t = 0)]
     runs: usize,
     /// Time budget per record when --runs is 0.
     #[arg(long, default_value_t = 1.0)]
     seconds: f64,
-    /// Only adapters matching this (substring of name/API/type, or #N).
+    /// Only adapters matching this (substring of name/API/type, or #N from `nina adapters`).
     #[arg(long)]
     adapter: Option<String>,
     /// Write every figure as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write a plot (latency per model, one group per adapter and path, log scale).
+    #[arg(long)]
+    svg: Option<PathBuf>,
+    /// Merge result files (from several machines or versions) into one table and plot; runs nothing.
+    #[arg(long, num_args = 1..)]
+    merge: Vec<PathBuf>,
     /// Seed of the random weights and inputs.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -59,10 +71,13 @@ pub struct Record {
     pub adapter: String,
     /// Vulkan, Metal, Dx12, Gl, BrowserWebGpu, or cpu.
     pub api: String,
+    /// Host that produced the record (set for merged files).
+    #[serde(default)]
+    pub machine: String,
     pub batch: usize,
     /// Building the executor: weight upload, pipeline compile.
     pub setup_ms: f64,
-    /// The first call after setup.
+    /// The first call after setup (includes lazy compilation and autotuning).
     pub first_call_ms: f64,
     pub median_ms: f64,
     pub p10_ms: f64,
@@ -70,6 +85,7 @@ pub struct Record {
     /// median / batch.
     pub per_sample_us: f64,
     pub runs: usize,
+    /// Compute dispatches and queue submissions per call (fused path; 0 = not counted: burn paths).
     pub dispatches: usize,
     pub submissions: usize,
     /// max |output - reference output| on the same inputs (reference: burn-ndarray).
@@ -140,15 +156,19 @@ pub fn noise(n: usize, seed: u64) -> Vec<f32> {
     z
 }
 
-/// Times `f` for `runs` runs (or until `budget` when runs is 0), after 3 warm-up calls.
+/// Times `f` after warm-up: `runs` runs, or until `budget` (at least 10 runs; 3 when one call takes
+/// more than a quarter of the budget). Returns the sorted times in ms.
 pub fn time_runs(
     mut f: impl FnMut() -> Result<()>,
     runs: usize,
     budget: Duration,
+    first_ms: f64,
 ) -> Result<Vec<f64>> {
-    for _ in 0..3 {
+    let slow = first_ms > budget.as_secs_f64() * 250.0;
+    for _ in 0..if slow { 1 } else { 3 } {
         f()?;
     }
+    let min_runs = if slow { 3 } else { 10 };
     let mut t = Vec::new();
     let start = Instant::now();
     loop {
@@ -158,7 +178,7 @@ pub fn time_runs(
         let done = if runs > 0 {
             t.len() >= runs
         } else {
-            (start.elapsed() >= budget && t.len() >= 10) || t.len() >= 1000
+            (start.elapsed() >= budget && t.len() >= min_runs) || t.len() >= 1000
         };
         if done {
             break;
@@ -168,24 +188,161 @@ pub fn time_runs(
     Ok(t)
 }
 
-/// (path, adapter filter, adapter name, api) pairs to run for the requested paths.
+/// What a model is benchmarked as.
+enum Subject {
+    Nina(NinaModel),
+    Flower(FlowerWeights),
+}
+
+impl Subject {
+    fn build(name: &str, file: Option<&PathBuf>, seed: u64) -> Result<(String, Subject)> {
+        if let Some(f) = file {
+            let m = nina_runtime::io::load_model(f, None)
+                .with_context(|| format!("loading {}", f.display()))?;
+            let stem = f
+                .file_stem()
+                .map_or("model".into(), |s| s.to_string_lossy().into_owned());
+            return Ok((stem, Subject::Nina(m)));
+        }
+        if let Some(cfg) = FlowConfig::preset(name) {
+            return Ok((
+                name.to_string(),
+                Subject::Nina(NinaModel::random(cfg, seed)?),
+            ));
+        }
+        if let Some(cfg) = FlowerConfig::preset(name) {
+            return Ok((
+                name.to_string(),
+                Subject::Flower(FlowerWeights::random(cfg, seed)?),
+            ));
+        }
+        bail!("unknown model `{name}` (nina-mlp, nina-transformer, flower-330m, flower-31m)")
+    }
+
+    fn chunk(&self) -> usize {
+        match self {
+            Subject::Nina(m) => m.config.flat_dim(),
+            Subject::Flower(w) => w.config.act_window_size * w.config.action_dim,
+        }
+    }
+
+    /// The observation input: h [vlm_dim] for NinA, features [S, vlm_dim] for FLOWER.
+    fn observation(&self, seed: u64) -> Vec<f32> {
+        match self {
+            Subject::Nina(m) => noise(m.config.vlm_dim, seed),
+            Subject::Flower(w) => noise(w.config.context_len * w.config.vlm_dim, seed),
+        }
+    }
+
+    fn runs_on(&self, kind: PathKind) -> bool {
+        match self {
+            Subject::Nina(_) => true,
+            Subject::Flower(_) => matches!(kind, PathKind::BurnNdarray | PathKind::BurnWgpu),
+        }
+    }
+
+    /// A callable that runs one chunk call and returns its output.
+    fn runner(
+        &self,
+        kind: PathKind,
+        filter: Option<&str>,
+        obs: Vec<f32>,
+        z: Vec<f32>,
+        batch: usize,
+    ) -> Result<Box<dyn Runner>> {
+        match self {
+            Subject::Nina(m) => {
+                let exec = select::build(m, BackendChoice::Path(kind), filter)?;
+                Ok(Box::new(NinaRun {
+                    exec,
+                    h: obs,
+                    z,
+                    batch,
+                }))
+            }
+            Subject::Flower(w) => {
+                let s = w.config.context_len;
+                match kind {
+                    PathKind::BurnNdarray => Ok(Box::new(FlowerRun {
+                        r: FlowerRunner::<NdArray>::new(w, Default::default())?,
+                        f: obs,
+                        z,
+                        s,
+                        batch,
+                    })),
+                    PathKind::BurnWgpu => {
+                        let gpu = nina_runtime::exec::wgsl::gpu::shared(filter, true)?;
+                        Ok(Box::new(FlowerRun {
+                            r: FlowerRunner::<Wgpu>::new(w, gpu.burn_device())?,
+                            f: obs,
+                            z,
+                            s,
+                            batch,
+                        }))
+                    }
+                    other => bail!("FLOWER has no {other} path"),
+                }
+            }
+        }
+    }
+}
+
+trait Runner {
+    fn call(&mut self) -> Result<Vec<f32>>;
+    fn stats(&self) -> (usize, usize) {
+        (0, 0)
+    }
+}
+
+struct NinaRun {
+    exec: Box<dyn Executor>,
+    h: Vec<f32>,
+    z: Vec<f32>,
+    batch: usize,
+}
+
+impl Runner for NinaRun {
+    fn call(&mut self) -> Result<Vec<f32>> {
+        Ok(self.exec.inverse(&self.h, 1, &self.z, self.batch)?.actions)
+    }
+    fn stats(&self) -> (usize, usize) {
+        let s = self.exec.stats();
+        (s.dispatches, s.submissions)
+    }
+}
+
+struct FlowerRun<B: burn::prelude::Backend> {
+    r: FlowerRunner<B>,
+    f: Vec<f32>,
+    z: Vec<f32>,
+    s: usize,
+    batch: usize,
+}
+
+impl<B: burn::prelude::Backend> Runner for FlowerRun<B> {
+    fn call(&mut self) -> Result<Vec<f32>> {
+        Ok(self.r.sample(&self.f, 1, self.s, &self.z, self.batch)?)
+    }
+}
+
+/// (path, adapter filter, adapter name, api) pairs for the requested paths: the CPU paths once, the GPU
+/// paths once per matching adapter.
 fn targets(
     paths: &[String],
     filter: Option<&str>,
 ) -> Result<Vec<(PathKind, Option<String>, String, String)>> {
+    use nina_runtime::exec::wgsl::gpu;
+    let (_inst, adapters) = gpu::enumerate();
+    let gpus: Vec<(String, String, String)> = adapters
+        .iter()
+        .enumerate()
+        .filter(|(i, a)| filter.is_none_or(|f| gpu::matches(a, *i, f)))
+        .map(|(i, a)| {
+            let info = gpu::adapter_info(a);
+            (format!("#{i}"), info.name, info.backend)
+        })
+        .collect();
     let mut out = Vec::new();
-    #[allow(unused_mut)]
-    let mut gpus: Vec<(String, String, String)> = Vec::new();
-    {
-        use nina_runtime::exec::wgsl::gpu;
-        let (_inst, adapters) = gpu::enumerate();
-        for (i, a) in adapters.iter().enumerate() {
-            if filter.is_none_or(|f| gpu::matches(a, i, f)) {
-                let info = gpu::adapter_info(a);
-                gpus.push((format!("#{i}"), info.name, info.backend));
-            }
-        }
-    }
     for p in paths {
         let kind = match p.parse::<BackendChoice>()? {
             BackendChoice::Path(k) => k,
@@ -207,72 +364,95 @@ fn targets(
     Ok(out)
 }
 
-pub fn model_for(name: &str, file: Option<&PathBuf>, seed: u64) -> Result<(String, NinaModel)> {
-    if let Some(f) = file {
-        let m = nina_runtime::io::load_model(f, None)
-            .with_context(|| format!("loading {}", f.display()))?;
-        let stem = f
-            .file_stem()
-            .map_or("model".into(), |s| s.to_string_lossy().into_owned());
-        return Ok((stem, m));
-    }
-    let cfg = FlowConfig::preset(name)
-        .with_context(|| format!("unknown model `{name}` (nina-mlp, nina-transformer)"))?;
-    Ok((name.to_string(), NinaModel::random(cfg, seed)?))
-}
-
 pub fn run(a: Args) -> Result<()> {
-    let models: Vec<(String, NinaModel)> = match &a.model {
-        Some(f) => vec![model_for("", Some(f), a.seed)?],
+    if !a.merge.is_empty() {
+        return merge(&a);
+    }
+    let subjects: Vec<(String, Subject)> = match &a.model {
+        Some(f) => vec![Subject::build("", Some(f), a.seed)?],
         None => a
             .models
             .iter()
-            .map(|m| model_for(m, None, a.seed))
+            .map(|m| Subject::build(m, None, a.seed))
             .collect::<Result<_>>()?,
     };
     let targets = targets(&a.paths, a.adapter.as_deref())?;
-    let total = models.len() * targets.len() * a.batch.len();
+    let total: usize = subjects
+        .iter()
+        .map(|(_, s)| targets.iter().filter(|t| s.runs_on(t.0)).count() * a.batch.len())
+        .sum();
     let bar = ProgressBar::new(total as u64);
-    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("template"));
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed} {msg}").expect("template"),
+    );
     let budget = Duration::from_secs_f64(a.seconds);
+    let host = machine().hostname;
     let mut results = Vec::new();
-    for (mname, model) in &models {
-        let cfg = &model.config;
-        let h = noise(cfg.vlm_dim, a.seed + 1);
+    for (mname, subject) in &subjects {
+        let obs = subject.observation(a.seed + 1);
         for &batch in &a.batch {
-            let z = noise(batch * cfg.flat_dim(), a.seed + 2);
-            bar.set_message(format!("{mname} batch {batch}: reference (burn-ndarray)"));
+            let z = noise(batch * subject.chunk(), a.seed + 2);
+            bar.set_message(format!(
+                "{mname} batch {batch}: reference output (burn-ndarray)"
+            ));
             let mut reference =
-                select::build(model, BackendChoice::Path(PathKind::BurnNdarray), None)?;
-            let x_ref = reference.inverse(&h, 1, &z, batch)?.actions;
+                subject.runner(PathKind::BurnNdarray, None, obs.clone(), z.clone(), batch)?;
+            let x_ref = reference.call()?;
+            drop(reference);
             let scale = x_ref.iter().fold(1.0f32, |m, v| m.max(v.abs())) as f64;
-            for (kind, filter, adapter, api) in &targets {
-                bar.set_message(format!("{mname} {kind} on {adapter} batch {batch}"));
-                let rec = measure(
-                    model,
-                    mname,
+            for (kind, filter, adapter, api) in targets.iter().filter(|t| subject.runs_on(t.0)) {
+                bar.set_message(format!("{mname} {kind} on {adapter} ({api}) batch {batch}"));
+                let mut rec = Record {
+                    model: mname.clone(),
+                    path: kind.as_str().to_string(),
+                    adapter: adapter.clone(),
+                    api: api.clone(),
+                    machine: host.clone(),
+                    batch,
+                    setup_ms: 0.0,
+                    first_call_ms: 0.0,
+                    median_ms: 0.0,
+                    p10_ms: 0.0,
+                    p90_ms: 0.0,
+                    per_sample_us: 0.0,
+                    runs: 0,
+                    dispatches: 0,
+                    submissions: 0,
+                    max_abs_diff: 0.0,
+                    status: "ok".into(),
+                };
+                if let Err(e) = measure(
+                    &mut rec,
+                    subject,
                     *kind,
                     filter.as_deref(),
-                    adapter,
-                    api,
-                    batch,
-                    &h,
+                    &obs,
                     &z,
                     &x_ref,
                     scale,
                     a.runs,
                     budget,
-                );
+                ) {
+                    rec.status = format!("failed: {e:#}");
+                }
                 bar.println(format!(
-                    "{:<17} {:<13} {:<34} batch {:>3}: {}",
+                    "{:<17} {:<13} {:<26} {:<6} batch {:>3}: {}",
                     mname,
                     kind.as_str(),
-                    short(adapter),
+                    short(adapter, 26),
+                    api,
                     batch,
-                    if rec.status == "ok" {
+                    if rec.status == "ok" || rec.status == "mismatch" {
                         format!(
-                            "median {:.4} ms, p90 {:.4} ms, diff {:.1e}",
-                            rec.median_ms, rec.p90_ms, rec.max_abs_diff
+                            "median {:.4} ms, p90 {:.4} ms, max diff {:.1e}{}",
+                            rec.median_ms,
+                            rec.p90_ms,
+                            rec.max_abs_diff,
+                            if rec.status == "mismatch" {
+                                "  MISMATCH"
+                            } else {
+                                ""
+                            }
                         )
                     } else {
                         rec.status.clone()
@@ -291,18 +471,59 @@ pub fn run(a: Args) -> Result<()> {
         date: now(),
         results,
     };
-    print!("{}", table(&file));
+    output(&file, &a)
+}
+
+fn output(file: &BenchFile, a: &Args) -> Result<()> {
+    print!("{}", table(file));
     if let Some(p) = &a.json {
-        std::fs::write(p, serde_json::to_string_pretty(&file)?)
+        std::fs::write(p, serde_json::to_string_pretty(file)?)
             .with_context(|| format!("writing {}", p.display()))?;
+        eprintln!("wrote {}", p.display());
+    }
+    if let Some(p) = &a.svg {
+        crate::plot::latency_svg(&file.results, p)?;
         eprintln!("wrote {}", p.display());
     }
     Ok(())
 }
 
-fn short(s: &str) -> String {
-    if s.len() > 34 {
-        format!("{}...", &s[..31])
+/// Merges result files: the adapters and records of all, machines named in each record.
+fn merge(a: &Args) -> Result<()> {
+    let mut files = Vec::new();
+    for p in &a.merge {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        let mut f: BenchFile = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a nina bench JSON file", p.display()))?;
+        for r in &mut f.results {
+            if r.machine.is_empty() {
+                r.machine = f.machine.hostname.clone();
+            }
+        }
+        files.push(f);
+    }
+    let mut merged = files[0].clone();
+    for f in &files[1..] {
+        merged.adapters.extend(f.adapters.iter().cloned());
+        merged.results.extend(f.results.iter().cloned());
+    }
+    merged.machine.hostname = files
+        .iter()
+        .map(|f| f.machine.hostname.clone())
+        .collect::<Vec<_>>()
+        .join(" + ");
+    merged.machine.cpu = files
+        .iter()
+        .map(|f| f.machine.cpu.clone())
+        .collect::<Vec<_>>()
+        .join(" + ");
+    output(&merged, a)
+}
+
+fn short(s: &str, n: usize) -> String {
+    if s.chars().count() > n {
+        format!("{}...", s.chars().take(n - 3).collect::<String>())
     } else {
         s.to_string()
     }
@@ -322,91 +543,49 @@ pub fn adapters_list() -> Vec<nina_runtime::exec::AdapterInfo> {
 
 #[allow(clippy::too_many_arguments)]
 fn measure(
-    model: &NinaModel,
-    mname: &str,
+    rec: &mut Record,
+    subject: &Subject,
     kind: PathKind,
     filter: Option<&str>,
-    adapter: &str,
-    api: &str,
-    batch: usize,
-    h: &[f32],
+    obs: &[f32],
     z: &[f32],
     x_ref: &[f32],
     scale: f64,
     runs: usize,
     budget: Duration,
-) -> Record {
-    let mut rec = Record {
-        model: mname.to_string(),
-        path: kind.as_str().to_string(),
-        adapter: adapter.to_string(),
-        api: api.to_string(),
-        batch,
-        setup_ms: 0.0,
-        first_call_ms: 0.0,
-        median_ms: 0.0,
-        p10_ms: 0.0,
-        p90_ms: 0.0,
-        per_sample_us: 0.0,
-        runs: 0,
-        dispatches: 0,
-        submissions: 0,
-        max_abs_diff: 0.0,
-        status: "ok".into(),
-    };
+) -> Result<()> {
     let t0 = Instant::now();
-    let mut exec: Box<dyn Executor> = match select::build(model, BackendChoice::Path(kind), filter)
-    {
-        Ok(e) => e,
-        Err(e) => {
-            rec.status = format!("unavailable: {e}");
-            return rec;
-        }
-    };
+    let mut r = subject.runner(kind, filter, obs.to_vec(), z.to_vec(), rec.batch)?;
     rec.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
-    let first = match exec.inverse(h, 1, z, batch) {
-        Ok(o) => o,
-        Err(e) => {
-            rec.status = format!("failed: {e}");
-            return rec;
-        }
-    };
+    let first = r.call()?;
     rec.first_call_ms = t1.elapsed().as_secs_f64() * 1e3;
     rec.max_abs_diff = first
-        .actions
         .iter()
         .zip(x_ref)
         .map(|(a, b)| (a - b).abs() as f64)
         .fold(0.0, f64::max);
-    let times = match time_runs(
-        || exec.inverse(h, 1, z, batch).map(|_| ()).map_err(Into::into),
-        runs,
-        budget,
-    ) {
-        Ok(t) => t,
-        Err(e) => {
-            rec.status = format!("failed: {e}");
-            return rec;
-        }
-    };
+    let times = time_runs(|| r.call().map(|_| ()), runs, budget, rec.first_call_ms)?;
     rec.runs = times.len();
     rec.median_ms = percentile(&times, 0.5);
     rec.p10_ms = percentile(&times, 0.1);
     rec.p90_ms = percentile(&times, 0.9);
-    rec.per_sample_us = rec.median_ms * 1e3 / batch as f64;
-    let st = exec.stats();
-    rec.dispatches = st.dispatches;
-    rec.submissions = st.submissions;
-    // Agreement: the parity tolerance (1e-4 relative to max(1, |x|)), with headroom for 28 layers
-    // of f32 rounding on random weights.
+    rec.per_sample_us = rec.median_ms * 1e3 / rec.batch as f64;
+    (rec.dispatches, rec.submissions) = r.stats();
+    // Agreement: the parity tolerance (1e-4 relative to max(1, |x|)) with headroom for deep random
+    // flows' f32 rounding; a path beyond it is marked, not silently timed.
     if rec.max_abs_diff > 1e-3 * scale {
         rec.status = "mismatch".into();
     }
-    rec
+    Ok(())
 }
 
-/// The Markdown table: one row per record, then per-path speed-ups against burn op by op.
+fn ok(r: &Record) -> bool {
+    r.status == "ok"
+}
+
+/// The Markdown report: every record, the fast paths' speed-up over burn op by op, and each NinA
+/// model's speed-up over each diffusion preset on the same adapter.
 pub fn table(f: &BenchFile) -> String {
     let mut s = String::new();
     s.push_str(&format!(
@@ -417,53 +596,88 @@ pub fn table(f: &BenchFile) -> String {
         f.versions["nina"],
         f.versions["profile"].as_str().unwrap_or("?")
     ));
-    s.push_str("| model | path | adapter | batch | setup ms | first call ms | median ms | p10 ms | p90 ms | per sample us | dispatches | submissions | max abs diff | status |\n");
-    s.push_str("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    s.push_str("| model | path | adapter | api | batch | setup ms | first call ms | median ms | p10 ms | p90 ms | per sample us | dispatches | submissions | max abs diff | status |\n");
+    s.push_str("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for r in &f.results {
-        if r.status.starts_with("unavailable") || r.status.starts_with("failed") {
+        if !(ok(r) || r.status == "mismatch") {
             s.push_str(&format!(
-                "| {} | {} | {} | {} | | | | | | | | | | {} |\n",
-                r.model, r.path, r.adapter, r.batch, r.status
+                "| {} | {} | {} | {} | {} | | | | | | | | | | {} |\n",
+                r.model, r.path, r.adapter, r.api, r.batch, r.status
             ));
             continue;
         }
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {:.1} | {:.2} | {:.4} | {:.4} | {:.4} | {:.1} | {} | {} | {:.1e} | {} |\n",
-            r.model, r.path, r.adapter, r.batch, r.setup_ms, r.first_call_ms, r.median_ms, r.p10_ms, r.p90_ms, r.per_sample_us, r.dispatches, r.submissions, r.max_abs_diff, r.status
+            "| {} | {} | {} | {} | {} | {:.1} | {:.2} | {:.4} | {:.4} | {:.4} | {:.1} | {} | {} | {:.1e} | {} |\n",
+            r.model, r.path, r.adapter, r.api, r.batch, r.setup_ms, r.first_call_ms, r.median_ms, r.p10_ms, r.p90_ms, r.per_sample_us, r.dispatches, r.submissions, r.max_abs_diff, r.status
         ));
     }
-    // Speed-ups of the fast paths over burn op by op on the same adapter.
+    let same_place = |a: &Record, b: &Record| {
+        a.adapter == b.adapter && a.api == b.api && a.machine == b.machine && a.batch == b.batch
+    };
     let mut lines = Vec::new();
-    for r in &f.results {
+    for r in f.results.iter().filter(|r| ok(r)) {
         let base = match r.path.as_str() {
             "cpu" => "burn-ndarray",
             "wgsl" => "burn-wgpu",
             _ => continue,
         };
-        if let Some(b) = f.results.iter().find(|b| {
-            b.path == base
-                && b.model == r.model
-                && b.batch == r.batch
-                && b.adapter == r.adapter
-                && b.status == "ok"
-        }) {
-            if r.status == "ok" && r.median_ms > 0.0 {
-                lines.push(format!(
-                    "| {} | {} | {} | {} | {:.1}x |\n",
-                    r.model,
-                    r.batch,
-                    r.path,
-                    b.path,
-                    b.median_ms / r.median_ms
-                ));
-            }
+        if let Some(b) = f
+            .results
+            .iter()
+            .find(|b| b.path == base && b.model == r.model && same_place(b, r) && ok(b))
+        {
+            lines.push(format!(
+                "| {} | {} | {} {} | {} vs {} | {:.1}x |\n",
+                r.model,
+                r.batch,
+                r.adapter,
+                r.api,
+                r.path,
+                b.path,
+                b.median_ms / r.median_ms
+            ));
         }
     }
     if !lines.is_empty() {
-        s.push_str("\n| model | batch | path | vs | speed-up |\n|---|---:|---|---|---:|\n");
-        for l in lines {
-            s.push_str(&l);
+        s.push_str("\nFast paths against burn op by op on the same adapter:\n\n| model | batch | adapter | paths | speed-up |\n|---|---:|---|---|---:|\n");
+        lines.into_iter().for_each(|l| s.push_str(&l));
+    }
+    // NinA's best path on each adapter against each diffusion preset on the same adapter.
+    let mut lines = Vec::new();
+    for n in f
+        .results
+        .iter()
+        .filter(|r| ok(r) && r.model.starts_with("nina"))
+    {
+        let best = f
+            .results
+            .iter()
+            .filter(|b| ok(b) && b.model == n.model && same_place(b, n))
+            .min_by(|a, b| a.median_ms.total_cmp(&b.median_ms));
+        if best.map(|b| b.path != n.path).unwrap_or(true) {
+            continue;
         }
+        for d in f
+            .results
+            .iter()
+            .filter(|d| ok(d) && d.model.starts_with("flower") && same_place(d, n))
+        {
+            lines.push(format!(
+                "| {} ({}) | {} ({}) | {} {} | {} | {:.1}x |\n",
+                n.model,
+                n.path,
+                d.model,
+                d.path,
+                n.adapter,
+                n.api,
+                n.batch,
+                d.median_ms / n.median_ms
+            ));
+        }
+    }
+    if !lines.is_empty() {
+        s.push_str("\nNinA against the diffusion baseline (4 Euler steps) on the same adapter, per chunk:\n\n| NinA | diffusion | adapter | batch | speed-up |\n|---|---|---|---:|---:|\n");
+        lines.into_iter().for_each(|l| s.push_str(&l));
     }
     s
 }

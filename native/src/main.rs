@@ -1,10 +1,12 @@
 //! `nina`: inspect, run, benchmark and serve NinA flow policies.
 
+mod adapters;
 mod bench;
 mod convert;
 mod infer;
 mod info;
 mod load;
+mod plot;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -29,6 +31,8 @@ enum Cmd {
     Infer(infer::Args),
     /// Write a model in our self-describing format (e.g. a reference state_dict plus its config.json).
     Convert(convert::Args),
+    /// Every wgpu adapter (name, API, type, driver, limits, f16) and the CPU path.
+    Adapters(adapters::Args),
     /// Time every execution path (and adapter) on the paper's model sizes, checking outputs.
     Bench(bench::Args),
 }
@@ -40,5 +44,6 @@ fn main() -> Result<()> {
         Cmd::Infer(a) => infer::run(a),
         Cmd::Convert(a) => convert::run(a),
         Cmd::Bench(a) => bench::run(a),
+        Cmd::Adapters(a) => adapters::run(a),
     }
 }

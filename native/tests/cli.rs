@@ -131,3 +131,86 @@ fn bad_invocations_fail_with_a_message_not_a_panic() {
     assert!(!ok && err.contains("unknown backend `tpu`"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn bench_writes_records_that_merge_and_plot() {
+    let tmp = std::env::temp_dir().join(format!("nina-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let a = tmp.join("a.json");
+    let (ok, out, err) = nina(&[
+        "bench",
+        "--models",
+        "nina-mlp",
+        "--paths",
+        "cpu,burn-ndarray",
+        "--batch",
+        "1,2",
+        "--runs",
+        "2",
+        "--json",
+        a.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("| nina-mlp | cpu |") && out.contains("cpu vs burn-ndarray"),
+        "{out}"
+    );
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&a).unwrap()).unwrap();
+    let results = v["results"].as_array().unwrap();
+    assert_eq!(results.len(), 4);
+    for r in results {
+        for key in [
+            "model",
+            "path",
+            "adapter",
+            "batch",
+            "first_call_ms",
+            "median_ms",
+            "p90_ms",
+            "per_sample_us",
+            "dispatches",
+            "submissions",
+            "max_abs_diff",
+        ] {
+            assert!(!r[key].is_null(), "record lacks {key}: {r}");
+        }
+        assert_eq!(r["status"], "ok", "{r}");
+        assert!(r["max_abs_diff"].as_f64().unwrap() < 1e-3);
+    }
+    assert!(v["machine"]["cores"].as_u64().unwrap() >= 1 && v["adapters"].is_array());
+    let svg = tmp.join("m.svg");
+    let (ok, out, err) = nina(&[
+        "bench",
+        "--merge",
+        a.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "--svg",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert_eq!(
+        out.matches("| nina-mlp | cpu | cpu | cpu | 1 |").count(),
+        2,
+        "{out}"
+    );
+    assert!(std::fs::read_to_string(&svg).unwrap().starts_with("<svg"));
+    let (ok, _, err) = nina(&["bench", "--merge", svg.to_str().unwrap()]);
+    assert!(!ok && err.contains("not a nina bench JSON file"), "{err}");
+}
+
+#[test]
+fn adapters_lists_the_cpu_path() {
+    let (ok, out, err) = nina(&["adapters", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["cpu"]["threads"].as_u64().unwrap() >= 1);
+    for a in v["adapters"].as_array().unwrap() {
+        assert!(
+            a["name"].is_string()
+                && a["limits"]["max_compute_invocations_per_workgroup"]
+                    .as_u64()
+                    .unwrap()
+                    >= 256
+        );
+    }
+}

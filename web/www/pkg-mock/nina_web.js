@@ -166,14 +166,14 @@ export class NinaPolicy {
   _inverse(s0, task, z, n, clamp) {
     const T = this._cfg.act_window_size, D = this._cfg.action_dim;
     const out = new Float32Array(n * T * D), lp = new Float32Array(n);
-    const swirl = 0.02 + 0.002 * (task % 7);
+    const swirl = 0.03 + 0.003 * (task % 7);
     for (let i = 0; i < n; i++) {
       const zi = z.subarray(i * T * D, (i + 1) * T * D);
       const mode = zi[0] >= 0 ? 1 : -1;
       let x = s0[0], y = s0[1], l = 0;
       for (let t = 0; t < T; t++) {
-        let ax = (-0.05 * x - mode * swirl * y) / this._a2s + 0.15 * zi[t * D];
-        let ay = (-0.05 * y + mode * swirl * x) / this._a2s + 0.15 * (D > 1 ? zi[t * D + 1] : 0);
+        let ax = (-0.05 * x - mode * swirl * y) / this._a2s + 0.06 * zi[t * D];
+        let ay = (-0.05 * y + mode * swirl * x) / this._a2s + 0.06 * (D > 1 ? zi[t * D + 1] : 0);
         const cx = Math.max(-1, Math.min(1, ax)), cy = Math.max(-1, Math.min(1, ay));
         if (clamp) { ax = cx; ay = cy; }
         out[(i * T + t) * D] = ax;
