@@ -7,6 +7,7 @@ mod infer;
 mod info;
 mod load;
 mod plot;
+mod serve;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -31,6 +32,8 @@ enum Cmd {
     Infer(infer::Args),
     /// Write a model in our self-describing format (e.g. a reference state_dict plus its config.json).
     Convert(convert::Args),
+    /// Serve a policy over WebSocket + msgpack (docs/protocol.md), with an HTTP health endpoint.
+    Serve(serve::Args),
     /// Every wgpu adapter (name, API, type, driver, limits, f16) and the CPU path.
     Adapters(adapters::Args),
     /// Time every execution path (and adapter) on the paper's model sizes, checking outputs.
@@ -45,5 +48,6 @@ fn main() -> Result<()> {
         Cmd::Convert(a) => convert::run(a),
         Cmd::Bench(a) => bench::run(a),
         Cmd::Adapters(a) => adapters::run(a),
+        Cmd::Serve(a) => serve::run(a),
     }
 }

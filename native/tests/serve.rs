@@ -1,0 +1,411 @@
+//! `nina serve` through a real server process on 127.0.0.1: round trips, seeded determinism across
+//! connections and against the runtime itself, every kind of bad input, and 8 concurrent clients x 200
+//! requests without a lost or mixed-up reply. Every wait is bounded.
+
+use futures_util::{SinkExt, StreamExt};
+use nina_runtime::exec::cpu::CpuExec;
+use nina_runtime::{io, Executor};
+use rmpv::Value;
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+use tokio_tungstenite::tungstenite::Message;
+
+fn model_path() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/nina-mlp-fixture.safetensors")
+}
+
+struct Server {
+    child: Child,
+    url: String,
+    _stdout: BufReader<std::process::ChildStdout>,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start(extra: &[&str]) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
+        .args([
+            "serve",
+            "--model",
+            model_path().to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--port",
+            "0",
+        ])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("nina serve starts");
+    let mut line = String::new();
+    let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    stdout.read_line(&mut line).unwrap();
+    let addr = line
+        .split("ws://")
+        .nth(1)
+        .and_then(|s| s.split('/').next())
+        .expect("listening line")
+        .to_string();
+    Server {
+        child,
+        url: format!("ws://{addr}/ws"),
+        _stdout: stdout,
+    }
+}
+
+fn frame(pairs: Vec<(&str, Value)>) -> Message {
+    let v = Value::Map(
+        pairs
+            .into_iter()
+            .map(|(k, v)| (Value::from(k), v))
+            .collect(),
+    );
+    let mut b = Vec::new();
+    rmpv::encode::write_value(&mut b, &v).unwrap();
+    Message::Binary(b.into())
+}
+
+fn get<'a>(v: &'a Value, k: &str) -> &'a Value {
+    match v {
+        Value::Map(m) => m
+            .iter()
+            .find(|(kk, _)| kk.as_str() == Some(k))
+            .map(|(_, v)| v)
+            .unwrap_or(&Value::Nil),
+        _ => &Value::Nil,
+    }
+}
+
+fn floats(v: &Value) -> Vec<f32> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
+}
+
+fn h_for(i: u64) -> Vec<f32> {
+    (0..1024)
+        .map(|j| (((j as u64 * 31 + i * 17) % 97) as f32 / 48.5) - 1.0)
+        .collect()
+}
+
+fn h_value(h: &[f32]) -> Value {
+    Value::Binary(h.iter().flat_map(|v| v.to_le_bytes()).collect())
+}
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn connect(url: &str) -> Ws {
+    tokio_tungstenite::connect_async(url)
+        .await
+        .expect("connects")
+        .0
+}
+
+async fn call(ws: &mut Ws, m: Message) -> Value {
+    ws.send(m).await.unwrap();
+    loop {
+        match tokio::time::timeout(Duration::from_secs(30), ws.next())
+            .await
+            .expect("reply in time")
+        {
+            Some(Ok(Message::Binary(b))) => return rmpv::decode::read_value(&mut &b[..]).unwrap(),
+            Some(Ok(_)) => continue,
+            other => panic!("connection ended: {other:?}"),
+        }
+    }
+}
+
+fn infer(id: u64, h: &[f32], seed: Option<u64>) -> Message {
+    let mut p = vec![
+        ("type", Value::from("infer")),
+        ("id", Value::from(id)),
+        ("h", h_value(h)),
+        ("return_log_prob", Value::Boolean(true)),
+    ];
+    if let Some(s) = seed {
+        p.push(("seed", Value::from(s)));
+    }
+    frame(p)
+}
+
+/// What the runtime itself returns for a seeded request (the server must be bit-identical).
+fn local(seed: u64, h: &[f32]) -> Vec<f32> {
+    let m = io::load_model(&model_path(), None).unwrap();
+    let mut exec = CpuExec::new(&m).with_threads(1);
+    let mut z = vec![0.0; 70];
+    nina_runtime::policy::gaussian_noise(
+        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed),
+        &mut z,
+        1.0,
+    );
+    exec.inverse(h, 1, &z, 1)
+        .unwrap()
+        .actions
+        .iter()
+        .map(|v| v.clamp(-1.0, 1.0))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn round_trip_metadata_and_seeded_determinism() {
+    let srv = start(&[]);
+    let mut ws = connect(&srv.url).await;
+    let md = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("metadata")),
+            ("id", Value::from("m1")),
+        ]),
+    )
+    .await;
+    assert_eq!(get(&md, "id").as_str(), Some("m1"));
+    assert_eq!(get(get(&md, "config"), "n_layers").as_u64(), Some(28));
+    assert!(get(&md, "backend").as_str().unwrap().starts_with("cpu"));
+    let h = h_for(1);
+    let r = call(&mut ws, infer(7, &h, Some(42))).await;
+    assert_eq!(get(&r, "id").as_u64(), Some(7));
+    assert_eq!(get(&r, "shape").as_array().unwrap().len(), 4);
+    assert_eq!(
+        floats(get(&r, "actions")),
+        local(42, &h),
+        "server and runtime differ for the same seed"
+    );
+    assert!(get(get(&r, "timing_ms"), "server").as_f64().unwrap() > 0.0);
+    assert_eq!(floats(get(&r, "log_prob")).len(), 1);
+    // reset(seed) then unseeded requests: the same chunks on a new connection.
+    let mut seqs = Vec::new();
+    for _ in 0..2 {
+        let mut c = connect(&srv.url).await;
+        let ok = call(
+            &mut c,
+            frame(vec![
+                ("type", Value::from("reset")),
+                ("seed", Value::from(5u64)),
+            ]),
+        )
+        .await;
+        assert_eq!(get(&ok, "ok").as_bool(), Some(true));
+        let mut seq = Vec::new();
+        for i in 0..3 {
+            seq.push(floats(get(
+                &call(&mut c, infer(i, &h, None)).await,
+                "actions",
+            )));
+        }
+        seqs.push(seq);
+    }
+    assert_eq!(seqs[0], seqs[1]);
+    assert_ne!(seqs[0][0], seqs[0][1], "the stream advances");
+    // log_prob of the returned (unclamped) chunk equals the one reported with the sample.
+    let r = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("infer")),
+            ("h", h_value(&h)),
+            ("seed", Value::from(9u64)),
+            ("clamp", Value::Boolean(false)),
+            ("return_log_prob", Value::Boolean(true)),
+        ]),
+    )
+    .await;
+    let x = floats(get(&r, "actions"));
+    let lp = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("log_prob")),
+            ("h", h_value(&h)),
+            (
+                "actions",
+                Value::Array(x.iter().map(|&v| Value::F32(v)).collect()),
+            ),
+        ]),
+    )
+    .await;
+    let (a, b) = (
+        floats(get(&r, "log_prob"))[0],
+        floats(get(&lp, "log_prob"))[0],
+    );
+    assert!((a - b).abs() < 1e-3 * a.abs().max(1.0), "{a} vs {b}");
+    let health = reqwest_free_get(&srv.url.replace("ws://", "").replace("/ws", "")).await;
+    assert!(health.contains("\"status\":\"ok\""), "{health}");
+}
+
+/// GET /health over a raw TCP socket (no HTTP client dependency).
+async fn reqwest_free_get(addr: &str) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    s.write_all(
+        format!("GET /health HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes(),
+    )
+    .await
+    .unwrap();
+    let mut out = String::new();
+    tokio::time::timeout(Duration::from_secs(10), s.read_to_string(&mut out))
+        .await
+        .unwrap()
+        .unwrap();
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_error_replies_and_never_takes_the_server_down() {
+    let srv = start(&["--max-frame-bytes", "65536"]);
+    let mut ws = connect(&srv.url).await;
+    let h = h_for(2);
+    let cases: Vec<(Message, &str)> = vec![
+        (
+            Message::Binary(vec![0x85, 0xa4, 0x74].into()),
+            "malformed msgpack",
+        ),
+        (
+            Message::Binary(vec![0x93, 0x01, 0x02, 0x03].into()),
+            "must be a msgpack map",
+        ),
+        (Message::Text("{\"type\":\"infer\"}".into()), "text frames"),
+        (
+            frame(vec![("type", Value::from("fly"))]),
+            "unknown request type",
+        ),
+        (
+            frame(vec![("type", Value::from("infer"))]),
+            "missing field `h`",
+        ),
+        (
+            frame(vec![
+                ("type", Value::from("infer")),
+                ("h", h_value(&h[..100])),
+            ]),
+            "expected 1 x 1024",
+        ),
+        (
+            frame(vec![
+                ("type", Value::from("infer")),
+                ("h", Value::from("no")),
+            ]),
+            "field `h`",
+        ),
+        (
+            frame(vec![
+                ("type", Value::from("infer")),
+                ("h", h_value(&[f32::NAN; 1024])),
+            ]),
+            "non-finite",
+        ),
+        (
+            frame(vec![
+                ("type", Value::from("infer")),
+                ("h", h_value(&h)),
+                ("num_samples", Value::from(0u64)),
+            ]),
+            "num_samples",
+        ),
+        (
+            frame(vec![
+                ("type", Value::from("infer")),
+                ("h", h_value(&h)),
+                ("noise", h_value(&[0.0; 3])),
+            ]),
+            "input `noise`",
+        ),
+        (
+            frame(vec![
+                ("type", Value::from("infer")),
+                ("obs", h_value(&[0.0; 2])),
+            ]),
+            "no observation encoder",
+        ),
+        (
+            frame(vec![("type", Value::from("log_prob")), ("h", h_value(&h))]),
+            "missing field `actions`",
+        ),
+    ];
+    for (m, want) in cases {
+        let r = call(&mut ws, m).await;
+        assert_eq!(get(&r, "type").as_str(), Some("error"), "{want}: {r}");
+        assert!(
+            get(&r, "error").as_str().unwrap().contains(want),
+            "{want}: {r}"
+        );
+    }
+    // Still serving on the same connection.
+    let r = call(&mut ws, infer(1, &h, Some(1))).await;
+    assert_eq!(get(&r, "type").as_str(), Some("infer"));
+    // A client that sends and disconnects at once.
+    {
+        let mut gone = connect(&srv.url).await;
+        gone.send(infer(2, &h, Some(2))).await.unwrap();
+    }
+    // An oversized frame closes that connection (1009) and no other.
+    let mut big = connect(&srv.url).await;
+    let _ = big.send(Message::Binary(vec![0u8; 100_000].into())).await;
+    let closed = tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            match big.next().await {
+                Some(Ok(Message::Close(Some(f)))) => return Some(u16::from(f.code)),
+                Some(Ok(_)) => continue,
+                _ => return None,
+            }
+        }
+    })
+    .await
+    .expect("closed in time");
+    assert!(closed.is_none() || closed == Some(1009), "{closed:?}");
+    let r = call(&mut ws, infer(3, &h, Some(3))).await;
+    assert_eq!(floats(get(&r, "actions")), local(3, &h));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eight_clients_two_hundred_requests_each_nothing_lost_or_mixed() {
+    let srv = start(&["--batch-window-us", "200"]);
+    let url = srv.url.clone();
+    let expected: Vec<Vec<f32>> = (0..8u64).map(|c| local(c * 1000, &h_for(c))).collect();
+    let mut tasks = Vec::new();
+    for c in 0..8u64 {
+        let url = url.clone();
+        let want = expected[c as usize].clone();
+        tasks.push(tokio::spawn(async move {
+            let mut ws = connect(&url).await;
+            let h = h_for(c);
+            let mut batched = 0u64;
+            for i in 0..200u64 {
+                let id = c * 10_000 + i;
+                // Every request of client c uses seed c*1000, so each reply must equal `want`.
+                let r = call(&mut ws, infer(id, &h, Some(c * 1000))).await;
+                assert_eq!(
+                    get(&r, "id").as_u64(),
+                    Some(id),
+                    "reply out of order or mixed up"
+                );
+                assert_eq!(
+                    floats(get(&r, "actions")),
+                    want,
+                    "client {c} request {i}: wrong chunk"
+                );
+                batched = batched.max(get(&r, "batched_with").as_u64().unwrap());
+            }
+            batched
+        }));
+    }
+    let mut max_batch = 0;
+    for t in tasks {
+        max_batch = max_batch.max(
+            tokio::time::timeout(Duration::from_secs(300), t)
+                .await
+                .expect("clients finish")
+                .unwrap(),
+        );
+    }
+    println!("largest batch served: {max_batch} requests");
+    assert!(max_batch >= 2, "concurrent requests were never batched");
+}
