@@ -67,6 +67,29 @@ impl EncoderConfig {
 }
 
 impl ObsEncoder {
+    /// PyTorch-style initialisation: N(0, 1) task embeddings, fan-in uniform Linear layers.
+    pub fn random(config: EncoderConfig, out_dim: usize, seed: u64) -> Result<Self> {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        config.validate()?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let task_embedding = (config.num_tasks > 0).then(|| {
+            (0..config.num_tasks * config.task_dim)
+                .map(|_| StandardNormal.sample(&mut rng))
+                .collect()
+        });
+        let layers = config
+            .layer_dims(out_dim)
+            .iter()
+            .map(|&(inp, out)| Linear::random(&mut rng, out, inp, true))
+            .collect();
+        Ok(ObsEncoder {
+            config,
+            task_embedding,
+            layers,
+        })
+    }
+
     pub fn load(f: &TensorFile, config: EncoderConfig, out_dim: usize) -> Result<Self> {
         config.validate()?;
         let task_embedding = if config.num_tasks > 0 {

@@ -1,7 +1,7 @@
 //! FLOWER's action expert as burn Modules (spec section 8.2), with the cheap fast paths that keep
 //! the comparison fair to diffusion: the context (cond_norm + cond_linear) and every block's
-//! cross-attention keys and values are computed once per call and reused by all Euler steps, and the
-//! constant frequency-embedder term is computed once at load.
+//! cross-attention keys and values are computed once per call and reused by all Euler steps, as is the
+//! constant frequency-embedder term.
 
 use super::config::FlowerConfig;
 use super::weights::{FlowerWeights, FREQ_DIM};
@@ -110,8 +110,8 @@ pub struct Flower<B: Backend> {
     pub cond_norm: Tensor<B, 1>,
     pub cond_linear: Linear<B>,
     pub t_embedder: Embedder<B>,
-    /// SN(frequency_embedder(3)): constant, [1, d].
-    pub freq_term: Tensor<B, 2>,
+    /// The frequency embedder, fed the constant 3 (its output is computed once per call, in the context).
+    pub fe: Embedder<B>,
     pub enc_fc1: Linear<B>,
     pub enc_fc2: Linear<B>,
     pub decoder: Linear<B>,
@@ -126,6 +126,8 @@ pub struct Flower<B: Backend> {
 /// values, [rows, heads, S, hd] (already repeated for the samples of each observation).
 pub struct FlowerContext<B: Backend> {
     pub kv: Vec<(Tensor<B, 4>, Tensor<B, 4>)>,
+    /// SN(frequency_embedder(3)), [1, d]: the same for every step and sample.
+    pub freq: Tensor<B, 2>,
 }
 
 fn lin<B: Backend>(
@@ -198,10 +200,6 @@ impl<B: Backend> Flower<B> {
             l0: lin(w, "frequency_embedder.mlp.0", true, device)?,
             l2: lin(w, "frequency_embedder.mlp.2", true, device)?,
         };
-        // FE(3): frequencies exp(-ln(1000) k / 128), no x1000.
-        let three = Tensor::<B, 1>::from_data(TensorData::new(vec![3.0f32], [1]), device);
-        let freq_term =
-            stateless_norm(fe.forward(sinusoid(three, &time_freqs(1.0, 1000.0), device)));
         Ok(Flower {
             cond_norm: v1("cond_norm.weight")?,
             cond_linear: lin(w, "cond_linear", false, device)?,
@@ -209,7 +207,7 @@ impl<B: Backend> Flower<B> {
                 l0: lin(w, "t_embedder.mlp.0", true, device)?,
                 l2: lin(w, "t_embedder.mlp.2", true, device)?,
             },
-            freq_term,
+            fe,
             enc_fc1: lin(w, "action_encoders.eef_delta.fc1", true, device)?,
             enc_fc2: lin(w, "action_encoders.eef_delta.fc2", true, device)?,
             decoder: lin(w, "action_decoders.eef_delta", true, device)?,
@@ -257,7 +255,15 @@ impl<B: Backend> Flower<B> {
                 (rep(k), rep(v))
             })
             .collect();
-        FlowerContext { kv }
+        // FE(3): frequencies exp(-ln(1000) k / 128), no x1000.
+        let device = self.cond_norm.device();
+        let three = Tensor::<B, 1>::from_data(TensorData::new(vec![3.0f32], [1]), &device);
+        let freq = stateless_norm(self.fe.forward(sinusoid(
+            three,
+            &time_freqs(1.0, 1000.0),
+            &device,
+        )));
+        FlowerContext { kv, freq }
     }
 
     fn rope(&self, x: Tensor<B, 4>, cos: &Tensor<B, 2>, sin: &Tensor<B, 2>) -> Tensor<B, 4> {
@@ -290,7 +296,7 @@ impl<B: Backend> Flower<B> {
         let te = self
             .t_embedder
             .forward(sinusoid(t, &time_freqs(1000.0, 10000.0), &device));
-        let g = stateless_norm(te) + self.freq_term.clone();
+        let g = stateless_norm(te) + ctx.freq.clone();
         let sg = silu(g);
         let global = self.adaln.forward(sg.clone());
         let scale = 1.0 / (self.config.head_dim() as f64).sqrt();
@@ -434,5 +440,88 @@ impl<B: Backend> FlowerRunner<B> {
             Tensor::<B, 3>::from_data(TensorData::new(z.to_vec(), [n_obs, tl, a]), &self.device);
         let tt = Tensor::<B, 1>::from_data(TensorData::new(t.to_vec(), [n_obs]), &self.device);
         Ok(to_vec(self.model.velocity(zt, tt, &ctx)))
+    }
+}
+
+impl<B: Backend> Flower<B> {
+    /// The weights back under the reference's names (what `FlowerWeights::load` reads).
+    pub fn to_weights(&self) -> FlowerWeights {
+        use crate::flow::convert::linear_back;
+        let mut t = std::collections::BTreeMap::new();
+        let mut put_lin = |name: &str, l: &Linear<B>| {
+            let m = linear_back(l);
+            t.insert(
+                format!("{name}.weight"),
+                (vec![m.out_dim, m.in_dim], m.weight),
+            );
+            if let Some(b) = m.bias {
+                t.insert(format!("{name}.bias"), (vec![m.out_dim], b));
+            }
+        };
+        put_lin("cond_linear", &self.cond_linear);
+        put_lin("t_embedder.mlp.0", &self.t_embedder.l0);
+        put_lin("t_embedder.mlp.2", &self.t_embedder.l2);
+        put_lin("frequency_embedder.mlp.0", &self.fe.l0);
+        put_lin("frequency_embedder.mlp.2", &self.fe.l2);
+        put_lin("action_encoders.eef_delta.fc1", &self.enc_fc1);
+        put_lin("action_encoders.eef_delta.fc2", &self.enc_fc2);
+        put_lin("action_decoders.eef_delta", &self.decoder);
+        put_lin("adaln.eef_delta.modCX.1", &self.adaln);
+        for (i, b) in self.blocks.iter().enumerate() {
+            let p = |n: &str| format!("dit.{i}.{n}");
+            put_lin(&p("self_attn.qkv"), &b.self_attn.qkv);
+            put_lin(&p("self_attn.proj"), &b.self_attn.proj);
+            put_lin(&p("cross_attn.q_proj"), &b.cross_attn.q_proj);
+            put_lin(&p("cross_attn.k_proj"), &b.cross_attn.k_proj);
+            put_lin(&p("cross_attn.v_proj"), &b.cross_attn.v_proj);
+            put_lin(&p("cross_attn.proj"), &b.cross_attn.proj);
+            put_lin(&p("mlp.fc1"), &b.mlp.fc1);
+            put_lin(&p("mlp.fc2"), &b.mlp.fc2);
+            put_lin(&p("mlp.proj"), &b.mlp.proj);
+            put_lin(&p("adaLN_modulation.1"), &b.mod1);
+            put_lin(&p("adaLN_modulation.2"), &b.mod2);
+        }
+        let mut put = |name: String, x: &Tensor<B, 1>| {
+            let v = to_vec(x.clone());
+            t.insert(name, (vec![v.len()], v));
+        };
+        put("cond_norm.weight".into(), &self.cond_norm);
+        for (i, b) in self.blocks.iter().enumerate() {
+            put(format!("dit.{i}.norm1.weight"), &b.norm1);
+            put(format!("dit.{i}.norm2.weight"), &b.norm2);
+            put(format!("dit.{i}.norm3.weight"), &b.norm3);
+            put(
+                format!("dit.{i}.self_attn.q_norm.weight"),
+                &b.self_attn.q_norm,
+            );
+            put(
+                format!("dit.{i}.self_attn.k_norm.weight"),
+                &b.self_attn.k_norm,
+            );
+            put(
+                format!("dit.{i}.cross_attn.q_norm.weight"),
+                &b.cross_attn.q_norm,
+            );
+            put(
+                format!("dit.{i}.cross_attn.k_norm.weight"),
+                &b.cross_attn.k_norm,
+            );
+        }
+        for (i, b) in self.blocks.iter().enumerate() {
+            let [r, c] = b.self_attn.cos.dims();
+            t.insert(
+                format!("dit.{i}.self_attn.cos"),
+                (vec![r, c], to_vec(b.self_attn.cos.clone())),
+            );
+            t.insert(
+                format!("dit.{i}.self_attn.sin"),
+                (vec![r, c], to_vec(b.self_attn.sin.clone())),
+            );
+        }
+        FlowerWeights {
+            config: self.config.clone(),
+            tensors: t,
+            unused: Vec::new(),
+        }
     }
 }

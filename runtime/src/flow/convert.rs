@@ -3,7 +3,7 @@
 
 use crate::model;
 use burn::module::Param;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::prelude::*;
 
 pub fn tensor1<B: Backend>(v: &[f32], device: &B::Device) -> Tensor<B, 1> {
@@ -33,17 +33,17 @@ pub fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
 }
 
 pub fn linear<B: Backend>(l: &model::Linear, device: &B::Device) -> Linear<B> {
-    let mut out = LinearConfig::new(l.in_dim, l.out_dim)
-        .with_bias(l.bias.is_some())
-        .init(device);
-    // [out, in] -> [in, out]
-    out.weight =
-        Param::from_tensor(tensor2::<B>(&l.weight, l.out_dim, l.in_dim, device).transpose());
-    out.bias = l
-        .bias
-        .as_ref()
-        .map(|b| Param::from_tensor(tensor1(b, device)));
-    out
+    // Built directly rather than through LinearConfig::init, whose random initialisation would draw
+    // from the backend's global RNG (and make seeded dropout depend on how many layers were built).
+    // [out, in] -> [in, out] on the host, so the parameter is a contiguous tensor.
+    let wt = crate::exec::pack::transpose(&l.weight, l.out_dim, l.in_dim);
+    Linear {
+        weight: Param::from_tensor(tensor2::<B>(&wt, l.in_dim, l.out_dim, device)),
+        bias: l
+            .bias
+            .as_ref()
+            .map(|b| Param::from_tensor(tensor1(b, device))),
+    }
 }
 
 pub fn linear_back<B: Backend>(l: &Linear<B>) -> model::Linear {

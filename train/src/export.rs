@@ -1,0 +1,164 @@
+//! Export of trained policies (their EMA weights). NinA policies become the runtime's own model format
+//! (config, encoder, action statistics and a model card in the metadata), which `nina` and the browser
+//! load. The two baselines are written in the same container (`nina.kind` = `flower` or `mse`) for the
+//! training crate's evaluation and the benchmark server.
+
+use crate::models::{Arch, MsePolicy, Policy};
+use anyhow::{Context, Result};
+use burn::prelude::*;
+use nina_runtime::flow::convert::linear_back;
+use nina_runtime::io::{self, names::meta, tensors, OutTensor};
+use nina_runtime::NinaModel;
+use std::collections::HashMap;
+use std::path::Path;
+
+pub const KIND: &str = "nina.kind";
+
+/// The NinA model (for NinA policies) with its card.
+pub fn nina_model<B: Backend>(
+    p: &Policy<B>,
+    card: serde_json::Value,
+    action_stats: Option<serde_json::Value>,
+) -> Option<NinaModel> {
+    match p {
+        Policy::Nina(n) => {
+            let mut m = n.head.to_model();
+            m.meta.model_card = Some(card);
+            m.meta.action_stats = action_stats;
+            m.meta.source = Some("trained by nina-train".into());
+            Some(m)
+        }
+        _ => None,
+    }
+}
+
+/// Writes any policy to `path`.
+pub fn save<B: Backend>(
+    p: &Policy<B>,
+    arch: &Arch,
+    card: serde_json::Value,
+    action_stats: Option<serde_json::Value>,
+    path: &Path,
+) -> Result<()> {
+    if let Some(m) = nina_model(p, card.clone(), action_stats.clone()) {
+        return io::save_model(&m, path).with_context(|| format!("writing {}", path.display()));
+    }
+    let mut t: Vec<(String, OutTensor)> = Vec::new();
+    let mut md = HashMap::new();
+    md.insert(meta::FORMAT.to_string(), meta::FORMAT_VERSION.to_string());
+    md.insert(meta::MODEL_CARD.to_string(), card.to_string());
+    md.insert(
+        meta::ENCODER.to_string(),
+        serde_json::to_string(&arch.encoder)?,
+    );
+    md.insert("nina.arch".to_string(), serde_json::to_string(arch)?);
+    if let Some(a) = action_stats {
+        md.insert(meta::ACTION_STATS.to_string(), a.to_string());
+    }
+    let enc = match p {
+        Policy::Flower(f) => {
+            md.insert(KIND.into(), "flower".into());
+            md.insert(
+                "nina.flower_config".into(),
+                serde_json::to_string(&f.flower.config)?,
+            );
+            for (name, (shape, data)) in f.flower.to_weights().tensors {
+                t.push((name, OutTensor::f32(&shape, &data)));
+            }
+            &f.encoder
+        }
+        Policy::Mse(m) => {
+            md.insert(KIND.into(), "mse".into());
+            push_mse(m, &mut t);
+            &m.encoder
+        }
+        Policy::Nina(_) => unreachable!("handled above"),
+    };
+    enc.to_model().push(&mut t);
+    tensors::write_file(path, &tensors::serialize(&t, md)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+fn push_mse<B: Backend>(m: &MsePolicy<B>, t: &mut Vec<(String, OutTensor)>) {
+    for (i, l) in [&m.l0, &m.l1, &m.l2].into_iter().enumerate() {
+        linear_back(l).push(&format!("mse.net.{}", 2 * i), t);
+    }
+}
+
+/// Reads back any exported policy (the inverse of [`save`]) for evaluation.
+pub fn load<B: Backend>(
+    path: &Path,
+    device: &B::Device,
+) -> Result<(Policy<B>, Option<Arch>, Option<NinaModel>)> {
+    use crate::models::{FlowerPolicy, NinaPolicy};
+    use nina_runtime::baseline::{Flower, FlowerConfig, FlowerWeights};
+    use nina_runtime::encoder::{EncoderConfig, ObsEncoder};
+    use nina_runtime::flow::convert::linear;
+    use nina_runtime::flow::encoder::Encoder;
+    use nina_runtime::io::TensorFile;
+    let f = TensorFile::open(path)?;
+    let md = f.metadata().clone();
+    let arch: Option<Arch> = md
+        .get("nina.arch")
+        .map(|s| serde_json::from_str(s))
+        .transpose()
+        .context("nina.arch")?;
+    match md.get(KIND).map(String::as_str) {
+        None | Some("nina") => {
+            let m = io::model_from_file(&f, None)?;
+            let p = Policy::Nina(NinaPolicy {
+                head: nina_runtime::flow::NinaHead::new(&m, device),
+            });
+            Ok((p, arch, Some(m)))
+        }
+        Some(kind) => {
+            let arch = arch.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: a `{kind}` policy file without `nina.arch`",
+                    path.display()
+                )
+            })?;
+            let ec: EncoderConfig = serde_json::from_str(
+                md.get(meta::ENCODER)
+                    .ok_or_else(|| anyhow::anyhow!("no encoder"))?,
+            )?;
+            let enc = Encoder::new(&ObsEncoder::load(&f, ec, arch.vlm_dim)?, device);
+            let p = match kind {
+                "flower" => {
+                    let cfg: FlowerConfig = serde_json::from_str(
+                        md.get("nina.flower_config")
+                            .ok_or_else(|| anyhow::anyhow!("no nina.flower_config"))?,
+                    )?;
+                    Policy::Flower(FlowerPolicy {
+                        encoder: enc,
+                        flower: Flower::new(&FlowerWeights::load(&f, cfg)?, device)?,
+                    })
+                }
+                "mse" => {
+                    let (h, out) = (arch.mse_hidden(), arch.horizon * arch.action_dim);
+                    let l = |i: usize, o: usize, inp: usize| -> Result<_> {
+                        Ok(linear::<B>(
+                            &nina_runtime::model::Linear::load(
+                                &f,
+                                &format!("mse.net.{}", 2 * i),
+                                o,
+                                inp,
+                                true,
+                            )?,
+                            device,
+                        ))
+                    };
+                    Policy::Mse(MsePolicy {
+                        encoder: enc,
+                        l0: l(0, h, arch.vlm_dim)?,
+                        l1: l(1, h, h)?,
+                        l2: l(2, out, h)?,
+                    })
+                }
+                other => anyhow::bail!("{}: unknown policy kind `{other}`", path.display()),
+            };
+            Ok((p, Some(arch), None))
+        }
+    }
+}

@@ -1,0 +1,40 @@
+//! nina-train: trains NinA flow policies (and the FLOWER diffusion and regression baselines) on the
+//! runtime's own burn definitions, with the reference recipe, and exports them in the runtime's format.
+
+pub mod data;
+pub mod eval;
+pub mod export;
+pub mod models;
+pub mod optim;
+pub mod trainer;
+
+pub use data::Dataset;
+pub use models::{Arch, Kind, Policy, Size};
+pub use trainer::{Hyper, Trainer};
+
+/// The CPU training backend (CI): burn-ndarray under Autodiff.
+pub type CpuBackend = burn::backend::Autodiff<burn::backend::NdArray<f32>>;
+/// Any wgpu adapter.
+pub type WgpuBackend = burn::backend::Autodiff<burn::backend::Wgpu<f32>>;
+/// NVIDIA GPUs through burn-cuda (feature `cuda`).
+#[cfg(feature = "cuda")]
+pub type CudaBackend = burn::backend::Autodiff<burn::backend::Cuda<f32>>;
+
+/// The encoder for a dataset: normalised state and (for multi-task data) a task embedding, one hidden
+/// layer, into `vlm_dim`.
+pub fn encoder_for(
+    data: &Dataset,
+    task_dim: usize,
+    hidden: usize,
+) -> nina_runtime::encoder::EncoderConfig {
+    let (mean, std) = data.state_stats();
+    let tasks = data.num_tasks();
+    nina_runtime::encoder::EncoderConfig {
+        state_dim: data.state_dim,
+        num_tasks: if tasks > 1 { tasks } else { 0 },
+        task_dim,
+        hidden: vec![hidden],
+        state_mean: mean,
+        state_std: std,
+    }
+}

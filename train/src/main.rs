@@ -1,0 +1,354 @@
+//! `nina-train`: train, evaluate and export NinA policies and the baselines.
+
+use anyhow::{bail, Context, Result};
+use burn::tensor::backend::AutodiffBackend;
+use clap::{Parser, Subcommand, ValueEnum};
+use nina_train::eval::{self, BurnSampler, NinaSampler, Sampler};
+use nina_train::{export, Arch, Dataset, Hyper, Kind, Size, Trainer};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(
+    name = "nina-train",
+    version,
+    about = "Train NinA flow policies and their baselines on burn"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Device {
+    /// burn-ndarray (CPU).
+    Cpu,
+    /// burn-wgpu on the default adapter.
+    Wgpu,
+    /// burn-cuda (build with --features cuda).
+    Cuda,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Train a policy on a dataset (docs/formats.md), checkpointing to OUT/checkpoint, and export it.
+    Train(TrainArgs),
+    /// Evaluate an exported policy: held-out NLL per dimension (NinA) and rollout DTW (LASA).
+    Eval(EvalArgs),
+    /// Training throughput (samples/s) on random data at a model's size.
+    Throughput(ThroughputArgs),
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, value_enum)]
+    kind: Kind,
+    #[arg(long, value_enum, default_value = "small")]
+    size: Size,
+    #[arg(long, default_value_t = 4000)]
+    steps: usize,
+    #[arg(long, default_value_t = 80)]
+    batch: usize,
+    /// Peak learning rate of the tri-stage schedule (the reference fine-tunes at 2e-5; from scratch on
+    /// small data 1e-3 works).
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 0.05)]
+    weight_decay: f64,
+    /// Training noise on the actions (NinA): x + sigma eps, then clamp.
+    #[arg(long, default_value_t = 0.03)]
+    sigma: f64,
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+    /// Chunk length T.
+    #[arg(long, default_value_t = 10)]
+    horizon: usize,
+    /// Encoder output width (the head's vlm_dim).
+    #[arg(long, default_value_t = 64)]
+    vlm_dim: usize,
+    #[arg(long, default_value_t = 16)]
+    task_dim: usize,
+    #[arg(long, default_value_t = 128)]
+    encoder_hidden: usize,
+    /// Run directory (checkpoints, logs).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in OUT/checkpoint.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, default_value_t = 1000)]
+    checkpoint_every: usize,
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Device,
+    /// Where to write the exported model (default OUT/model.safetensors).
+    #[arg(long)]
+    export: Option<PathBuf>,
+    /// Model name for the card.
+    #[arg(long)]
+    name: Option<String>,
+    /// Evaluate on the held-out split after training and put the metrics in the model card.
+    #[arg(long)]
+    eval: bool,
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    #[arg(long)]
+    data: PathBuf,
+    /// An exported policy (any kind).
+    #[arg(long)]
+    model: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct ThroughputArgs {
+    #[arg(long, value_enum, default_value = "nina-mlp")]
+    kind: Kind,
+    #[arg(long, value_enum, default_value = "paper")]
+    size: Size,
+    #[arg(long, default_value_t = 80)]
+    batch: usize,
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Device,
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().cmd {
+        Cmd::Train(a) => match a.device {
+            Device::Cpu => train::<nina_train::CpuBackend>(a, Default::default()),
+            Device::Wgpu => train::<nina_train::WgpuBackend>(a, Default::default()),
+            Device::Cuda => cuda(|| train::<cuda_backend::B>(a, Default::default())),
+        },
+        Cmd::Eval(a) => evaluate(a),
+        Cmd::Throughput(a) => match a.device {
+            Device::Cpu => throughput::<nina_train::CpuBackend>(a, Default::default()),
+            Device::Wgpu => throughput::<nina_train::WgpuBackend>(a, Default::default()),
+            Device::Cuda => cuda(|| throughput::<cuda_backend::B>(a, Default::default())),
+        },
+    }
+}
+
+#[cfg(feature = "cuda")]
+mod cuda_backend {
+    pub type B = nina_train::CudaBackend;
+}
+#[cfg(not(feature = "cuda"))]
+mod cuda_backend {
+    pub type B = nina_train::CpuBackend;
+}
+
+fn cuda(f: impl FnOnce() -> Result<()>) -> Result<()> {
+    if cfg!(feature = "cuda") {
+        f()
+    } else {
+        bail!("this nina-train was built without CUDA: cargo build --release -p nina-train --features cuda")
+    }
+}
+
+fn card(
+    a: &TrainArgs,
+    arch: &Arch,
+    data: &Dataset,
+    state: &nina_train::trainer::State,
+    wall_s: f64,
+    metrics: Option<&eval::Report>,
+    backend: &str,
+) -> serde_json::Value {
+    let m = &data.meta;
+    serde_json::json!({
+        "name": a.name.clone().unwrap_or_else(|| format!("{}-{}", data.name, arch.kind.as_str())),
+        "kind": arch.kind.as_str(),
+        "data": {
+            "name": data.name, "file": a.data.display().to_string(), "source": m["source"], "license": m["license"],
+            "tasks": data.tasks, "multimodal_tasks": data.multimodal,
+            "action_to_state": m["action_to_state"], "position_scale": m["position_scale"], "dt": m["dt"],
+            "train_episodes": data.episodes.iter().filter(|e| !e.held_out).count(),
+            "held_out_episodes": data.episodes.iter().filter(|e| e.held_out).count(),
+        },
+        "training": {
+            "steps": state.step, "batch": a.batch, "peak_lr": a.lr, "schedule": "tri-stage (0.05, 0.1, 0.85), cosine",
+            "optimizer": "AdamW (0.9, 0.95), eps 1e-8", "weight_decay": a.weight_decay, "sigma": a.sigma,
+            "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": a.seed,
+            "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
+        },
+        "final_loss": state.losses.last().map(|l| l.1),
+        "losses": state.losses,
+        "metrics": metrics,
+    })
+}
+
+fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
+    let data =
+        Arc::new(Dataset::open(&a.data).with_context(|| format!("loading {}", a.data.display()))?);
+    let ckpt = nina_train::trainer::run_dir(&a.out);
+    let mut t = if a.resume {
+        let t = Trainer::<B>::resume(&ckpt, data.clone(), device.clone())?;
+        eprintln!(
+            "resumed {} at step {}/{}",
+            ckpt.display(),
+            t.state.step,
+            t.state.hyper.steps
+        );
+        t
+    } else {
+        let arch = Arch {
+            kind: a.kind,
+            size: a.size,
+            horizon: a.horizon,
+            action_dim: data.action_dim,
+            encoder: nina_train::encoder_for(&data, a.task_dim, a.encoder_hidden),
+            vlm_dim: a.vlm_dim,
+        };
+        let hyper = Hyper {
+            steps: a.steps,
+            batch: a.batch,
+            lr: a.lr,
+            weight_decay: a.weight_decay,
+            sigma: a.sigma,
+            seed: a.seed,
+            checkpoint_every: a.checkpoint_every,
+        };
+        Trainer::<B>::new(
+            arch,
+            hyper,
+            data.clone(),
+            &a.data.display().to_string(),
+            device.clone(),
+        )?
+    };
+    let arch = t.state.arch.clone();
+    eprintln!(
+        "training {} ({:?}) on {} ({} training samples)",
+        arch.kind.as_str(),
+        arch.size,
+        data.name,
+        data.samples(false).len()
+    );
+    let t0 = Instant::now();
+    t.run(&ckpt, a.quiet)?;
+    let wall = t0.elapsed().as_secs_f64();
+    let ema = t.valid_ema();
+    let out = a
+        .export
+        .clone()
+        .unwrap_or_else(|| a.out.join("model.safetensors"));
+    // Export, then (optionally) evaluate the exported file exactly as users load it.
+    let backend = std::any::type_name::<B>();
+    let provisional = card(&a, &arch, &data, &t.state, wall, None, backend);
+    export::save(&ema, &arch, provisional, None, &out)?;
+    let metrics = if a.eval {
+        Some(evaluate_file(&out, &data, 0)?)
+    } else {
+        None
+    };
+    export::save(
+        &ema,
+        &arch,
+        card(&a, &arch, &data, &t.state, wall, metrics.as_ref(), backend),
+        None,
+        &out,
+    )?;
+    eprintln!(
+        "done: {} steps in {wall:.1} s ({:.0} samples/s), final loss {:.4}; wrote {}",
+        t.state.step,
+        t.state.samples_per_s,
+        t.state.losses.last().map_or(f64::NAN, |l| l.1),
+        out.display()
+    );
+    if let Some(m) = metrics {
+        println!("{}", serde_json::to_string_pretty(&m)?);
+    }
+    Ok(())
+}
+
+fn evaluate_file(path: &PathBuf, data: &Dataset, seed: u64) -> Result<eval::Report> {
+    type Inner = burn::backend::NdArray<f32>;
+    let device = Default::default();
+    let (policy, arch, nina) = export::load::<Inner>(path, &device)?;
+    let horizon = match (&nina, &arch) {
+        (Some(m), _) => m.config.act_window_size,
+        (None, Some(a)) => a.horizon,
+        _ => bail!("cannot tell the chunk length of {}", path.display()),
+    };
+    let kind = arch
+        .as_ref()
+        .map_or("nina".to_string(), |a| a.kind.as_str().to_string());
+    let nll = match &nina {
+        Some(m) => Some(eval::nll_per_dim(m, data, horizon)?),
+        None => None,
+    };
+    let mut sampler: Box<dyn Sampler> = match nina {
+        Some(m) => Box::new(NinaSampler::new(m)),
+        None => Box::new(BurnSampler {
+            policy,
+            arch: arch.clone().expect("checked"),
+            device,
+        }),
+    };
+    let tasks = if data.meta_f64("action_to_state").is_some() {
+        eval::rollouts(sampler.as_mut(), data, horizon, seed)?
+    } else {
+        Vec::new()
+    };
+    Ok(eval::report(&kind, nll, tasks, data))
+}
+
+fn evaluate(a: EvalArgs) -> Result<()> {
+    let data = Dataset::open(&a.data)?;
+    let r = evaluate_file(&a.model, &data, a.seed)?;
+    let text = serde_json::to_string_pretty(&r)?;
+    println!("{text}");
+    if let Some(p) = &a.json {
+        std::fs::write(p, &text)?;
+    }
+    Ok(())
+}
+
+fn throughput<B: AutodiffBackend>(a: ThroughputArgs, device: B::Device) -> Result<()> {
+    let data = Arc::new(nina_train::data::synthetic(1024, 7, 10, 400, 1));
+    let arch = Arch {
+        kind: a.kind,
+        size: a.size,
+        horizon: 10,
+        action_dim: 7,
+        encoder: nina_train::encoder_for(&data, 16, 1024),
+        vlm_dim: 1024,
+    };
+    let hyper = Hyper {
+        steps: a.steps,
+        batch: a.batch,
+        lr: 2e-5,
+        checkpoint_every: 0,
+        ..Hyper::default()
+    };
+    let mut t = Trainer::<B>::new(arch, hyper, data, "synthetic", device)?;
+    t.step();
+    let t0 = Instant::now();
+    for _ in 1..a.steps {
+        t.step();
+    }
+    let sps = ((a.steps - 1) * a.batch) as f64 / t0.elapsed().as_secs_f64();
+    let (params, _) = export::nina_model(&t.valid(), serde_json::json!({}), None)
+        .map_or((0, 0), |m| m.param_counts());
+    println!(
+        "{} ({:?}, {params} params incl. a 1024->1024->1024 encoder), batch {}: {:.1} samples/s ({:.1} ms/step) on {}",
+        a.kind.as_str(),
+        a.size,
+        a.batch,
+        sps,
+        a.batch as f64 / sps * 1e3,
+        std::any::type_name::<B>()
+    );
+    Ok(())
+}

@@ -1,0 +1,313 @@
+//! The training loop on burn's Autodiff, generic over the backend: seeded batches (each step's batch,
+//! noise and dropout come from a stream keyed by the step, so a resumed run is the same run),
+//! two AdamW groups (decay / no decay), the tri-stage schedule, the EMA, checkpoints and resume.
+
+use crate::data::{Dataset, Sample};
+use crate::models::{Arch, Batch, Policy};
+use crate::optim::{groups, Ema, TriStage};
+use anyhow::{Context, Result};
+use burn::module::{AutodiffModule, Module, ParamId};
+use burn::optim::adaptor::OptimizerAdaptor;
+use burn::optim::{AdamW, AdamWConfig, GradientsParams, Optimizer};
+use burn::prelude::*;
+use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
+use burn::tensor::backend::AutodiffBackend;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Hyperparameters of one run (the reference recipe's defaults; `lr` is the schedule's peak).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Hyper {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub sigma: f64,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+}
+
+impl Default for Hyper {
+    fn default() -> Self {
+        Hyper {
+            steps: 50_000,
+            batch: 80,
+            lr: 2e-5,
+            weight_decay: 0.05,
+            sigma: 0.03,
+            seed: 42,
+            checkpoint_every: 1_000,
+        }
+    }
+}
+
+/// What a checkpoint directory's `state.json` holds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct State {
+    pub arch: Arch,
+    pub hyper: Hyper,
+    pub data: String,
+    pub step: usize,
+    /// (step, mean training loss over the last logging window).
+    pub losses: Vec<(usize, f64)>,
+    pub samples_per_s: f64,
+}
+
+type Opt<B> = OptimizerAdaptor<AdamW, Policy<B>, B>;
+
+pub struct Trainer<B: AutodiffBackend> {
+    pub state: State,
+    pub model: Policy<B>,
+    pub ema: Ema<B, Policy<B>>,
+    opt_decay: Opt<B>,
+    opt_nodecay: Opt<B>,
+    decay_ids: Vec<ParamId>,
+    nodecay_ids: Vec<ParamId>,
+    sched: TriStage,
+    data: Arc<Dataset>,
+    train: Vec<Sample>,
+    device: B::Device,
+}
+
+fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
+    NamedMpkFileRecorder::new()
+}
+
+impl<B: AutodiffBackend> Trainer<B> {
+    pub fn new(
+        arch: Arch,
+        hyper: Hyper,
+        data: Arc<Dataset>,
+        data_path: &str,
+        device: B::Device,
+    ) -> Result<Self> {
+        let model = Policy::<B>::init(&arch, hyper.seed, &device)?;
+        let (decay_ids, nodecay_ids, _) = groups::<B, _>(&model);
+        let adam = |wd: f64| {
+            AdamWConfig::new()
+                .with_beta_1(0.9)
+                .with_beta_2(0.95)
+                .with_epsilon(1e-8)
+                .with_weight_decay(wd as f32)
+                .init::<B, Policy<B>>()
+        };
+        let train = data.samples(false);
+        anyhow::ensure!(!train.is_empty(), "the dataset has no training episodes");
+        Ok(Trainer {
+            ema: Ema::new(&model),
+            opt_decay: adam(hyper.weight_decay),
+            opt_nodecay: adam(0.0),
+            sched: TriStage::reference(hyper.lr, hyper.steps),
+            state: State {
+                arch,
+                hyper,
+                data: data_path.to_string(),
+                step: 0,
+                losses: Vec::new(),
+                samples_per_s: 0.0,
+            },
+            model,
+            decay_ids,
+            nodecay_ids,
+            data,
+            train,
+            device,
+        })
+    }
+
+    /// The seeded batch of step `k`.
+    pub fn batch(&self, k: usize) -> Batch<B> {
+        let (a, h) = (&self.state.arch, &self.state.hyper);
+        let mut rng = ChaCha8Rng::seed_from_u64(h.seed);
+        rng.set_stream(k as u64 + 1);
+        let n = h.batch;
+        let f = a.horizon * a.action_dim;
+        let sd = self.data.state_dim;
+        let mut states = Vec::with_capacity(n * sd);
+        let mut tasks = Vec::with_capacity(n);
+        let mut chunks = Vec::with_capacity(n * f);
+        for _ in 0..n {
+            let s = self.train[rng.random_range(0..self.train.len())];
+            states.extend_from_slice(self.data.state(s));
+            tasks.push(self.data.episodes[s.episode].task as i64);
+            self.data.chunk(s, a.horizon, &mut chunks);
+        }
+        let noise: Vec<f32> = (0..n * f)
+            .map(|_| StandardNormal.sample(&mut rng))
+            .collect();
+        // Stratified times: t_b = (u + b / n) mod (1 - 1e-5).
+        let u: f32 = rng.random();
+        let t: Vec<f32> = (0..n)
+            .map(|b| (u + b as f32 / n as f32) % (1.0 - 1e-5))
+            .collect();
+        let d = &self.device;
+        Batch {
+            states: Tensor::from_data(TensorData::new(states, [n, sd]), d),
+            tasks: Tensor::from_data(TensorData::new(tasks, [n]), d),
+            chunks: Tensor::from_data(TensorData::new(chunks, [n, f]), d),
+            noise: Tensor::from_data(TensorData::new(noise, [n, f]), d),
+            t: Tensor::from_data(TensorData::new(t, [n]), d),
+        }
+    }
+
+    /// One optimiser step; returns the loss.
+    pub fn step(&mut self) -> f64 {
+        let k = self.state.step;
+        B::seed(
+            &self.device,
+            self.state.hyper.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        let batch = self.batch(k);
+        let loss = self.model.loss(&batch, self.state.hyper.sigma);
+        let value = loss
+            .clone()
+            .into_data()
+            .convert::<f64>()
+            .into_vec::<f64>()
+            .map_or(f64::NAN, |v| v[0]);
+        let mut grads = loss.backward();
+        let gd = GradientsParams::from_params(&mut grads, &self.model, &self.decay_ids);
+        let gn = GradientsParams::from_params(&mut grads, &self.model, &self.nodecay_ids);
+        let lr = self.sched.lr(k);
+        let m = self.opt_decay.step(lr, self.model.clone(), gd);
+        self.model = self.opt_nodecay.step(lr, m, gn);
+        self.state.step += 1;
+        self.ema.update(&self.model, self.state.step);
+        value
+    }
+
+    /// Runs to `hyper.steps`, with a progress bar and checkpoints in `dir`.
+    pub fn run(&mut self, dir: &Path, quiet: bool) -> Result<()> {
+        let h = self.state.hyper.clone();
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(h.steps as u64)
+        };
+        bar.set_style(
+            ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed}<{eta} {msg}")
+                .expect("template"),
+        );
+        bar.set_position(self.state.step as u64);
+        let (mut acc, mut n, mut t0, mut done) = (0.0, 0usize, Instant::now(), 0usize);
+        let window = (h.steps / 50).clamp(1, 200);
+        while self.state.step < h.steps {
+            let l = self.step();
+            anyhow::ensure!(
+                l.is_finite(),
+                "training diverged at step {}: loss {l}",
+                self.state.step
+            );
+            acc += l;
+            n += 1;
+            done += 1;
+            if self.state.step % window == 0 || self.state.step == h.steps {
+                let sps = (done * h.batch) as f64 / t0.elapsed().as_secs_f64();
+                self.state.samples_per_s = sps;
+                self.state.losses.push((self.state.step, acc / n as f64));
+                bar.set_message(format!(
+                    "loss {:.4}  {:.0} samples/s  lr {:.2e}",
+                    acc / n as f64,
+                    sps,
+                    self.sched.lr(self.state.step)
+                ));
+                (acc, n, t0, done) = (0.0, 0, Instant::now(), 0);
+            }
+            bar.set_position(self.state.step as u64);
+            if h.checkpoint_every > 0
+                && self.state.step % h.checkpoint_every == 0
+                && self.state.step < h.steps
+            {
+                self.save(dir)?;
+            }
+        }
+        bar.finish_and_clear();
+        self.save(dir)
+    }
+
+    /// Writes model, EMA, both optimiser states and `state.json` into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let r = recorder();
+        self.model
+            .clone()
+            .save_file(dir.join("model"), &r)
+            .context("saving the model")?;
+        self.ema
+            .model
+            .clone()
+            .save_file(dir.join("ema"), &r)
+            .context("saving the EMA")?;
+        r.record(self.opt_decay.to_record(), dir.join("optim_decay"))
+            .context("saving the optimiser")?;
+        r.record(self.opt_nodecay.to_record(), dir.join("optim_nodecay"))
+            .context("saving the optimiser")?;
+        std::fs::write(
+            dir.join("state.json"),
+            serde_json::to_string_pretty(&self.state)?,
+        )?;
+        Ok(())
+    }
+
+    /// Restores a run from a checkpoint directory.
+    pub fn resume(dir: &Path, data: Arc<Dataset>, device: B::Device) -> Result<Self> {
+        let state: State = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("state.json")).with_context(|| {
+                format!("{} is not a checkpoint (no state.json)", dir.display())
+            })?,
+        )
+        .context("reading state.json")?;
+        let mut t = Self::new(
+            state.arch.clone(),
+            state.hyper.clone(),
+            data,
+            &state.data.clone(),
+            device.clone(),
+        )?;
+        let r = recorder();
+        t.model = t
+            .model
+            .clone()
+            .load_file(dir.join("model"), &r, &device)
+            .context("loading the model")?;
+        t.ema.model = t
+            .ema
+            .model
+            .clone()
+            .load_file(dir.join("ema"), &r, &device)
+            .context("loading the EMA")?;
+        t.ema.refresh_ids();
+        t.opt_decay = t.opt_decay.load_record(
+            r.load(dir.join("optim_decay"), &device)
+                .context("loading the optimiser")?,
+        );
+        t.opt_nodecay = t.opt_nodecay.load_record(
+            r.load(dir.join("optim_nodecay"), &device)
+                .context("loading the optimiser")?,
+        );
+        let (decay, nodecay, _) = groups::<B, _>(&t.model);
+        t.decay_ids = decay;
+        t.nodecay_ids = nodecay;
+        t.state = state;
+        Ok(t)
+    }
+
+    pub fn valid_ema(&self) -> Policy<B::InnerBackend> {
+        self.ema.model.clone()
+    }
+
+    pub fn valid(&self) -> Policy<B::InnerBackend> {
+        self.model.valid()
+    }
+}
+
+/// The directory layout of a run.
+pub fn run_dir(out: &Path) -> PathBuf {
+    out.join("checkpoint")
+}
