@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# The test command (README): formatting, then every crate's tests in the dev profile on the CPU and,
-# where an adapter exists, on wgpu. Prerequisites are installed by .ci/run.
+# The test command (README): formatting; every crate's tests in the dev profile (the WGSL kernels on
+# a real wgpu adapter when lavapipe is installed); a type-check of the CUDA training build; the browser
+# package built and driven in headless Chromium (WebGPU and the CPU fallback, parity with the native
+# CLI). Prerequisites are installed by .ci/run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 export CARGO_TERM_COLOR=never
-# Pin lavapipe when it is installed, and silence Mesa's WSI warning about XDG_RUNTIME_DIR.
 # With lavapipe installed the WGSL tests must really run on it: NINA_REQUIRE_ADAPTER=1 makes a missing
 # adapter a failure instead of a skip.
 if [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ]; then
@@ -16,7 +17,7 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
   XDG_RUNTIME_DIR=$(mktemp -d); chmod 700 "$XDG_RUNTIME_DIR"; export XDG_RUNTIME_DIR
 fi
 
-step() { echo; echo "== $*"; }
+step() { echo; echo "== $* ($(date +%T))"; }
 t0=$(date +%s)
 
 step "cargo fmt --check"
@@ -24,5 +25,26 @@ cargo fmt --all -- --check
 
 step "cargo test --workspace"
 cargo test --workspace --locked
+
+step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backend compiles kernels with NVRTC at run time)"
+cargo check -p nina-train --features cuda --locked
+
+if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -d web/e2e/node_modules ]; then
+  step "browser: build the wasm package, drive the page in headless Chromium"
+  bash web/build.sh
+  parity=$(mktemp --suffix .json)
+  cargo run -q -p nina-cli -- sample --model models/lasa-mlp.safetensors --obs 0.5,-0.3 --task 13 --n 2 \
+    --seed 7 --no-clamp --backend cpu --json "$parity" --model-url models/lasa-mlp.safetensors
+  port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+  python3 -m http.server "$port" --bind 127.0.0.1 --directory web/www > /dev/null 2>&1 &
+  srv=$!
+  trap 'kill $srv 2> /dev/null || true' EXIT
+  sleep 1
+  NINA_WEB_URL="http://127.0.0.1:$port/" NINA_PARITY_JSON="$parity" node web/e2e/run.mjs
+  kill $srv 2> /dev/null || true
+else
+  echo; echo "== browser test skipped: chromium, wasm-bindgen or web/e2e/node_modules missing (run .ci/run)"
+  [ -z "${CI:-}" ] || exit 1
+fi
 
 echo; echo "all tests passed in $(( $(date +%s) - t0 )) s"

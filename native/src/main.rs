@@ -7,6 +7,7 @@ mod infer;
 mod info;
 mod load;
 mod plot;
+mod sample;
 mod serve;
 
 use anyhow::Result;
@@ -30,6 +31,8 @@ enum Cmd {
     /// Run a model on the vectors of a fixture-shaped safetensors file (h, z, actions) and write
     /// `sample` (inverse of z, unclamped), `latent` and `log_prob`.
     Infer(infer::Args),
+    /// Sample action chunks for one observation (state or h), printed or as JSON with the noise.
+    Sample(sample::Args),
     /// Write a model in our self-describing format (e.g. a reference state_dict plus its config.json).
     Convert(convert::Args),
     /// Serve a policy over WebSocket + msgpack (docs/protocol.md), with an HTTP health endpoint.
@@ -46,6 +49,7 @@ fn main() -> Result<()> {
         Cmd::Info(a) => info::run(a),
         Cmd::Infer(a) => infer::run(a),
         Cmd::Convert(a) => convert::run(a),
+        Cmd::Sample(a) => sample::run(a),
         Cmd::Bench(a) => bench::run(a),
         Cmd::Adapters(a) => adapters::run(a),
         Cmd::Serve(a) => serve::run(a),

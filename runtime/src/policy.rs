@@ -40,6 +40,11 @@ pub fn gaussian_noise(rng: &mut ChaCha8Rng, out: &mut [f32], temperature: f32) {
     }
 }
 
+/// The noise of a seeded request: a fresh ChaCha8 stream for `seed` (the same on every platform).
+pub fn seeded_noise(seed: u64, out: &mut [f32], temperature: f32) {
+    gaussian_noise(&mut ChaCha8Rng::seed_from_u64(seed), out, temperature)
+}
+
 impl Policy {
     pub fn new(model: Arc<NinaModel>, exec: Box<dyn Executor>) -> Self {
         Policy {

@@ -53,21 +53,23 @@ pub fn build(
     choice: BackendChoice,
     adapter: Option<&str>,
 ) -> Result<Box<dyn Executor>> {
+    #[cfg(not(all(feature = "wgpu", not(target_arch = "wasm32"))))]
+    let _ = adapter;
     match choice {
         BackendChoice::Path(PathKind::Cpu) => Ok(Box::new(CpuExec::new(model))),
         #[cfg(feature = "burn")]
         BackendChoice::Path(PathKind::BurnNdarray) => {
             Ok(Box::new(super::burn::BurnExec::ndarray(model)))
         }
-        #[cfg(feature = "wgpu")]
+        #[cfg(all(feature = "wgpu", not(target_arch = "wasm32")))]
         BackendChoice::Path(PathKind::Wgsl) => Ok(Box::new(super::wgsl::WgslExec::new_blocking(
             model, adapter,
         )?)),
-        #[cfg(all(feature = "burn", feature = "wgpu"))]
+        #[cfg(all(feature = "burn", feature = "wgpu", not(target_arch = "wasm32")))]
         BackendChoice::Path(PathKind::BurnWgpu) => {
             Ok(Box::new(super::burn::BurnExec::wgpu(model, adapter)?))
         }
-        #[cfg(feature = "wgpu")]
+        #[cfg(all(feature = "wgpu", not(target_arch = "wasm32")))]
         BackendChoice::Auto => {
             // A hardware adapter through the fused kernels; otherwise the CPU path, saying why.
             let gpu = match super::wgsl::gpu::shared(adapter, false) {
@@ -85,11 +87,10 @@ pub fn build(
                 )),
             }
         }
-        #[cfg(not(feature = "wgpu"))]
-        BackendChoice::Auto => Ok(Box::new(
-            CpuExec::new(model)
-                .with_fallback_reason("this build has no GPU support (feature `wgpu` off)"),
-        )),
+        #[cfg(not(all(feature = "wgpu", not(target_arch = "wasm32"))))]
+        BackendChoice::Auto => Ok(Box::new(CpuExec::new(model).with_fallback_reason(
+            "this build has no blocking GPU path (feature `wgpu` off, or wasm: use the async API)",
+        ))),
         #[allow(unreachable_patterns)]
         BackendChoice::Path(p) => Err(NinaError::backend(
             p.as_str(),
@@ -98,7 +99,7 @@ pub fn build(
     }
 }
 
-#[cfg(feature = "wgpu")]
+#[cfg(all(feature = "wgpu", not(target_arch = "wasm32")))]
 fn reason(e: &NinaError) -> String {
     match e {
         NinaError::Backend { reason, .. } => reason.clone(),

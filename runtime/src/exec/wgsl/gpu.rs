@@ -38,24 +38,6 @@ pub fn is_software(a: &wgpu::Adapter) -> bool {
     a.get_info().device_type == wgpu::DeviceType::Cpu
 }
 
-fn rank(a: &wgpu::Adapter) -> u32 {
-    let i = a.get_info();
-    let ty = match i.device_type {
-        wgpu::DeviceType::DiscreteGpu => 0,
-        wgpu::DeviceType::IntegratedGpu => 1,
-        wgpu::DeviceType::VirtualGpu => 2,
-        wgpu::DeviceType::Other => 3,
-        wgpu::DeviceType::Cpu => 4,
-    };
-    // Prefer the native APIs over GL for the same device.
-    let api = match i.backend {
-        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
-        wgpu::Backend::BrowserWebGpu => 0,
-        _ => 1,
-    };
-    ty * 2 + api
-}
-
 /// Does `filter` (case-insensitive substring of "name backend device_type", or an index "#N") select
 /// adapter number `index`?
 pub fn matches(a: &wgpu::Adapter, index: usize, filter: &str) -> bool {
@@ -136,6 +118,25 @@ impl Gpu {
 #[cfg(not(target_arch = "wasm32"))]
 mod native {
     use super::*;
+
+    fn rank(a: &wgpu::Adapter) -> u32 {
+        let i = a.get_info();
+        let ty = match i.device_type {
+            wgpu::DeviceType::DiscreteGpu => 0,
+            wgpu::DeviceType::IntegratedGpu => 1,
+            wgpu::DeviceType::VirtualGpu => 2,
+            wgpu::DeviceType::Other => 3,
+            wgpu::DeviceType::Cpu => 4,
+        };
+        // Prefer the native APIs over GL for the same device.
+        let api = match i.backend {
+            wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+            wgpu::Backend::BrowserWebGpu => 0,
+            _ => 1,
+        };
+        ty * 2 + api
+    }
+
     use std::sync::{Mutex, OnceLock};
 
     fn instance() -> wgpu::Instance {

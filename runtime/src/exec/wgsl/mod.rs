@@ -448,6 +448,8 @@ async fn read(gpu: &Gpu, buf: &wgpu::Buffer, bytes: u64) -> Result<Vec<f32>> {
     slice.map_async(wgpu::MapMode::Read, move |r| {
         let _ = tx.send(r);
     });
+    #[cfg(target_arch = "wasm32")]
+    let _ = gpu;
     #[cfg(not(target_arch = "wasm32"))]
     gpu.device
         .poll(wgpu::PollType::wait_indefinitely())

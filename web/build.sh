@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Builds the browser package into web/www/pkg: the nina-web wasm (fast paths only, no burn), then
+# wasm-bindgen (the CLI version must equal the wasm-bindgen crate in Cargo.lock).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+rustup target list --installed 2>/dev/null | grep -q wasm32-unknown-unknown || rustup target add wasm32-unknown-unknown
+WBV=$(grep -A1 '^name = "wasm-bindgen"$' Cargo.lock | sed -n 's/version = "\(.*\)"/\1/p')
+if ! wasm-bindgen --version 2>/dev/null | grep -qx "wasm-bindgen $WBV"; then
+  echo "== installing wasm-bindgen-cli $WBV (a few minutes, once)"
+  cargo install wasm-bindgen-cli --version "=$WBV"
+fi
+cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web
+rm -rf web/www/pkg
+wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg \
+  target/wasm32-unknown-unknown/wasm-release/nina_web.wasm
+echo "web/www/pkg: $(du -b web/www/pkg/nina_web_bg.wasm | cut -f1) bytes wasm, $(gzip -9c web/www/pkg/nina_web_bg.wasm | wc -c) gzipped"
