@@ -267,12 +267,64 @@ fn baselines_train_export_and_load() {
             arch: t.state.arch.clone(),
             device: Default::default(),
         };
+        let want = x.chunk(data.state(s), 0, 1).unwrap();
         assert_eq!(
-            x.chunk(data.state(s), 0, 1).unwrap(),
+            want,
             y.chunk(data.state(s), 0, 1).unwrap(),
             "{}",
             kind.as_str()
         );
+
+        // The runtime's executor for the same file (what `nina serve` runs) gives the same chunk for
+        // the same noise, and says it has no likelihood.
+        let b = nina_runtime::baseline::BaselineFile::open(&path)
+            .unwrap()
+            .expect("a baseline file");
+        assert_eq!(b.kind.as_str(), kind.as_str());
+        let cfg = &t.state.arch;
+        assert_eq!(
+            (b.shape.act_window_size, b.shape.action_dim),
+            (cfg.horizon, cfg.action_dim)
+        );
+        let h = b
+            .encoder
+            .as_ref()
+            .expect("encoder")
+            .encode(data.state(s), &[0])
+            .unwrap();
+        let mut z = vec![0.0; cfg.horizon * cfg.action_dim];
+        nina_runtime::policy::gaussian_noise(
+            &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1),
+            &mut z,
+            1.0,
+        );
+        let backend = if kind == Kind::Mse {
+            "cpu"
+        } else {
+            "burn-ndarray"
+        };
+        let mut exec = b.executor(backend, None).unwrap();
+        let out = exec.inverse(&h, 1, &z, 1).unwrap();
+        let got: Vec<f32> = out.actions.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        let err = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        eprintln!(
+            "{}: runtime executor vs training sampler max |diff| {err:e}",
+            kind.as_str()
+        );
+        assert!(err < 1e-5, "{}: {err}", kind.as_str());
+        assert!(out.log_prob.iter().all(|v| v.is_nan()));
+        let e = exec.forward(&h, 1, &got, 1).unwrap_err().to_string();
+        assert!(e.contains("no exact log-likelihood"), "{e}");
+        let e = b
+            .executor("wgpu", None)
+            .err()
+            .expect("no fused path")
+            .to_string();
+        assert!(e.contains("--backend"), "{e}");
     }
 }
 

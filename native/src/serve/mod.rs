@@ -12,9 +12,11 @@ use axum::extract::State;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
+use nina_runtime::baseline::BaselineFile;
+use nina_runtime::encoder::ObsEncoder;
 use nina_runtime::exec::check_io;
 use nina_runtime::policy::gaussian_noise;
-use nina_runtime::NinaModel;
+use nina_runtime::FlowConfig;
 use protocol::{Input, Request};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -53,8 +55,62 @@ pub struct Args {
     batch_window_us: u64,
 }
 
+/// What the server tells clients about the model it serves (a NinA flow or a trained baseline).
+struct Served {
+    /// `nina`, `flower` or `mse`.
+    kind: &'static str,
+    config: FlowConfig,
+    encoder: Option<ObsEncoder>,
+    params: usize,
+    format: String,
+    action_stats: Option<serde_json::Value>,
+    model_card: Option<serde_json::Value>,
+}
+
+/// Loads `--model` (a NinA model, a preset, or a baseline written by nina-train) and its executor.
+fn load(a: &Args) -> Result<(Served, Box<dyn nina_runtime::Executor>)> {
+    let path = std::path::Path::new(&a.model);
+    if path.is_file() {
+        if let Some(b) =
+            BaselineFile::open(path).with_context(|| format!("loading model {}", a.model))?
+        {
+            let exec = b
+                .executor(&a.backend, a.adapter.as_deref())
+                .with_context(|| {
+                    format!(
+                        "starting backend {} for the {} policy",
+                        a.backend,
+                        b.kind.as_str()
+                    )
+                })?;
+            let served = Served {
+                kind: b.kind.as_str(),
+                config: b.shape.clone(),
+                params: b.head_params(),
+                format: "nina/1".into(),
+                encoder: b.encoder,
+                action_stats: b.action_stats,
+                model_card: b.model_card,
+            };
+            return Ok((served, exec));
+        }
+    }
+    let model = crate::load::model(&a.model, a.config.as_deref(), 0)?;
+    let exec = crate::load::executor(&model, &a.backend, a.adapter.as_deref())?;
+    let served = Served {
+        kind: "nina",
+        params: model.param_counts().0,
+        format: model.meta.format.as_str().to_string(),
+        config: model.config.clone(),
+        action_stats: model.meta.action_stats.clone(),
+        model_card: model.meta.model_card.clone(),
+        encoder: model.encoder,
+    };
+    Ok((served, exec))
+}
+
 struct Shared {
-    model: Arc<NinaModel>,
+    model: Served,
     name: String,
     backend: String,
     adapter: Option<String>,
@@ -65,8 +121,7 @@ struct Shared {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let model = Arc::new(crate::load::model(&a.model, a.config.as_deref(), 0)?);
-    let exec = crate::load::executor(&model, &a.backend, a.adapter.as_deref())?;
+    let (model, exec) = load(&a)?;
     let info = exec.info().clone();
     let (tx, rx) = mpsc::channel(1024);
     let opt = worker::Options {
@@ -121,6 +176,7 @@ async fn health(State(s): State<Arc<Shared>>) -> Json<serde_json::Value> {
     Json(serde_json::json!({
         "status": "ok",
         "model": s.name,
+        "kind": s.model.kind,
         "backend": s.backend,
         "uptime_s": s.started.elapsed().as_secs_f64(),
         "requests": s.served.load(Ordering::Relaxed),
@@ -213,15 +269,14 @@ async fn handle(s: &Shared, id: Value, req: Request, rng: &mut ChaCha8Rng, t0: I
     let result: Result<Vec<u8>, String> = async {
         match req {
             Request::Metadata => {
-                let (params, _) = s.model.param_counts();
                 let meta = serde_json::json!({
                     "config": cfg,
                     "backend": s.backend,
                     "adapter": s.adapter,
-                    "model": {"name": s.name, "params": params, "format": s.model.meta.format.as_str()},
+                    "model": {"name": s.name, "kind": s.model.kind, "params": s.model.params, "format": s.model.format},
                     "encoder": s.model.encoder.as_ref().map(|e| &e.config),
-                    "action_stats": s.model.meta.action_stats,
-                    "model_card": s.model.meta.model_card,
+                    "action_stats": s.model.action_stats,
+                    "model_card": s.model.model_card,
                     "max_frame_bytes": s.max_frame,
                 });
                 let mut m = vec![("type", Value::from("metadata")), ("id", id.clone())];
@@ -248,6 +303,9 @@ async fn handle(s: &Shared, id: Value, req: Request, rng: &mut ChaCha8Rng, t0: I
                 Ok(protocol::encode(vec![("type", Value::from("reset")), ("id", id.clone()), ("ok", Value::Boolean(true))]))
             }
             Request::Infer { input, batch, num_samples, temperature, seed, noise, return_log_prob, clamp } => {
+                if return_log_prob && s.model.kind != "nina" {
+                    return Err(format!("field `return_log_prob`: a `{}` policy has no exact log-likelihood (only NinA flows do)", s.model.kind));
+                }
                 let h = embeddings(s, input, batch)?;
                 let rows = batch * num_samples;
                 let z = match noise {

@@ -5,8 +5,10 @@
 
 pub mod config;
 pub mod model;
+pub mod policy;
 pub mod weights;
 
 pub use config::FlowerConfig;
 pub use model::{Flower, FlowerContext, FlowerRunner};
+pub use policy::{BaselineFile, BaselineKind};
 pub use weights::FlowerWeights;
