@@ -2,7 +2,7 @@
 # The test command (README): formatting; every crate's tests in the dev profile (the WGSL kernels on
 # a real wgpu adapter when lavapipe is installed); a type-check of the CUDA training build; the browser
 # package built and driven in headless Chromium (WebGPU and the CPU fallback, parity with the native
-# CLI). Prerequisites are installed by .ci/run.
+# CLI); the MetaWorld client against a real `nina serve`. Prerequisites are installed by .ci/run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -44,6 +44,15 @@ if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -
   kill $srv 2> /dev/null || true
 else
   echo; echo "== browser test skipped: chromium, wasm-bindgen or web/e2e/node_modules missing (run .ci/run)"
+  [ -z "${CI:-}" ] || exit 1
+fi
+
+if python3 -c 'import metaworld, msgpack, websockets' 2> /dev/null; then
+  step "MetaWorld smoke test: nina serve (shipped mt10-mlp) + tools/metaworld/eval_client.py, 2 episodes of reach-v3"
+  cargo build -q -p nina-cli --locked
+  python3 tools/metaworld/smoke_test.py --nina target/debug/nina --model models/mt10-mlp.safetensors
+else
+  echo; echo "== MetaWorld smoke test skipped: python3 packages metaworld, msgpack, websockets missing (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1
 fi
 

@@ -14,6 +14,12 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    let path = std::path::Path::new(&a.model);
+    if path.is_file() {
+        if let Some(b) = nina_runtime::baseline::BaselineFile::open(path)? {
+            return baseline(&a, &b);
+        }
+    }
     let m = crate::load::model(&a.model, a.config.as_deref(), 0)?;
     let (all, trainable) = m.param_counts();
     let tensors = m.meta.tensor_count.max(m.tensors().len());
@@ -72,6 +78,44 @@ pub fn run(a: Args) -> Result<()> {
         println!("source      {s}");
     }
     if let Some(card) = &m.meta.model_card {
+        println!("model card  {}", serde_json::to_string(card)?);
+    }
+    Ok(())
+}
+
+/// A trained baseline file (`nina.kind` = flower or mse, written by nina-train).
+fn baseline(a: &Args, b: &nina_runtime::baseline::BaselineFile) -> Result<()> {
+    let c = &b.shape;
+    if a.json {
+        let v = serde_json::json!({
+            "model": a.model,
+            "kind": b.kind.as_str(),
+            "chunk": [c.act_window_size, c.action_dim],
+            "vlm_dim": c.vlm_dim,
+            "params": b.head_params(),
+            "encoder_params": b.encoder_params(),
+            "encoder": b.encoder.as_ref().map(|e| &e.config),
+            "action_stats": b.action_stats,
+            "model_card": b.model_card,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("model       {}", a.model);
+    println!(
+        "kind        {} (a comparison policy; no exact likelihood)",
+        b.kind.as_str()
+    );
+    println!(
+        "params      {} (+ {} in the encoder)",
+        b.head_params(),
+        b.encoder_params()
+    );
+    println!(
+        "chunk       T={} x D={}, conditioning width {}",
+        c.act_window_size, c.action_dim, c.vlm_dim
+    );
+    if let Some(card) = &b.model_card {
         println!("model card  {}", serde_json::to_string(card)?);
     }
     Ok(())

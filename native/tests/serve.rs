@@ -30,11 +30,15 @@ impl Drop for Server {
 }
 
 fn start(extra: &[&str]) -> Server {
+    start_model(&model_path(), extra)
+}
+
+fn start_model(model: &std::path::Path, extra: &[&str]) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
         .args([
             "serve",
             "--model",
-            model_path().to_str().unwrap(),
+            model.to_str().unwrap(),
             "--backend",
             "cpu",
             "--port",
@@ -408,4 +412,94 @@ async fn eight_clients_two_hundred_requests_each_nothing_lost_or_mixed() {
     }
     println!("largest batch served: {max_batch} requests");
     assert!(max_batch >= 2, "concurrent requests were never batched");
+}
+
+/// A trained baseline (the shipped MetaWorld MSE head, `nina.kind` = mse) is served like a NinA model:
+/// metadata says its kind, `obs` requests go through its encoder, the chunks equal the runtime's own
+/// executor on the same file, and likelihood requests get an error reply naming the reason.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_a_trained_baseline_and_refuses_likelihoods() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/mt10-mse.safetensors");
+    let b = nina_runtime::baseline::BaselineFile::open(&path)
+        .unwrap()
+        .expect("a baseline file");
+    let srv = start_model(&path, &[]);
+    let mut ws = connect(&srv.url).await;
+    let meta = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("metadata")),
+            ("id", Value::from(1)),
+        ]),
+    )
+    .await;
+    let model = get(&meta, "model");
+    assert_eq!(get(model, "kind").as_str(), Some("mse"), "{meta}");
+    assert_eq!(get(get(&meta, "encoder"), "state_dim").as_u64(), Some(39));
+    let cfg = get(&meta, "config");
+    assert_eq!(get(cfg, "act_window_size").as_u64(), Some(10));
+    assert_eq!(get(cfg, "action_dim").as_u64(), Some(4));
+
+    let obs: Vec<f32> = (0..39).map(|i| (i as f32 * 0.37).sin() * 0.5).collect();
+    let obs_v = Value::Array(obs.iter().map(|&v| Value::F32(v)).collect());
+    let reply = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("infer")),
+            ("id", Value::from(2)),
+            ("obs", obs_v.clone()),
+            ("task", Value::from(3)),
+        ]),
+    )
+    .await;
+    assert_eq!(get(&reply, "type").as_str(), Some("infer"), "{reply}");
+    let got = floats(get(&reply, "actions"));
+    let h = b.encoder.as_ref().unwrap().encode(&obs, &[3]).unwrap();
+    let want = b
+        .executor("cpu", None)
+        .unwrap()
+        .inverse(&h, 1, &vec![0.0; 40], 1)
+        .unwrap()
+        .actions;
+    assert_eq!(got.len(), 40);
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w.clamp(-1.0, 1.0)).abs() < 1e-6, "{g} vs {w}");
+    }
+
+    let reply = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("infer")),
+            ("id", Value::from(3)),
+            ("obs", obs_v.clone()),
+            ("task", Value::from(3)),
+            ("return_log_prob", Value::Boolean(true)),
+        ]),
+    )
+    .await;
+    assert_eq!(get(&reply, "type").as_str(), Some("error"), "{reply}");
+    let msg = get(&reply, "error")
+        .as_str()
+        .unwrap_or_default()
+        .to_string();
+    assert!(msg.contains("no exact log-likelihood"), "{reply}");
+
+    let actions = Value::Binary(want.iter().flat_map(|v| v.to_le_bytes()).collect());
+    let reply = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("log_prob")),
+            ("id", Value::from(4)),
+            ("obs", obs_v),
+            ("task", Value::from(3)),
+            ("actions", actions),
+        ]),
+    )
+    .await;
+    assert_eq!(get(&reply, "type").as_str(), Some("error"), "{reply}");
+    let msg = get(&reply, "error")
+        .as_str()
+        .unwrap_or_default()
+        .to_string();
+    assert!(msg.contains("no exact log-likelihood"), "{reply}");
 }

@@ -252,3 +252,21 @@ fn cases_trans_cfg() -> FlowConfig {
         ..FlowConfig::nina_transformer()
     }
 }
+
+#[test]
+fn probe_round_trip_is_exact() {
+    let Some(g) = gpu_or_skip("probe_round_trip_is_exact") else {
+        return;
+    };
+    let probe = pollster::block_on(nina_runtime::exec::wgsl::Probe::new(g, 70)).unwrap();
+    let x: Vec<f32> = (0..70).map(|i| i as f32 * 0.25 - 3.0).collect();
+    for _ in 0..3 {
+        let y = pollster::block_on(probe.run(&x)).unwrap();
+        let want: Vec<f32> = x.iter().map(|v| v + 1.0).collect();
+        assert_eq!(y, want);
+    }
+    let e = pollster::block_on(probe.run(&x[..3]))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("expected 70 values"), "{e}");
+}

@@ -21,12 +21,18 @@ pub trait Sampler {
 pub struct NinaSampler {
     pub model: NinaModel,
     pub exec: CpuExec,
+    /// Scale of the base noise (1 = the model's distribution; below 1 concentrates on the modes).
+    pub temperature: f32,
 }
 
 impl NinaSampler {
     pub fn new(model: NinaModel) -> Self {
         let exec = CpuExec::new(&model).with_threads(1);
-        NinaSampler { model, exec }
+        NinaSampler {
+            model,
+            exec,
+            temperature: 1.0,
+        }
     }
 }
 
@@ -42,7 +48,7 @@ impl Sampler for NinaSampler {
         nina_runtime::policy::gaussian_noise(
             &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
             &mut z,
-            1.0,
+            self.temperature,
         );
         let mut x = self.exec.inverse(&h, 1, &z, 1)?.actions;
         x.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
@@ -126,6 +132,8 @@ pub struct Report {
     pub dtw_mm_single: Option<f64>,
     pub tasks: Vec<TaskScore>,
     pub held_out_episodes: usize,
+    /// Sampling temperature of the rollouts (NinA; 1 for the baselines).
+    pub temperature: f32,
 }
 
 /// Held-out NLL per dimension of a NinA model (runtime forward pass, no training noise).
@@ -219,6 +227,7 @@ pub fn report(kind: &str, nll: Option<f64>, tasks: Vec<TaskScore>, data: &Datase
         dtw_mm_single: mean(tasks.iter().filter(|t| !t.multimodal).map(|t| t.dtw_mm)),
         held_out_episodes: data.episodes.iter().filter(|e| e.held_out).count(),
         tasks,
+        temperature: 1.0,
     }
 }
 

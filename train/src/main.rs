@@ -105,6 +105,9 @@ struct EvalArgs {
     model: PathBuf,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Scale of the base noise in rollouts (NinA only; 1 samples the model's distribution).
+    #[arg(long, default_value_t = 1.0)]
+    temperature: f32,
     #[arg(long)]
     json: Option<PathBuf>,
 }
@@ -248,7 +251,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
     let provisional = card(&a, &arch, &data, &t.state, wall, None, backend);
     export::save(&ema, &arch, provisional, None, &out)?;
     let metrics = if a.eval {
-        Some(evaluate_file(&out, &data, 0)?)
+        Some(evaluate_file(&out, &data, 0, 1.0)?)
     } else {
         None
     };
@@ -272,7 +275,12 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
     Ok(())
 }
 
-fn evaluate_file(path: &PathBuf, data: &Dataset, seed: u64) -> Result<eval::Report> {
+fn evaluate_file(
+    path: &PathBuf,
+    data: &Dataset,
+    seed: u64,
+    temperature: f32,
+) -> Result<eval::Report> {
     type Inner = burn::backend::NdArray<f32>;
     let device = Default::default();
     let (policy, arch, nina) = export::load::<Inner>(path, &device)?;
@@ -289,7 +297,13 @@ fn evaluate_file(path: &PathBuf, data: &Dataset, seed: u64) -> Result<eval::Repo
         None => None,
     };
     let mut sampler: Box<dyn Sampler> = match nina {
-        Some(m) => Box::new(NinaSampler::new(m)),
+        Some(m) => Box::new(NinaSampler {
+            temperature,
+            ..NinaSampler::new(m)
+        }),
+        None if temperature != 1.0 => {
+            bail!("--temperature applies to NinA models only (this is a `{kind}` policy)")
+        }
         None => Box::new(BurnSampler {
             policy,
             arch: arch.clone().expect("checked"),
@@ -301,12 +315,15 @@ fn evaluate_file(path: &PathBuf, data: &Dataset, seed: u64) -> Result<eval::Repo
     } else {
         Vec::new()
     };
-    Ok(eval::report(&kind, nll, tasks, data))
+    Ok(eval::Report {
+        temperature,
+        ..eval::report(&kind, nll, tasks, data)
+    })
 }
 
 fn evaluate(a: EvalArgs) -> Result<()> {
     let data = Dataset::open(&a.data)?;
-    let r = evaluate_file(&a.model, &data, a.seed)?;
+    let r = evaluate_file(&a.model, &data, a.seed, a.temperature)?;
     let text = serde_json::to_string_pretty(&r)?;
     println!("{text}");
     if let Some(p) = &a.json {

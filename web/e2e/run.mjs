@@ -246,6 +246,15 @@ async function launchWebGPU(P) {
         timings.push(`(a) WebGPU rollout: ${rWgsl.ms.length} sample() calls, first ${rWgsl.ms[0].toFixed(1)} ms, median ${rWgsl.medianMs.toFixed(2)} ms, total ${rWgsl.totalMs.toFixed(0)} ms`);
         return checkRollout(rWgsl, K);
       });
+      await test('(a) WebGPU latency against a bare submit-and-readback (measured, not asserted)', async () => {
+        const r = await L.page.evaluate(() => window.ninaTest.latencyProbe(30));
+        assert(r.backend.path === 'wgsl', `ran on ${r.backend.path}`);
+        assert(Number.isFinite(r.sampleMs) && Number.isFinite(r.bareMs) && r.bareMs > 0, `bad probe result ${JSON.stringify(r)}`);
+        const line = `(a) WebGPU one-sample sample() median ${r.sampleMs.toFixed(2)} ms vs bare submit-and-readback ` +
+          `median ${r.bareMs.toFixed(2)} ms on the same device: ${r.ratio.toFixed(2)}x`;
+        timings.push(line);
+        return line;
+      });
       fs.mkdirSync(ART, { recursive: true });
       await L.page.screenshot({ path: path.join(ART, 'webgpu.png') });
       log(`      screenshot ${path.join(ART, 'webgpu.png')}`);

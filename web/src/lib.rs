@@ -206,6 +206,40 @@ impl NinaPolicy {
         })
     }
 
+    /// Median ms of `iters` bare submit-and-readback round trips (shaders/probe.wgsl: upload one
+    /// chunk's worth of floats, one trivial dispatch, read it back) on the WebGPU device this policy
+    /// runs on: the yardstick for a sample call's latency. Resolves to null on the CPU path.
+    #[wasm_bindgen(js_name = bareRoundTripMs)]
+    pub fn bare_round_trip_ms(&self, iters: u32) -> Promise {
+        let inner = self.inner.clone();
+        future_to_promise(async move {
+            let (on_gpu, n) = {
+                let i = inner.borrow();
+                (matches!(i.path, Path::Gpu(_)), i.model.config.flat_dim())
+            };
+            let gpu = GPU.with(|g| g.borrow().clone());
+            let (true, Some(gpu)) = (on_gpu, gpu) else {
+                return Ok(JsValue::NULL);
+            };
+            let probe = nina_runtime::exec::wgsl::Probe::new(gpu, n)
+                .await
+                .map_err(js_err)?;
+            let x = vec![0.5f32; n];
+            probe.run(&x).await.map_err(js_err)?; // warm-up
+            let mut t = Vec::with_capacity(iters.max(1) as usize);
+            for _ in 0..iters.max(1) {
+                let t0 = now_ms();
+                let y = probe.run(&x).await.map_err(js_err)?;
+                t.push(now_ms() - t0);
+                if y.iter().any(|&v| v != 1.5) {
+                    return Err(js_err("the probe kernel returned a wrong result"));
+                }
+            }
+            t.sort_by(f64::total_cmp);
+            Ok(JsValue::from_f64(t[t.len() / 2]))
+        })
+    }
+
     #[wasm_bindgen(js_name = backendInfo)]
     pub fn backend_info(&self) -> JsValue {
         let i = self.inner.borrow();

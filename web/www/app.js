@@ -701,6 +701,24 @@ window.ninaTest = {
       return { actions: Array.from(r.actions), logProb: Array.from(r.logProb), ms: r.ms, backend: info };
     });
   },
+  /**
+   * Latency yardstick on the page policy's backend: the median of `iters` one-sample sample() calls
+   * against the median bare submit-and-readback on the same WebGPU device (policy.bareRoundTripMs;
+   * null on the CPU path) -> { sampleMs, bareMs, ratio, backend }.
+   */
+  async latencyProbe(iters = 30, obs = [0.5, -0.3], task = 13) {
+    return withPolicy(null, S.info ? S.info.path === 'wgsl' ? 'webgpu' : 'cpu' : 'auto', async (p, info) => {
+      const ms = [];
+      for (let i = 0; i < iters; i++) {
+        const t0 = performance.now();
+        await callSample(p, Float32Array.from(obs), task, 1, 1.0, i);
+        ms.push(performance.now() - t0);
+      }
+      const bare = p.bareRoundTripMs ? await p.bareRoundTripMs(iters) : null;
+      const sampleMs = median(ms);
+      return { sampleMs, bareMs: bare, ratio: bare ? sampleMs / bare : null, backend: info };
+    });
+  },
   /** policy.sampleWithNoise (clamp defaults to false, like `nina infer`) -> { actions, logProb, ms, backend }. */
   async sampleWithNoise(modelUrl, backend, obs, task, z, clamp = false) {
     return withPolicy(modelUrl, backend, async (p, info) => {

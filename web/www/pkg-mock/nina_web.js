@@ -206,6 +206,9 @@ export class NinaPolicy {
     return { actions: r.actions, logProb: r.logProb, ms: performance.now() - t0 };
   }
 
+  /** The mock has no GPU device: like the CPU path of the real package, it resolves to null. */
+  async bareRoundTripMs(_iters) { this._check(); return null; }
+
   async sampleWithNoise(obs, task, z, clamp) {
     this._check();
     const t0 = performance.now();

@@ -36,10 +36,14 @@ impl PluCpu {
     }
 }
 
+/// Whether the AVX2/FMA kernels run. `NINA_CPU_PORTABLE=1` forces the portable kernels (the ones wasm
+/// and other CPUs run), for measuring what the SIMD tiles buy.
 fn has_avx2_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+        std::env::var_os("NINA_CPU_PORTABLE").is_none_or(|v| v != "1")
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

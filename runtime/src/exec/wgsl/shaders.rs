@@ -12,6 +12,7 @@ pub const TRANS_EMBED: &str = include_str!("../../../../shaders/trans_embed.wgsl
 pub const TRANS_LN_LINEAR: &str = include_str!("../../../../shaders/trans_ln_linear.wgsl");
 pub const TRANS_ATTN: &str = include_str!("../../../../shaders/trans_attn.wgsl");
 pub const TRANS_OUT: &str = include_str!("../../../../shaders/trans_out.wgsl");
+pub const PROBE: &str = include_str!("../../../../shaders/probe.wgsl");
 
 /// Every kernel file (name, source); `common.wgsl` is the prelude prepended to each of them.
 pub const KERNELS: &[(&str, &str)] = &[
@@ -21,6 +22,7 @@ pub const KERNELS: &[(&str, &str)] = &[
     ("trans_ln_linear.wgsl", TRANS_LN_LINEAR),
     ("trans_attn.wgsl", TRANS_ATTN),
     ("trans_out.wgsl", TRANS_OUT),
+    ("probe.wgsl", PROBE),
 ];
 
 const BEGIN: &str = "// @constants";

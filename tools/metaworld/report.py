@@ -1,0 +1,102 @@
+#!/usr/bin/env python3
+"""Turns eval_client.py reports into the MT10 results table (Markdown, in the shape of the paper's
+Table 1: success per task and mean, per-chunk server latency, parameters) and a plot (SVG).
+
+    python3 tools/metaworld/report.py --eval NinA-MLP=runs/mt10-mlp-eval.json \
+        --eval FLOWER=runs/mt10-flower-eval.json [--latency NinA-MLP=runs/mt10-mlp-latency.json ...] \
+        --md docs/metaworld-table.md --svg docs/metaworld.svg
+
+--latency takes a report of a separate run on a quiet machine (eval_client.py with few episodes) whose
+server latency replaces the one recorded during the full evaluation (which may have shared the CPU with
+other work). Parameters come from the report's model metadata (head, without the observation encoder).
+Needs matplotlib for --svg.
+"""
+import argparse
+import json
+
+SHORT = {
+    "reach-v3": "reach", "push-v3": "push", "pick-place-v3": "pick-place", "door-open-v3": "door-open",
+    "drawer-open-v3": "drawer-open", "drawer-close-v3": "drawer-close",
+    "button-press-topdown-v3": "button-top", "peg-insert-side-v3": "peg-insert",
+    "window-open-v3": "window-open", "window-close-v3": "window-close",
+}
+
+
+def pairs(items):
+    out = []
+    for it in items or []:
+        name, path = it.split("=", 1)
+        out.append((name, json.load(open(path))))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--eval", action="append", required=True, help="NAME=eval_client report")
+    ap.add_argument("--latency", action="append", help="NAME=report of a quiet latency run")
+    ap.add_argument("--md")
+    ap.add_argument("--svg")
+    args = ap.parse_args()
+    evals = pairs(args.eval)
+    lat = dict(pairs(args.latency))
+    tasks = list(evals[0][1]["tasks"].keys())
+
+    head = "| policy | " + " | ".join(SHORT.get(t, t) for t in tasks) + " | **mean** | server ms/chunk (p50 / p90) | params |"
+    sep = "|" + "---|" * (len(tasks) + 4)
+    rows = [head, sep]
+    for name, r in evals:
+        cells = [f"{100 * r['tasks'][t]['success_rate']:.0f}" for t in tasks]
+        src = lat.get(name, r)
+        srv = [t["server_latency"] for t in src["tasks"].values()]
+        # the summary is the median over tasks of each task's median (and p90)
+        p50 = sorted(s["median_ms"] for s in srv if s["median_ms"] is not None)
+        p90 = sorted(s["p90_ms"] for s in srv if s["p90_ms"] is not None)
+        p50 = p50[len(p50) // 2] if p50 else float("nan")
+        p90 = p90[len(p90) // 2] if p90 else float("nan")
+        params = (r.get("model") or {}).get("params")
+        rows.append(f"| {name} | " + " | ".join(cells) + f" | **{100 * r['mean_success_rate']:.1f}** | "
+                    f"{p50:.3f} / {p90:.3f} | {params if params is not None else '?'} |")
+    eps = evals[0][1]["episodes_per_task"]
+    rows.append("")
+    rows.append(f"Success in percent over {eps} held-out episodes per task (seeds {evals[0][1]['seeds']}), "
+                f"chunks of {evals[0][1]['act_window_size']} executed open loop, temperature "
+                f"{evals[0][1]['temperature']}.")
+    text = "\n".join(rows) + "\n"
+    print(text)
+    if args.md:
+        open(args.md, "w").write(text)
+
+    if args.svg:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import numpy as np
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [3.2, 1]})
+        w = 0.8 / len(evals)
+        x = np.arange(len(tasks) + 1)
+        for i, (name, r) in enumerate(evals):
+            ys = [100 * r["tasks"][t]["success_rate"] for t in tasks] + [100 * r["mean_success_rate"]]
+            a1.bar(x + (i - (len(evals) - 1) / 2) * w, ys, w, label=name)
+        a1.set_xticks(x, [SHORT.get(t, t) for t in tasks] + ["mean"], rotation=35, ha="right")
+        a1.set_ylabel("success (%)")
+        a1.set_ylim(0, 105)
+        a1.set_title(f"MetaWorld MT10, {eps} held-out episodes per task")
+        a1.legend(fontsize=8)
+        meds = []
+        for name, r in evals:
+            src = lat.get(name, r)
+            m = sorted(t["server_latency"]["median_ms"] for t in src["tasks"].values()
+                       if t["server_latency"]["median_ms"] is not None)
+            meds.append(m[len(m) // 2] if m else float("nan"))
+        a2.bar(range(len(evals)), meds, color=[f"C{i}" for i in range(len(evals))])
+        a2.set_yscale("log")
+        a2.set_xticks(range(len(evals)), [n for n, _ in evals], rotation=35, ha="right")
+        a2.set_ylabel("server ms per chunk (median, log)")
+        a2.set_title("latency at the server")
+        fig.tight_layout()
+        fig.savefig(args.svg)
+        print(f"wrote {args.svg}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,102 @@
+#!/usr/bin/env python3
+"""CI smoke test of the MetaWorld path end to end (issue "MetaWorld MT10 benchmark", item 4).
+
+Starts a real `nina serve` on a free port with a small shipped MT10 model, then runs
+tools/metaworld/eval_client.py against it for a few short episodes of one task, and checks that the
+protocol worked: the report has every episode, every request got a [1, 1, T, 4] chunk (the client
+raises otherwise), latencies were recorded, the server reported its timing, and a seeded `reset`
+reproduces the same chunk bit for bit. It asserts no success rate: a few 60-step episodes say nothing
+about a policy's quality.
+
+    python3 tools/metaworld/smoke_test.py --nina target/debug/nina --model models/mt10-mlp.safetensors
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.append(os.path.dirname(HERE))
+import mw_common  # noqa: E402
+from nina_client import NinaClient, NinaError  # noqa: E402
+
+
+def start_server(nina, model, backend):
+    p = subprocess.Popen([nina, "serve", "--model", model, "--backend", backend, "--port", "0"],
+                         stdout=subprocess.PIPE, text=True)
+    line = p.stdout.readline()
+    if "ws://" not in line:
+        p.kill()
+        raise SystemExit(f"nina serve did not start: {line!r}")
+    url = "ws://" + line.split("ws://", 1)[1].split()[0]
+    return p, url
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--nina", default="target/debug/nina")
+    ap.add_argument("--model", default="models/mt10-mlp.safetensors")
+    ap.add_argument("--backend", default="cpu")
+    ap.add_argument("--task", default="reach-v3")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--max-steps", type=int, default=60)
+    args = ap.parse_args()
+
+    server, url = start_server(args.nina, args.model, args.backend)
+    try:
+        with NinaClient(url) as c:
+            meta = c.metadata()
+            cfg, enc = meta["config"], meta["encoder"]
+            assert cfg["action_dim"] == 4 and enc["state_dim"] == 39, meta
+            assert meta.get("backend"), "metadata names no backend"
+            env = mw_common.make_env(args.task, mw_common.EVAL_SEED_BASE)
+            obs, _ = env.reset()
+            env.close()
+            tid = mw_common.mt10_task_ids([args.task])[0]
+            chunks = []
+            for _ in range(2):
+                c.reset(123)
+                chunks.append(c.infer(obs=np.asarray(obs, np.float32), task=tid))
+            assert chunks[0].shape == (1, 1, cfg["act_window_size"], 4), chunks[0].shape
+            assert np.array_equal(chunks[0], chunks[1]), "seeded reset did not reproduce the chunk"
+            assert np.all(np.isfinite(chunks[0])) and np.all(np.abs(chunks[0]) <= 1.0)
+            try:
+                c.infer(obs=np.full(39, np.nan, np.float32), task=tid)
+                raise AssertionError("a NaN observation was accepted")
+            except NinaError as e:
+                assert "obs" in str(e) or "finite" in str(e) or "NaN" in str(e), e
+            # The connection survives the error reply.
+            assert c.infer(obs=np.asarray(obs, np.float32), task=tid).shape == chunks[0].shape
+
+        out = os.path.join(tempfile.mkdtemp(), "smoke.json")
+        t0 = time.time()
+        subprocess.run([sys.executable, os.path.join(HERE, "eval_client.py"), "--url", url, "--tasks", args.task,
+                        "--episodes", str(args.episodes), "--max-steps", str(args.max_steps), "--out", out],
+                       check=True)
+        rep = json.load(open(out))
+        r = rep["tasks"][args.task]
+        assert r["episodes"] == args.episodes, r
+        for e in r["per_episode"]:
+            assert 0 < e["length"] <= args.max_steps and e["requests"] >= 1, e
+        assert r["latency"]["n"] == sum(e["requests"] for e in r["per_episode"]), r["latency"]
+        assert r["server_latency"]["n"] == r["latency"]["n"], "server timing missing from replies"
+        print(f"metaworld smoke test passed: {args.episodes} episodes of {args.task} through {url} "
+              f"({r['latency']['n']} requests, rtt p50 {r['latency']['median_ms']:.2f} ms, "
+              f"{time.time() - t0:.1f} s, backend {rep['backend']})")
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
