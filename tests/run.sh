@@ -25,6 +25,10 @@ cargo fmt --all -- --check
 
 step "cargo test --workspace"
 cargo test --workspace --locked
+# The `nina` binary the integration tests just used (built with the workspace's unified features; a
+# separate `cargo run -p nina-cli` would rebuild the runtime with a different feature set).
+NINA="${CARGO_TARGET_DIR:-target}/debug/nina"
+[ -x "$NINA" ] || { echo "missing $NINA after cargo test"; exit 1; }
 
 step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backend compiles kernels with NVRTC at run time)"
 cargo check -p nina-train --features cuda --locked
@@ -33,7 +37,7 @@ if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -
   step "browser: build the wasm package, drive the page in headless Chromium"
   bash web/build.sh
   parity=$(mktemp --suffix .json)
-  cargo run -q -p nina-cli -- sample --model models/lasa-mlp.safetensors --obs 0.5,-0.3 --task 13 --n 2 \
+  "$NINA" sample --model models/lasa-mlp.safetensors --obs 0.5,-0.3 --task 13 --n 2 \
     --seed 7 --no-clamp --backend cpu --json "$parity" --model-url models/lasa-mlp.safetensors
   port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
   python3 -m http.server "$port" --bind 127.0.0.1 --directory web/www > /dev/null 2>&1 &
@@ -49,8 +53,7 @@ fi
 
 if python3 -c 'import metaworld, msgpack, websockets' 2> /dev/null; then
   step "MetaWorld smoke test: nina serve (shipped mt10-mlp) + tools/metaworld/eval_client.py, 2 episodes of reach-v3"
-  cargo build -q -p nina-cli --locked
-  python3 tools/metaworld/smoke_test.py --nina target/debug/nina --model models/mt10-mlp.safetensors
+  python3 tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors
 else
   echo; echo "== MetaWorld smoke test skipped: python3 packages metaworld, msgpack, websockets missing (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1

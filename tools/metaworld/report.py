@@ -25,7 +25,7 @@ SHORT = {
 def pairs(items):
     out = []
     for it in items or []:
-        name, path = it.split("=", 1)
+        name, path = it.rsplit("=", 1)
         out.append((name, json.load(open(path))))
     return out
 
@@ -59,8 +59,8 @@ def main():
     eps = evals[0][1]["episodes_per_task"]
     rows.append("")
     rows.append(f"Success in percent over {eps} held-out episodes per task (seeds {evals[0][1]['seeds']}), "
-                f"chunks of {evals[0][1]['act_window_size']} executed open loop, temperature "
-                f"{evals[0][1]['temperature']}.")
+                f"chunks of {evals[0][1]['act_window_size']} executed open loop; sampling temperatures: "
+                + ", ".join(f"{n} {r['temperature']}" for n, r in evals) + ".")
     text = "\n".join(rows) + "\n"
     print(text)
     if args.md:
