@@ -178,14 +178,8 @@ impl ObsEncoder {
         }
         let mut out = Vec::new();
         for (i, &task) in tasks.iter().enumerate() {
-            let mut x = self.input(&states[i * sd..(i + 1) * sd], task)?;
-            for (li, l) in self.layers.iter().enumerate() {
-                x = l.apply(&x);
-                if li + 1 < self.layers.len() {
-                    x.iter_mut().for_each(|v| *v = crate::exec::cpu::gelu(*v));
-                }
-            }
-            out.extend_from_slice(&x);
+            let x = self.input(&states[i * sd..(i + 1) * sd], task)?;
+            out.extend_from_slice(&Linear::apply_mlp(&self.layers, &x));
         }
         Ok(out)
     }

@@ -76,6 +76,19 @@ impl Linear {
     pub fn n_params(&self) -> usize {
         self.weight.len() + self.bias.as_ref().map_or(0, Vec::len)
     }
+
+    /// An MLP on one row: the layers in order with exact GELU between them and none after the last
+    /// (the observation encoder and the MSE regression head).
+    pub fn apply_mlp(layers: &[Linear], x: &[f32]) -> Vec<f32> {
+        let mut x = x.to_vec();
+        for (i, l) in layers.iter().enumerate() {
+            x = l.apply(&x);
+            if i + 1 < layers.len() {
+                x.iter_mut().for_each(|v| *v = crate::exec::cpu::gelu(*v));
+            }
+        }
+        x
+    }
 }
 
 /// `nn.LayerNorm(dim)` with affine weight and bias, eps 1e-5.

@@ -12,7 +12,7 @@ use nina_runtime::NinaModel;
 use std::collections::HashMap;
 use std::path::Path;
 
-pub const KIND: &str = "nina.kind";
+pub use nina_runtime::baseline::policy::KIND;
 
 /// The NinA model (for NinA policies) with its card.
 pub fn nina_model<B: Backend>(

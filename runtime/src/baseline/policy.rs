@@ -160,10 +160,7 @@ impl BaselineFile {
     pub fn head_params(&self) -> usize {
         match &self.weights {
             Weights::Flower(w) => w.n_params(),
-            Weights::Mse(l) => l
-                .iter()
-                .map(|l| l.weight.len() + l.bias.as_ref().map_or(0, Vec::len))
-                .sum(),
+            Weights::Mse(l) => l.iter().map(Linear::n_params).sum(),
         }
     }
 
@@ -328,13 +325,7 @@ impl Executor for MseExec {
         let v = self.shape.vlm_dim;
         let mut actions = Vec::with_capacity(z.len());
         for o in 0..n_obs {
-            let mut x = h[o * v..(o + 1) * v].to_vec();
-            for (i, l) in self.layers.iter().enumerate() {
-                x = l.apply(&x);
-                if i < 2 {
-                    x.iter_mut().for_each(|e| *e = crate::exec::cpu::gelu(*e));
-                }
-            }
+            let x = Linear::apply_mlp(&self.layers, &h[o * v..(o + 1) * v]);
             for _ in 0..n_samples {
                 actions.extend_from_slice(&x);
             }
