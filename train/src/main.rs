@@ -63,6 +63,10 @@ struct TrainArgs {
     sigma: f64,
     #[arg(long, default_value_t = 42)]
     seed: u64,
+    /// NinA-Transformer conditioner dropout: attention, residual and head dropouts (the reference
+    /// uses 0.1; with small data and small widths 0 trains better: docs/training.md).
+    #[arg(long, default_value_t = 0.1)]
+    dropout: f64,
     /// Chunk length T.
     #[arg(long, default_value_t = 10)]
     horizon: usize,
@@ -182,6 +186,7 @@ fn card(
         "training": {
             "steps": state.step, "batch": a.batch, "peak_lr": a.lr, "schedule": "tri-stage (0.05, 0.1, 0.85), cosine",
             "optimizer": "AdamW (0.9, 0.95), eps 1e-8", "weight_decay": a.weight_decay, "sigma": a.sigma,
+            "dropout": if arch.kind == Kind::NinaTransformer { Some(state.hyper.dropout) } else { None },
             "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": a.seed,
             "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
         },
@@ -194,6 +199,9 @@ fn card(
 fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
     let data =
         Arc::new(Dataset::open(&a.data).with_context(|| format!("loading {}", a.data.display()))?);
+    if !(0.0..1.0).contains(&a.dropout) {
+        bail!("--dropout must be in [0, 1), got {}", a.dropout);
+    }
     let ckpt = nina_train::trainer::run_dir(&a.out);
     let mut t = if a.resume {
         let t = Trainer::<B>::resume(&ckpt, data.clone(), device.clone())?;
@@ -221,6 +229,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             sigma: a.sigma,
             seed: a.seed,
             checkpoint_every: a.checkpoint_every,
+            dropout: a.dropout,
         };
         Trainer::<B>::new(
             arch,

@@ -157,14 +157,19 @@ pub enum Policy<B: Backend> {
 
 impl<B: Backend> Policy<B> {
     /// Fresh weights with the reference's initialisation, seeded.
-    pub fn init(arch: &Arch, seed: u64, device: &B::Device) -> anyhow::Result<Self> {
+    /// `dropout` applies to the NinA-Transformer conditioner only (see `Hyper::dropout`).
+    pub fn init(arch: &Arch, seed: u64, dropout: f64, device: &B::Device) -> anyhow::Result<Self> {
         let enc = ObsEncoder::random(arch.encoder.clone(), arch.vlm_dim, seed ^ 0x5eed)?;
         Ok(match arch.kind {
             Kind::NinaMlp | Kind::NinaTransformer => {
                 let mut m = NinaModel::random(arch.flow_config(), seed)?;
                 m.encoder = Some(enc);
                 let dropout = if arch.kind == Kind::NinaTransformer {
-                    TransDropout::REFERENCE
+                    TransDropout {
+                        attn: dropout,
+                        resid: dropout,
+                        mlp: dropout,
+                    }
                 } else {
                     TransDropout::NONE
                 };

@@ -31,6 +31,14 @@ pub struct Hyper {
     pub sigma: f64,
     pub seed: u64,
     pub checkpoint_every: usize,
+    /// NinA-Transformer conditioner dropout (attention, residual and head dropouts alike; the
+    /// reference uses 0.1). Other kinds have none. Runs saved before this field default to 0.1.
+    #[serde(default = "reference_dropout")]
+    pub dropout: f64,
+}
+
+fn reference_dropout() -> f64 {
+    nina_runtime::flow::TransDropout::REFERENCE.attn
 }
 
 impl Default for Hyper {
@@ -43,6 +51,7 @@ impl Default for Hyper {
             sigma: 0.03,
             seed: 42,
             checkpoint_every: 1_000,
+            dropout: reference_dropout(),
         }
     }
 }
@@ -87,7 +96,7 @@ impl<B: AutodiffBackend> Trainer<B> {
         data_path: &str,
         device: B::Device,
     ) -> Result<Self> {
-        let model = Policy::<B>::init(&arch, hyper.seed, &device)?;
+        let model = Policy::<B>::init(&arch, hyper.seed, hyper.dropout, &device)?;
         let (decay_ids, nodecay_ids, _) = groups::<B, _>(&model);
         let adam = |wd: f64| {
             AdamWConfig::new()
@@ -310,4 +319,24 @@ impl<B: AutodiffBackend> Trainer<B> {
 /// The directory layout of a run.
 pub fn run_dir(out: &Path) -> PathBuf {
     out.join("checkpoint")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Hyper;
+
+    /// A run saved before `dropout` existed resumes with the reference's dropout, which it trained
+    /// with; a new one keeps what it was given.
+    #[test]
+    fn runs_saved_without_dropout_resume_with_the_reference_value() {
+        let old = r#"{"steps":10,"batch":8,"lr":0.001,"weight_decay":0.05,"sigma":0.03,"seed":1,"checkpoint_every":5}"#;
+        let h: Hyper = serde_json::from_str(old).expect("old state.json");
+        assert_eq!(h.dropout, 0.1);
+        let new = Hyper {
+            dropout: 0.0,
+            ..Hyper::default()
+        };
+        let back: Hyper = serde_json::from_str(&serde_json::to_string(&new).unwrap()).unwrap();
+        assert_eq!(back.dropout, 0.0);
+    }
 }

@@ -6,6 +6,7 @@
 //! matrix-vector work; elsewhere (wasm32, other CPUs) an auto-vectorised axpy form.
 
 use super::fastmath::madd;
+use super::team::Team;
 
 /// Output widths are padded to this in the weight layout.
 pub const PAD: usize = 16;
@@ -23,36 +24,68 @@ pub struct Weights<'a> {
     pub out: usize,
 }
 
-/// The portable form (any target; auto-vectorised, e.g. to simd128 on wasm32): axpy over output
-/// rows, row tiles of 8 so each weight row is loaded once per tile.
-#[inline(always)]
-fn gemm_axpy<const FMA: bool>(
-    x: &[f32],
+/// One product's operands as raw pointers, so that two threads can each compute a disjoint range of
+/// output columns of the same `y` (`super::team`). Built only by `gemm_on` after its bounds checks.
+#[derive(Clone, Copy)]
+pub(crate) struct RawGemm {
+    x: *const f32,
     xs: usize,
     rows: usize,
-    m: Weights,
-    bias: Option<&[f32]>,
-    y: &mut [f32],
+    w: *const f32,
+    ws: usize,
+    inp: usize,
+    out: usize,
+    /// Null: no bias.
+    bias: *const f32,
+    y: *mut f32,
     ys: usize,
     accumulate: bool,
-) {
-    let out = m.out;
+}
+
+// SAFETY: a RawGemm is only handed to the team's helper while the thread that built it waits for the
+// helper to finish (`Team::split`), and the two threads write disjoint column ranges of `y`.
+unsafe impl Send for RawGemm {}
+
+impl RawGemm {
+    /// Multiply-adds of the whole product (what decides whether splitting it pays).
+    fn macs(&self) -> usize {
+        self.rows * self.inp * self.ws
+    }
+}
+
+/// The portable form (any target; auto-vectorised, e.g. to simd128 on wasm32): axpy over output
+/// rows, row tiles of 8 so each weight row is loaded once per tile; output columns `c0..c1`.
+///
+/// # Safety
+/// `g` was built by `gemm_on` (pointers valid for its extents), `c0 <= c1 <= ws`, and no other
+/// thread touches columns `c0..c1` of `y` meanwhile.
+#[inline(always)]
+unsafe fn axpy_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
+    use std::slice::{from_raw_parts, from_raw_parts_mut};
+    let c1 = c1.min(g.out);
+    if c0 >= c1 {
+        return;
+    }
+    let n = c1 - c0;
     let mut r0 = 0;
-    while r0 < rows {
-        let r1 = (r0 + 8).min(rows);
-        if !accumulate {
+    while r0 < g.rows {
+        let r1 = (r0 + 8).min(g.rows);
+        if !g.accumulate {
             for r in r0..r1 {
-                match bias {
-                    Some(b) => y[r * ys..r * ys + out].copy_from_slice(&b[..out]),
-                    None => y[r * ys..r * ys + out].fill(0.0),
+                let y = from_raw_parts_mut(g.y.add(r * g.ys + c0), n);
+                if g.bias.is_null() {
+                    y.fill(0.0);
+                } else {
+                    y.copy_from_slice(from_raw_parts(g.bias.add(c0), n));
                 }
             }
         }
-        for i in 0..m.inp {
-            let w = &m.w[i * m.ws..i * m.ws + out];
+        for i in 0..g.inp {
+            let w = from_raw_parts(g.w.add(i * g.ws + c0), n);
             for r in r0..r1 {
-                let xi = x[r * xs + i];
-                for (yo, wo) in y[r * ys..r * ys + out].iter_mut().zip(w) {
+                let xi = *g.x.add(r * g.xs + i);
+                let y = from_raw_parts_mut(g.y.add(r * g.ys + c0), n);
+                for (yo, wo) in y.iter_mut().zip(w) {
                     *yo = madd::<FMA>(xi, *wo, *yo);
                 }
             }
@@ -64,7 +97,7 @@ fn gemm_axpy<const FMA: bool>(
 /// AVX2 + FMA register-blocked tiles (x86_64; called only when the CPU has both).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::Weights;
+    use super::RawGemm;
     use std::arch::x86_64::*;
 
     /// Loads 8 accumulators' initial values: y (accumulate), the bias, or zero.
@@ -95,43 +128,32 @@ mod avx2 {
     /// Rows r0..r0+R (R <= 4), outputs o0..o0+8*V (V <= 8, R * V <= 8 accumulator registers used
     /// per group of 8 lanes).
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn tile<const R: usize, const V: usize>(
-        x: &[f32],
-        xs: usize,
-        r0: usize,
-        m: Weights,
-        o0: usize,
-        bias: Option<&[f32]>,
-        y: &mut [f32],
-        ys: usize,
-        accumulate: bool,
-    ) {
-        debug_assert!(o0 + 8 * V <= m.ws && (r0 + R - 1) * xs + m.inp <= x.len());
+    pub unsafe fn tile<const R: usize, const V: usize>(g: &RawGemm, r0: usize, o0: usize) {
+        debug_assert!(o0 + 8 * V <= g.ws && r0 + R <= g.rows);
         let mut acc = [[_mm256_setzero_ps(); V]; R];
         for (r, row) in acc.iter_mut().enumerate() {
             for (v, a) in row.iter_mut().enumerate() {
                 let o = o0 + 8 * v;
-                let n = m.out.saturating_sub(o).min(8);
-                let src = if accumulate {
-                    Some(y.as_ptr().add((r0 + r) * ys + o))
+                let n = g.out.saturating_sub(o).min(8);
+                let src = if g.accumulate {
+                    Some(g.y.add((r0 + r) * g.ys + o) as *const f32)
+                } else if g.bias.is_null() {
+                    None
                 } else {
-                    bias.map(|b| b.as_ptr().add(o))
+                    Some(g.bias.add(o))
                 };
                 // The bias has ws entries, so a full load is always in bounds.
-                *a = init(src, if accumulate { n } else { 8 });
+                *a = init(src, if g.accumulate { n } else { 8 });
             }
         }
-        let w = m.w.as_ptr();
-        let xp = x.as_ptr();
-        for i in 0..m.inp {
-            let wr = w.add(i * m.ws + o0);
+        for i in 0..g.inp {
+            let wr = g.w.add(i * g.ws + o0);
             let mut wv = [_mm256_setzero_ps(); V];
             for (v, slot) in wv.iter_mut().enumerate() {
                 *slot = _mm256_loadu_ps(wr.add(8 * v));
             }
             for (r, row) in acc.iter_mut().enumerate() {
-                let a = _mm256_set1_ps(*xp.add((r0 + r) * xs + i));
+                let a = _mm256_set1_ps(*g.x.add((r0 + r) * g.xs + i));
                 for (v, slot) in row.iter_mut().enumerate() {
                     *slot = _mm256_fmadd_ps(a, wv[v], *slot);
                 }
@@ -141,20 +163,61 @@ mod avx2 {
             for (v, a) in row.iter().enumerate() {
                 let o = o0 + 8 * v;
                 store(
-                    y.as_mut_ptr().add((r0 + r) * ys + o),
+                    g.y.add((r0 + r) * g.ys + o),
                     *a,
-                    m.out.saturating_sub(o).min(8),
+                    g.out.saturating_sub(o).min(8),
                 );
             }
         }
     }
 }
 
+/// Output columns `c0..c1` (multiples of `PAD`, `c1 <= ws`) of the product described by `g`.
+///
+/// # Safety
+/// As `axpy_cols`; with `FMA` the CPU has AVX2 and FMA.
+#[inline(always)]
+pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if FMA {
+        let end = c1.min(g.out);
+        let mut r0 = 0;
+        while r0 + 4 <= g.rows {
+            let mut o0 = c0;
+            while o0 < end {
+                avx2::tile::<4, 2>(g, r0, o0);
+                o0 += 16;
+            }
+            r0 += 4;
+        }
+        while r0 < g.rows {
+            let mut o0 = c0;
+            while o0 + 64 <= c1 {
+                avx2::tile::<1, 8>(g, r0, o0);
+                o0 += 64;
+            }
+            while o0 < end {
+                avx2::tile::<1, 2>(g, r0, o0);
+                o0 += 16;
+            }
+            r0 += 1;
+        }
+        return;
+    }
+    axpy_cols::<FMA>(g, c0, c1)
+}
+
+/// Products at least this large (multiply-adds) are split across the team's two threads; below it
+/// the hand-off costs more than half the product (docs/performance.md).
+pub(crate) const SPLIT_MACS: usize = 64 * 1024;
+
 /// y[r, 0..out] = bias + x[r, 0..inp] W (or += x W when `accumulate`), rows at strides xs / ys.
-/// `bias`, when given, has `ws` entries.
+/// `bias`, when given, has `ws` entries. With a team, large products are split by output columns
+/// between this thread and the team's helper.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-pub fn gemm<const FMA: bool>(
+pub fn gemm_on<const FMA: bool>(
+    team: Option<&Team>,
     x: &[f32],
     xs: usize,
     rows: usize,
@@ -168,36 +231,34 @@ pub fn gemm<const FMA: bool>(
     assert!(
         rows == 0 || ((rows - 1) * xs + m.inp <= x.len() && (rows - 1) * ys + m.out <= y.len())
     );
-    #[cfg(target_arch = "x86_64")]
-    if FMA {
-        // SAFETY: FMA = true is only instantiated inside CpuExec::run_avx2_fma, entered after
-        // detecting AVX2 and FMA; the asserts above bound every pointer the tiles touch.
-        unsafe {
-            let mut r0 = 0;
-            while r0 + 4 <= rows {
-                let mut o0 = 0;
-                while o0 < m.out {
-                    avx2::tile::<4, 2>(x, xs, r0, m, o0, bias, y, ys, accumulate);
-                    o0 += 16;
-                }
-                r0 += 4;
-            }
-            while r0 < rows {
-                let mut o0 = 0;
-                while o0 + 64 <= m.ws {
-                    avx2::tile::<1, 8>(x, xs, r0, m, o0, bias, y, ys, accumulate);
-                    o0 += 64;
-                }
-                while o0 < m.out {
-                    avx2::tile::<1, 2>(x, xs, r0, m, o0, bias, y, ys, accumulate);
-                    o0 += 16;
-                }
-                r0 += 1;
-            }
+    assert!(bias.is_none_or(|b| b.len() >= m.ws));
+    let g = RawGemm {
+        x: x.as_ptr(),
+        xs,
+        rows,
+        w: m.w.as_ptr(),
+        ws: m.ws,
+        inp: m.inp,
+        out: m.out,
+        bias: bias.map_or(std::ptr::null(), |b| b.as_ptr()),
+        y: y.as_mut_ptr(),
+        ys,
+        accumulate,
+    };
+    // Split point: half the columns, on a 64-column boundary (the one-row tile's width) when the
+    // product is wide enough, else on a PAD boundary.
+    let unit = if m.ws >= 256 { 64 } else { PAD };
+    let mid = (m.ws / 2).div_ceil(unit) * unit;
+    match team {
+        Some(t) if g.macs() >= SPLIT_MACS && mid < m.out => {
+            // SAFETY: the asserts above bound every pointer for columns 0..ws; this thread computes
+            // 0..mid and the helper mid..ws, disjoint; `split` returns only after the helper is done.
+            // FMA = true is only instantiated inside CpuExec's AVX2/FMA entry points.
+            unsafe { t.split(g, mid, m.ws, || run_cols::<FMA>(&g, 0, mid)) }
         }
-        return;
+        // SAFETY: as above, all columns on this thread.
+        _ => unsafe { run_cols::<FMA>(&g, 0, m.ws) },
     }
-    gemm_axpy::<FMA>(x, xs, rows, m, bias, y, ys, accumulate);
 }
 
 #[cfg(test)]
@@ -235,15 +296,15 @@ mod tests {
                 out,
             };
             let mut y = vec![0.0f32; rows * out];
-            gemm::<false>(&x, inp, rows, m, Some(&bias), &mut y, out, false);
+            gemm_on::<false>(None, &x, inp, rows, m, Some(&bias), &mut y, out, false);
             let mut y2 = y.clone();
-            gemm::<false>(&x, inp, rows, m, None, &mut y2, out, true);
+            gemm_on::<false>(None, &x, inp, rows, m, None, &mut y2, out, true);
             #[cfg(target_arch = "x86_64")]
             if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                 let mut yf = vec![0.0f32; rows * out];
-                gemm::<true>(&x, inp, rows, m, Some(&bias), &mut yf, out, false);
+                gemm_on::<true>(None, &x, inp, rows, m, Some(&bias), &mut yf, out, false);
                 let mut yf2 = yf.clone();
-                gemm::<true>(&x, inp, rows, m, None, &mut yf2, out, true);
+                gemm_on::<true>(None, &x, inp, rows, m, None, &mut yf2, out, true);
                 for (a, b) in yf.iter().zip(&y).chain(yf2.iter().zip(&y2)) {
                     assert!(
                         (a - b).abs() < 1e-4 * b.abs().max(1.0),
@@ -268,6 +329,65 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// Products split between two threads (`Team`) equal the one-thread product exactly (the same
+    /// tiles run on each column), for shapes above the split threshold with ragged widths, one and
+    /// several rows, with a bias and accumulating.
+    #[test]
+    fn a_team_split_matches_one_thread_exactly() {
+        let fma = cfg!(target_arch = "x86_64")
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma");
+        for &(rows, inp, out) in &[(1, 256, 1000), (5, 256, 768), (5, 256, 70), (3, 300, 130)] {
+            let ws = padded(out);
+            let x: Vec<f32> = (0..rows * inp)
+                .map(|i| ((i * 29 % 31) as f32 - 15.0) / 9.0)
+                .collect();
+            let mut w = vec![0.0f32; inp * ws];
+            for i in 0..inp {
+                for o in 0..out {
+                    w[i * ws + o] = ((i * 11 + o * 5) % 23) as f32 / 23.0 - 0.5;
+                }
+            }
+            let bias: Vec<f32> = (0..ws)
+                .map(|o| if o < out { 0.1 * o as f32 } else { 0.0 })
+                .collect();
+            let m = Weights {
+                w: &w,
+                ws,
+                inp,
+                out,
+            };
+            assert!(
+                rows * inp * ws >= SPLIT_MACS,
+                "shape below the split threshold"
+            );
+            let one = |acc: bool, y: &mut Vec<f32>| {
+                if fma {
+                    gemm_on::<true>(None, &x, inp, rows, m, Some(&bias), y, out, acc)
+                } else {
+                    gemm_on::<false>(None, &x, inp, rows, m, Some(&bias), y, out, acc)
+                }
+            };
+            let mut want = vec![0.5f32; rows * out];
+            one(false, &mut want);
+            one(true, &mut want);
+            let helper = super::super::team::Helper::spawn(fma).expect("a helper thread");
+            let mut got = vec![0.5f32; rows * out];
+            {
+                let session = helper.session();
+                let t = session.team();
+                for acc in [false, true] {
+                    if fma {
+                        gemm_on::<true>(Some(t), &x, inp, rows, m, Some(&bias), &mut got, out, acc)
+                    } else {
+                        gemm_on::<false>(Some(t), &x, inp, rows, m, Some(&bias), &mut got, out, acc)
+                    }
+                }
+            }
+            assert_eq!(got, want, "({rows},{inp},{out})");
         }
     }
 }

@@ -3,6 +3,7 @@
 
 use super::fastmath;
 use super::gemm::{self, Weights};
+use super::team::Team;
 use crate::model::{LayerNorm, Linear, LN_EPS};
 
 /// y = x W^T + b with W stored transposed and padded: `wt` is [inp][ws], `ws` = `out` rounded up to
@@ -114,20 +115,46 @@ impl Dense {
         y: &mut [f32],
         ys: usize,
     ) {
-        gemm::gemm::<FMA>(x, xs, rows, self.weights(), Some(&self.b), y, ys, false);
+        self.apply_on::<FMA>(None, x, xs, rows, y, ys)
     }
 
-    /// y[r] += x[r] W^T (no bias), for accumulating into a residual stream.
+    /// `apply`, split across `team` when the product is large.
     #[inline(always)]
-    pub fn apply_acc<const FMA: bool>(
+    pub fn apply_on<const FMA: bool>(
         &self,
+        team: Option<&Team>,
         x: &[f32],
         xs: usize,
         rows: usize,
         y: &mut [f32],
         ys: usize,
     ) {
-        gemm::gemm::<FMA>(x, xs, rows, self.weights(), None, y, ys, true);
+        gemm::gemm_on::<FMA>(
+            team,
+            x,
+            xs,
+            rows,
+            self.weights(),
+            Some(&self.b),
+            y,
+            ys,
+            false,
+        );
+    }
+
+    /// y[r] += x[r] W^T (no bias), for accumulating into a residual stream; split across `team`
+    /// when the product is large.
+    #[inline(always)]
+    pub fn apply_acc_on<const FMA: bool>(
+        &self,
+        team: Option<&Team>,
+        x: &[f32],
+        xs: usize,
+        rows: usize,
+        y: &mut [f32],
+        ys: usize,
+    ) {
+        gemm::gemm_on::<FMA>(team, x, xs, rows, self.weights(), None, y, ys, true);
     }
 }
 

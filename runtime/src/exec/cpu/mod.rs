@@ -7,6 +7,7 @@ pub mod fastmath;
 mod gemm;
 mod kernels;
 mod mlp;
+mod team;
 mod trans;
 
 pub use kernels::gelu;
@@ -17,6 +18,7 @@ use crate::config::{Backbone, FlowConfig};
 use crate::error::Result;
 use crate::model::{NinaModel, Plu};
 use kernels::Dense;
+use team::{Helper, Team};
 
 /// A PLU layer's matrices in f32, computed once in f64.
 pub(crate) struct PluCpu {
@@ -84,13 +86,32 @@ struct Plan {
 impl Plan {
     /// The per-observation context for every step, [K, ctx_len], into `ctx`.
     #[inline(always)]
-    fn context<const FMA: bool>(&self, h: &[f32], c: &mut Vec<f32>, ctx: &mut Vec<f32>) {
+    fn context<const FMA: bool>(
+        &self,
+        h: &[f32],
+        c: &mut Vec<f32>,
+        ctx: &mut Vec<f32>,
+        team: Option<&Team>,
+    ) {
         kernels::ensure(c, self.cond_proj.out);
         kernels::ensure(ctx, self.nctx);
         self.cond_proj
-            .apply::<FMA>(h, h.len(), 1, c, self.cond_proj.out);
+            .apply_on::<FMA>(team, h, h.len(), 1, c, self.cond_proj.out);
         self.context
-            .apply::<FMA>(c, self.cond_proj.out, 1, ctx, self.nctx);
+            .apply_on::<FMA>(team, c, self.cond_proj.out, 1, ctx, self.nctx);
+    }
+
+    /// The largest product of a one-sample call (multiply-adds): whether a second thread can help
+    /// at batch 1.
+    fn largest_product(&self) -> usize {
+        let ctx = (self.cond_proj.inp * self.cond_proj.ws).max(self.context.inp * self.context.ws);
+        match &self.steps {
+            Steps::Mlp(_) => ctx,
+            Steps::Trans(steps) => steps
+                .iter()
+                .map(|s| s.largest_product())
+                .fold(ctx, usize::max),
+        }
     }
 
     /// Every step, in the direction asked, on `rows` rows of `x`; log-dets accumulate into `ld`.
@@ -103,6 +124,7 @@ impl Plan {
         ctx: &[f32],
         sc: &mut Scratch,
         inverse: bool,
+        team: Option<&Team>,
     ) {
         let (f, n) = (self.cfg.flat_dim(), self.ctx_len);
         match &self.steps {
@@ -120,11 +142,11 @@ impl Plan {
             Steps::Trans(steps) => {
                 if inverse {
                     for (k, s) in steps.iter().enumerate().rev() {
-                        s.inverse::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc);
+                        s.inverse::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc, team);
                     }
                 } else {
                     for (k, s) in steps.iter().enumerate() {
-                        s.forward::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc);
+                        s.forward::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc, team);
                     }
                 }
             }
@@ -142,25 +164,64 @@ struct Worker {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn context_fma(plan: &Plan, h: &[f32], c: &mut Vec<f32>, ctx: &mut Vec<f32>) {
-    plan.context::<true>(h, c, ctx)
+unsafe fn context_fma(
+    plan: &Plan,
+    h: &[f32],
+    c: &mut Vec<f32>,
+    ctx: &mut Vec<f32>,
+    team: Option<&Team>,
+) {
+    plan.context::<true>(h, c, ctx, team)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn flow_fma(plan: &Plan, w: &mut Worker, rows: usize, ctx: &[f32], inverse: bool) {
-    plan.flow::<true>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse)
+unsafe fn flow_fma(
+    plan: &Plan,
+    w: &mut Worker,
+    rows: usize,
+    ctx: &[f32],
+    inverse: bool,
+    team: Option<&Team>,
+) {
+    plan.flow::<true>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse, team)
 }
 
 /// Runs one worker's rows on the best instruction set available.
-fn flow(plan: &Plan, w: &mut Worker, rows: usize, ctx: &[f32], inverse: bool, fma: bool) {
+fn flow(
+    plan: &Plan,
+    w: &mut Worker,
+    rows: usize,
+    ctx: &[f32],
+    inverse: bool,
+    fma: bool,
+    team: Option<&Team>,
+) {
     #[cfg(target_arch = "x86_64")]
     if fma {
         // SAFETY: `fma` is true only when the CPU reported AVX2 and FMA.
-        return unsafe { flow_fma(plan, w, rows, ctx, inverse) };
+        return unsafe { flow_fma(plan, w, rows, ctx, inverse, team) };
     }
     let _ = fma;
-    plan.flow::<false>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse)
+    plan.flow::<false>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse, team)
+}
+
+/// The context for one observation on the best instruction set available.
+fn context(
+    plan: &Plan,
+    h: &[f32],
+    c: &mut Vec<f32>,
+    ctx: &mut Vec<f32>,
+    fma: bool,
+    team: Option<&Team>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if fma {
+        // SAFETY: `fma` is true only when the CPU reported AVX2 and FMA.
+        return unsafe { context_fma(plan, h, c, ctx, team) };
+    }
+    let _ = fma;
+    plan.context::<false>(h, c, ctx, team)
 }
 
 /// Rows per observation from which the samples are split across threads (below it, spawning costs
@@ -177,6 +238,11 @@ pub struct CpuExec {
     info: BackendInfo,
     /// AVX2 + FMA available (x86_64), detected at construction.
     fma: bool,
+    /// A one-sample call has products large enough for a second thread to help (`team`).
+    pair: bool,
+    /// The thread that takes half of each large product when the samples cannot be split (started
+    /// on the first such call).
+    helper: Option<Helper>,
 }
 
 impl CpuExec {
@@ -208,7 +274,10 @@ impl CpuExec {
             cfg,
             steps,
         };
+        let pair = plan.largest_product() >= gemm::SPLIT_MACS;
         CpuExec {
+            pair,
+            helper: None,
             plan,
             workers: Vec::new(),
             c: Vec::new(),
@@ -235,15 +304,6 @@ impl CpuExec {
         self.threads
     }
 
-    fn context(&mut self, h: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if self.fma {
-            // SAFETY: `fma` is true only when the CPU reported AVX2 and FMA.
-            return unsafe { context_fma(&self.plan, h, &mut self.c, &mut self.ctx) };
-        }
-        self.plan.context::<false>(h, &mut self.c, &mut self.ctx)
-    }
-
     fn run(
         &mut self,
         h: &[f32],
@@ -252,14 +312,47 @@ impl CpuExec {
         n_samples: usize,
         inverse: bool,
     ) -> (Vec<f32>, Vec<f32>) {
-        let f = self.plan.cfg.flat_dim();
-        let v = self.plan.cfg.vlm_dim;
-        let rows = n_samples;
-        let parts = if rows >= PAR_MIN_ROWS {
-            self.threads.min(rows / 4).max(1)
+        let parts = if n_samples >= PAR_MIN_ROWS {
+            self.threads.min(n_samples / 4).max(1)
         } else {
             1
         };
+        if parts == 1 && self.threads >= 2 && self.pair && self.helper.is_none() {
+            self.helper = Helper::spawn(self.fma);
+        }
+        match self.helper.take() {
+            // Too few samples to split: split the large products instead (`team`).
+            Some(helper) if parts == 1 && self.threads >= 2 => {
+                let out = {
+                    let session = helper.session();
+                    self.run_parts(h, n_obs, input, n_samples, inverse, 1, Some(session.team()))
+                };
+                self.helper = Some(helper);
+                out
+            }
+            helper => {
+                self.helper = helper;
+                self.run_parts(h, n_obs, input, n_samples, inverse, parts, None)
+            }
+        }
+    }
+
+    /// `run` with the samples split into `parts` workers (one per thread), or on one worker with
+    /// a team.
+    #[allow(clippy::too_many_arguments)]
+    fn run_parts(
+        &mut self,
+        h: &[f32],
+        n_obs: usize,
+        input: &[f32],
+        n_samples: usize,
+        inverse: bool,
+        parts: usize,
+        team: Option<&Team>,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let f = self.plan.cfg.flat_dim();
+        let v = self.plan.cfg.vlm_dim;
+        let rows = n_samples;
         if self.workers.len() < parts {
             self.workers.resize_with(parts, Worker::default);
         }
@@ -267,7 +360,14 @@ impl CpuExec {
         let mut out = vec![0.0f32; n_obs * rows * f];
         let mut lp = vec![0.0f32; n_obs * rows];
         for o in 0..n_obs {
-            self.context(&h[o * v..(o + 1) * v]);
+            context(
+                &self.plan,
+                &h[o * v..(o + 1) * v],
+                &mut self.c,
+                &mut self.ctx,
+                self.fma,
+                team,
+            );
             let obs_in = &input[o * rows * f..(o + 1) * rows * f];
             for (p, w) in self.workers[..parts].iter_mut().enumerate() {
                 let (r0, r1) = (p * chunk, ((p + 1) * chunk).min(rows));
@@ -280,14 +380,14 @@ impl CpuExec {
             let n_rows = |p: usize| ((p + 1) * chunk).min(rows).saturating_sub(p * chunk);
             let (first, rest) = self.workers[..parts].split_at_mut(1);
             if rest.is_empty() {
-                flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma);
+                flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma, team);
             } else {
                 std::thread::scope(|s| {
                     for (i, w) in rest.iter_mut().enumerate() {
                         let r = n_rows(i + 1);
-                        s.spawn(move || flow(plan, w, r, ctx, inverse, fma));
+                        s.spawn(move || flow(plan, w, r, ctx, inverse, fma, None));
                     }
-                    flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma);
+                    flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma, None);
                 });
             }
             for (p, w) in self.workers[..parts].iter().enumerate() {

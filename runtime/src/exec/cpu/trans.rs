@@ -6,6 +6,7 @@
 
 use super::fastmath::{exp_unit, madd};
 use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm};
+use super::team::Team;
 use super::{PluCpu, Scratch};
 use crate::config::FlowConfig;
 use crate::model::{Coupling, FlowStep};
@@ -73,6 +74,15 @@ impl TransStep {
         }
     }
 
+    /// The largest product of a one-sample call (multiply-adds).
+    pub(super) fn largest_product(&self) -> usize {
+        let n = self.half_tokens;
+        self.subs
+            .iter()
+            .map(|s| n * s.qkv.inp * s.qkv.ws)
+            .fold(n * self.heads0.inp * self.heads0.ws, usize::max)
+    }
+
     /// Self-attention over each sample's `n` tokens: qkv [rows*n, 3h] -> att [rows*n, h].
     #[inline(always)]
     fn attention<const FMA: bool>(
@@ -132,6 +142,7 @@ impl TransStep {
         samples: usize,
         ctx: &[f32],
         sc: &mut Scratch,
+        team: Option<&Team>,
     ) {
         let (h, n, d) = (self.h, self.half_tokens, self.d);
         let m = samples * n;
@@ -144,14 +155,15 @@ impl TransStep {
         for r in 0..samples {
             sc.x1[r * n * d..(r + 1) * n * d].copy_from_slice(&x[r * fdim..r * fdim + n * d]);
         }
-        self.input_proj.apply::<FMA>(&sc.x1, d, m, &mut sc.e, h);
+        self.input_proj
+            .apply_on::<FMA>(team, &sc.x1, d, m, &mut sc.e, h);
         for (j, sb) in self.subs.iter().enumerate() {
             sb.n1.apply_to(&sc.e, &mut sc.a, h, m);
-            sb.qkv.apply::<FMA>(&sc.a, h, m, &mut sc.b, 3 * h);
+            sb.qkv.apply_on::<FMA>(team, &sc.a, h, m, &mut sc.b, 3 * h);
             self.attention::<FMA>(&sc.b, &mut sc.a, samples, &mut sc.scores);
             // e += out_proj(att) + cross-attention bias, accumulated in place.
             let bias = &ctx[j * h..(j + 1) * h];
-            sb.out.apply_acc::<FMA>(&sc.a, h, m, &mut sc.e, h);
+            sb.out.apply_acc_on::<FMA>(team, &sc.a, h, m, &mut sc.e, h);
             for r in 0..m {
                 for ((ev, bv), ob) in sc.e[r * h..(r + 1) * h].iter_mut().zip(bias).zip(&sb.out.b) {
                     *ev += bv + ob;
@@ -159,11 +171,13 @@ impl TransStep {
             }
         }
         self.norm3.apply(&mut sc.e, h, m);
-        self.heads0.apply::<FMA>(&sc.e, h, m, &mut sc.a, 4 * h);
+        self.heads0
+            .apply_on::<FMA>(team, &sc.e, h, m, &mut sc.a, 4 * h);
         gelu_rows::<FMA>(&mut sc.a, 4 * h, m, 4 * h);
-        self.mult3.apply::<FMA>(&sc.a, 4 * h, m, &mut sc.s, d);
+        self.mult3
+            .apply_on::<FMA>(team, &sc.a, 4 * h, m, &mut sc.s, d);
         self.shift3
-            .apply::<FMA>(&sc.a[2 * h..], 4 * h, m, &mut sc.t, d);
+            .apply_on::<FMA>(team, &sc.a[2 * h..], 4 * h, m, &mut sc.t, d);
         tanh_all::<FMA>(&mut sc.s[..m * d]);
     }
 
@@ -203,13 +217,14 @@ impl TransStep {
         ctx: &[f32],
         ld: &mut [f64],
         sc: &mut Scratch,
+        team: Option<&Team>,
     ) {
         ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
         if let Some(p) = &self.plu {
             matvec_rows::<FMA>(x, &mut sc.tmp, &p.w_inv, fdim, rows);
         }
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team);
         self.couple::<FMA>(x, fdim, rows, ld, sc, true);
         permute_rows(x, &mut sc.tmp, &self.inv_perm, self.d, rows);
     }
@@ -223,11 +238,12 @@ impl TransStep {
         ctx: &[f32],
         ld: &mut [f64],
         sc: &mut Scratch,
+        team: Option<&Team>,
     ) {
         ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
         permute_rows(x, &mut sc.tmp, &self.perm, self.d, rows);
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team);
         self.couple::<FMA>(x, fdim, rows, ld, sc, false);
         if let Some(p) = &self.plu {
             matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);
