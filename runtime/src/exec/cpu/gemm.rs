@@ -265,6 +265,24 @@ pub fn gemm_on<const FMA: bool>(
 mod tests {
     use super::*;
 
+    /// Deterministic x [rows, inp], padded W [inp, ws] and bias [ws] for a shape; returns ws too.
+    fn operands(rows: usize, inp: usize, out: usize) -> (usize, Vec<f32>, Vec<f32>, Vec<f32>) {
+        let ws = padded(out);
+        let x = (0..rows * inp)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let mut w = vec![0.0f32; inp * ws];
+        for i in 0..inp {
+            for o in 0..out {
+                w[i * ws + o] = ((i * 13 + o * 7) % 19) as f32 / 19.0 - 0.5;
+            }
+        }
+        let bias = (0..ws)
+            .map(|o| if o < out { o as f32 / 10.0 } else { 0.0 })
+            .collect();
+        (ws, x, w, bias)
+    }
+
     #[test]
     fn gemm_matches_the_naive_product_for_every_tail() {
         for &(rows, inp, out) in &[
@@ -276,19 +294,7 @@ mod tests {
             (9, 256, 768),
             (64, 64, 35),
         ] {
-            let ws = padded(out);
-            let x: Vec<f32> = (0..rows * inp)
-                .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
-                .collect();
-            let mut w = vec![0.0f32; inp * ws];
-            for i in 0..inp {
-                for o in 0..out {
-                    w[i * ws + o] = ((i * 13 + o * 7) % 19) as f32 / 19.0 - 0.5;
-                }
-            }
-            let bias: Vec<f32> = (0..ws)
-                .map(|o| if o < out { o as f32 / 10.0 } else { 0.0 })
-                .collect();
+            let (ws, x, w, bias) = operands(rows, inp, out);
             let m = Weights {
                 w: &w,
                 ws,
@@ -341,19 +347,7 @@ mod tests {
             && std::is_x86_feature_detected!("avx2")
             && std::is_x86_feature_detected!("fma");
         for &(rows, inp, out) in &[(1, 256, 1000), (5, 256, 768), (5, 256, 70), (3, 300, 130)] {
-            let ws = padded(out);
-            let x: Vec<f32> = (0..rows * inp)
-                .map(|i| ((i * 29 % 31) as f32 - 15.0) / 9.0)
-                .collect();
-            let mut w = vec![0.0f32; inp * ws];
-            for i in 0..inp {
-                for o in 0..out {
-                    w[i * ws + o] = ((i * 11 + o * 5) % 23) as f32 / 23.0 - 0.5;
-                }
-            }
-            let bias: Vec<f32> = (0..ws)
-                .map(|o| if o < out { 0.1 * o as f32 } else { 0.0 })
-                .collect();
+            let (ws, x, w, bias) = operands(rows, inp, out);
             let m = Weights {
                 w: &w,
                 ws,
