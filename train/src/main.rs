@@ -65,7 +65,7 @@ struct TrainArgs {
     seed: u64,
     /// NinA-Transformer conditioner dropout: attention, residual and head dropouts (the reference
     /// uses 0.1; with small data and small widths 0 trains better: docs/training.md).
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = nina_runtime::flow::TransDropout::REFERENCE.attn)]
     dropout: f64,
     /// Chunk length T.
     #[arg(long, default_value_t = 10)]

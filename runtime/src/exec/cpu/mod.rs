@@ -317,24 +317,23 @@ impl CpuExec {
         } else {
             1
         };
-        if parts == 1 && self.threads >= 2 && self.pair && self.helper.is_none() {
-            self.helper = Helper::spawn(self.fma);
-        }
-        match self.helper.take() {
-            // Too few samples to split: split the large products instead (`team`).
-            Some(helper) if parts == 1 && self.threads >= 2 => {
-                let out = {
-                    let session = helper.session();
-                    self.run_parts(h, n_obs, input, n_samples, inverse, 1, Some(session.team()))
-                };
-                self.helper = Some(helper);
-                out
+        // Too few samples to split: split the large products instead (`team`).
+        let helper = if parts == 1 && self.threads >= 2 && self.pair {
+            self.helper.take().or_else(|| Helper::spawn(self.fma))
+        } else {
+            None
+        };
+        let out = match &helper {
+            Some(hp) => {
+                let session = hp.session();
+                self.run_parts(h, n_obs, input, n_samples, inverse, 1, Some(session.team()))
             }
-            helper => {
-                self.helper = helper;
-                self.run_parts(h, n_obs, input, n_samples, inverse, parts, None)
-            }
+            None => self.run_parts(h, n_obs, input, n_samples, inverse, parts, None),
+        };
+        if helper.is_some() {
+            self.helper = helper;
         }
+        out
     }
 
     /// `run` with the samples split into `parts` workers (one per thread), or on one worker with

@@ -46,6 +46,16 @@ unsafe impl Send for Team {}
 /// Spins before a waiting thread starts yielding its core.
 const SPINS_BEFORE_YIELD: u32 = 1 << 14;
 
+/// One wait step: spin for the first `SPINS_BEFORE_YIELD` steps, then yield the core.
+fn back_off(spins: &mut u32) {
+    *spins = spins.saturating_add(1);
+    if *spins < SPINS_BEFORE_YIELD {
+        spin_loop();
+    } else {
+        std::thread::yield_now();
+    }
+}
+
 impl Team {
     fn new(fma: bool) -> Self {
         Team {
@@ -74,12 +84,7 @@ impl Team {
             }
             let p = self.posted.load(Ordering::Acquire);
             if p == seen {
-                spins = spins.saturating_add(1);
-                if spins < SPINS_BEFORE_YIELD {
-                    spin_loop();
-                } else {
-                    std::thread::yield_now();
-                }
+                back_off(&mut spins);
                 continue;
             }
             seen = p;
@@ -123,12 +128,7 @@ impl Team {
         }
         let mut spins = 0u32;
         while self.done.load(Ordering::Acquire) != n {
-            spins = spins.saturating_add(1);
-            if spins < SPINS_BEFORE_YIELD {
-                spin_loop();
-            } else {
-                std::thread::yield_now();
-            }
+            back_off(&mut spins);
         }
     }
 }
