@@ -42,6 +42,12 @@ fn cpu_path_matches_reference_on_every_fixture() {
     for name in cases() {
         let case = load_case(&name);
         check("cpu", &case, &mut CpuExec::new(&case.model));
+        // What wasm32 and CPUs without AVX2/FMA run (the same on every machine).
+        check(
+            "cpu (portable kernels)",
+            &case,
+            &mut CpuExec::new(&case.model).with_portable_kernels(),
+        );
     }
 }
 

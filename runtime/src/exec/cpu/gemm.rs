@@ -1,9 +1,15 @@
-//! The CPU path's one matrix kernel: Y = B + X W (or Y += X W) with W stored [in][out] and `out`
-//! padded to a multiple of 16. Register-blocked tiles keep the accumulators in registers across the
-//! whole reduction, so each FMA costs one broadcast or one weight load and no store (the axpy form
-//! it replaced loaded and stored Y for every input: measured in docs/performance.md).
-//! Tiles (AVX2 + FMA): 4 rows x 16 outputs when there are 4+ rows, 1 row x 64 outputs for
-//! matrix-vector work; elsewhere (wasm32, other CPUs) an auto-vectorised axpy form.
+//! The CPU path's one matrix kernel: Y = B + X W (or Y += X W), `out` padded to a multiple of 16, W
+//! stored in *panels* of 16 output columns: panel p holds W[0..inp, 16p..16p+16] contiguously, so a
+//! tile walks its panel front to back and the hardware prefetcher streams it (row-major W made every
+//! tile stride across rows, one cache line per input: 2.2x slower at batch 1 on the paper-size
+//! Transformer, docs/performance.md). Register-blocked tiles keep the accumulators in registers
+//! across the whole reduction, so each FMA costs one broadcast or one weight load and no store.
+//! Tiles (AVX2 + FMA): up to 6 rows x 16 outputs (one panel; 4-row tiles while more than 6 rows
+//! remain, so W is read once per row group and once in all for up to 6 rows), 1 row x 64 outputs
+//! for matrix-vector work; elsewhere (wasm32, other CPUs) a portable form of the same panel loop.
+//! Every output is summed over the inputs in order from its initial value, so every tile shape
+//! gives the same bits for a row whatever the other rows are (the FMA tiles and the portable form
+//! differ only by rounding: fused against separate multiply and add).
 
 use super::fastmath::madd;
 use super::team::Team;
@@ -15,7 +21,26 @@ pub fn padded(out: usize) -> usize {
     out.div_ceil(PAD) * PAD
 }
 
-/// A matrix operand: `w[i * ws + o]`, `i < inp`, `o < ws` (columns `out..ws` are zero).
+/// Index of W[i, o] in the panel layout of an `inp`-input matrix.
+#[inline(always)]
+pub fn panel_index(inp: usize, i: usize, o: usize) -> usize {
+    (o / PAD) * inp * PAD + i * PAD + o % PAD
+}
+
+/// A row-major [inp][ws] matrix in the panel layout.
+pub fn to_panels(row_major: &[f32], inp: usize, ws: usize) -> Vec<f32> {
+    assert!(ws % PAD == 0 && row_major.len() == inp * ws);
+    let mut w = vec![0.0; inp * ws];
+    for i in 0..inp {
+        for o in 0..ws {
+            w[panel_index(inp, i, o)] = row_major[i * ws + o];
+        }
+    }
+    w
+}
+
+/// A matrix operand in the panel layout: W[i, o] at `w[panel_index(inp, i, o)]`, `i < inp`,
+/// `o < ws` (columns `out..ws` are zero).
 #[derive(Clone, Copy)]
 pub struct Weights<'a> {
     pub w: &'a [f32],
@@ -53,44 +78,60 @@ impl RawGemm {
     }
 }
 
-/// The portable form (any target; auto-vectorised, e.g. to simd128 on wasm32): axpy over output
-/// rows, row tiles of 8 so each weight row is loaded once per tile; output columns `c0..c1`.
+/// One portable tile: rows r0..r0+R, the panel at output o0 (16 accumulators per row, fixed sizes
+/// so the compiler keeps them in vector registers).
+///
+/// # Safety
+/// As `panels_portable`, for rows r0..r0+R and columns o0..o0+16.
+#[inline(always)]
+unsafe fn portable_tile<const FMA: bool, const R: usize>(g: &RawGemm, r0: usize, o0: usize) {
+    let n = g.out.saturating_sub(o0).min(PAD);
+    let panel = g.w.add(o0 * g.inp);
+    let mut acc = [[0.0f32; PAD]; R];
+    for (r, a) in acc.iter_mut().enumerate() {
+        if g.accumulate {
+            std::ptr::copy_nonoverlapping(g.y.add((r0 + r) * g.ys + o0), a.as_mut_ptr(), n);
+        } else if !g.bias.is_null() {
+            // The bias has ws entries, so a whole panel's worth is in bounds.
+            std::ptr::copy_nonoverlapping(g.bias.add(o0), a.as_mut_ptr(), PAD);
+        }
+    }
+    for i in 0..g.inp {
+        let w = &*(panel.add(i * PAD) as *const [f32; PAD]);
+        for (r, a) in acc.iter_mut().enumerate() {
+            let xi = *g.x.add((r0 + r) * g.xs + i);
+            for k in 0..PAD {
+                a[k] = madd::<FMA>(xi, w[k], a[k]);
+            }
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        std::ptr::copy_nonoverlapping(a.as_ptr(), g.y.add((r0 + r) * g.ys + o0), n);
+    }
+}
+
+/// The portable form (any target; auto-vectorised, e.g. to simd128 on wasm32): per panel, tiles of
+/// 4 rows, then single rows (3- and 2-row tiles compiled to spilling code in measurements: kept
+/// out). Output columns `c0..c1` (`c0` a multiple of `PAD`).
 ///
 /// # Safety
 /// `g` was built by `gemm_on` (pointers valid for its extents), `c0 <= c1 <= ws`, and no other
 /// thread touches columns `c0..c1` of `y` meanwhile.
 #[inline(always)]
-unsafe fn axpy_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
-    use std::slice::{from_raw_parts, from_raw_parts_mut};
-    let c1 = c1.min(g.out);
-    if c0 >= c1 {
-        return;
-    }
-    let n = c1 - c0;
-    let mut r0 = 0;
-    while r0 < g.rows {
-        let r1 = (r0 + 8).min(g.rows);
-        if !g.accumulate {
-            for r in r0..r1 {
-                let y = from_raw_parts_mut(g.y.add(r * g.ys + c0), n);
-                if g.bias.is_null() {
-                    y.fill(0.0);
-                } else {
-                    y.copy_from_slice(from_raw_parts(g.bias.add(c0), n));
-                }
-            }
+unsafe fn panels_portable<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
+    let end = c1.min(g.out);
+    let mut o0 = c0;
+    while o0 < end {
+        let mut r0 = 0;
+        while r0 + 4 <= g.rows {
+            portable_tile::<FMA, 4>(g, r0, o0);
+            r0 += 4;
         }
-        for i in 0..g.inp {
-            let w = from_raw_parts(g.w.add(i * g.ws + c0), n);
-            for r in r0..r1 {
-                let xi = *g.x.add(r * g.xs + i);
-                let y = from_raw_parts_mut(g.y.add(r * g.ys + c0), n);
-                for (yo, wo) in y.iter_mut().zip(w) {
-                    *yo = madd::<FMA>(xi, *wo, *yo);
-                }
-            }
+        while r0 < g.rows {
+            portable_tile::<FMA, 1>(g, r0, o0);
+            r0 += 1;
         }
-        r0 = r1;
+        o0 += PAD;
     }
 }
 
@@ -125,8 +166,8 @@ mod avx2 {
         }
     }
 
-    /// Rows r0..r0+R (R <= 4), outputs o0..o0+8*V (V <= 8, R * V <= 8 accumulator registers used
-    /// per group of 8 lanes).
+    /// Rows r0..r0+R, outputs o0..o0+8*V (o0 a multiple of 16, V even; R * V <= 12 accumulator
+    /// registers).
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn tile<const R: usize, const V: usize>(g: &RawGemm, r0: usize, o0: usize) {
         debug_assert!(o0 + 8 * V <= g.ws && r0 + R <= g.rows);
@@ -146,11 +187,16 @@ mod avx2 {
                 *a = init(src, if g.accumulate { n } else { 8 });
             }
         }
+        // Vector v's weights: panel (o0 + 8v) / 16, lanes (o0 + 8v) % 16 of each input's 16.
+        let mut wp = [g.w; V];
+        for (v, p) in wp.iter_mut().enumerate() {
+            let o = o0 + 8 * v;
+            *p = g.w.add((o / 16) * g.inp * 16 + o % 16);
+        }
         for i in 0..g.inp {
-            let wr = g.w.add(i * g.ws + o0);
             let mut wv = [_mm256_setzero_ps(); V];
             for (v, slot) in wv.iter_mut().enumerate() {
-                *slot = _mm256_loadu_ps(wr.add(8 * v));
+                *slot = _mm256_loadu_ps(wp[v].add(i * 16));
             }
             for (r, row) in acc.iter_mut().enumerate() {
                 let a = _mm256_set1_ps(*g.x.add((r0 + r) * g.xs + i));
@@ -175,14 +221,15 @@ mod avx2 {
 /// Output columns `c0..c1` (multiples of `PAD`, `c1 <= ws`) of the product described by `g`.
 ///
 /// # Safety
-/// As `axpy_cols`; with `FMA` the CPU has AVX2 and FMA.
+/// As `panels_portable`; with `FMA` the CPU has AVX2 and FMA.
 #[inline(always)]
 pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
     #[cfg(target_arch = "x86_64")]
     if FMA {
         let end = c1.min(g.out);
         let mut r0 = 0;
-        while r0 + 4 <= g.rows {
+        // 4-row tiles while more than 6 rows remain, then one tile for the last 1..=6 rows.
+        while g.rows - r0 > 6 {
             let mut o0 = c0;
             while o0 < end {
                 avx2::tile::<4, 2>(g, r0, o0);
@@ -190,7 +237,8 @@ pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize
             }
             r0 += 4;
         }
-        while r0 < g.rows {
+        let last = g.rows - r0;
+        if last == 1 {
             let mut o0 = c0;
             while o0 + 64 <= c1 {
                 avx2::tile::<1, 8>(g, r0, o0);
@@ -200,11 +248,22 @@ pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize
                 avx2::tile::<1, 2>(g, r0, o0);
                 o0 += 16;
             }
-            r0 += 1;
+        } else if last > 1 {
+            let mut o0 = c0;
+            while o0 < end {
+                match last {
+                    2 => avx2::tile::<2, 2>(g, r0, o0),
+                    3 => avx2::tile::<3, 2>(g, r0, o0),
+                    4 => avx2::tile::<4, 2>(g, r0, o0),
+                    5 => avx2::tile::<5, 2>(g, r0, o0),
+                    _ => avx2::tile::<6, 2>(g, r0, o0),
+                }
+                o0 += 16;
+            }
         }
         return;
     }
-    axpy_cols::<FMA>(g, c0, c1)
+    panels_portable::<FMA>(g, c0, c1)
 }
 
 /// Products at least this large (multiply-adds) are split across the team's two threads; below it
@@ -265,7 +324,8 @@ pub fn gemm_on<const FMA: bool>(
 mod tests {
     use super::*;
 
-    /// Deterministic x [rows, inp], padded W [inp, ws] and bias [ws] for a shape; returns ws too.
+    /// Deterministic x [rows, inp], padded row-major W [inp, ws] and bias [ws] for a shape; returns
+    /// ws too.
     fn operands(rows: usize, inp: usize, out: usize) -> (usize, Vec<f32>, Vec<f32>, Vec<f32>) {
         let ws = padded(out);
         let x = (0..rows * inp)
@@ -288,15 +348,20 @@ mod tests {
         for &(rows, inp, out) in &[
             (1, 3, 1),
             (1, 291, 128),
+            (2, 40, 100),
             (3, 35, 35),
             (4, 64, 64),
+            (5, 256, 200),
+            (6, 19, 64),
             (7, 17, 70),
             (9, 256, 768),
+            (11, 30, 33),
             (64, 64, 35),
         ] {
             let (ws, x, w, bias) = operands(rows, inp, out);
+            let panels = to_panels(&w, inp, ws);
             let m = Weights {
-                w: &w,
+                w: &panels,
                 ws,
                 inp,
                 out,
@@ -338,6 +403,43 @@ mod tests {
         }
     }
 
+    /// A row's result does not depend on how many rows share the call (which tile shape ran it).
+    #[test]
+    fn every_tile_shape_gives_a_row_the_same_bits() {
+        let fma = cfg!(target_arch = "x86_64")
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma");
+        let (inp, out) = (37, 150);
+        let (ws, x, w, bias) = operands(13, inp, out);
+        let panels = to_panels(&w, inp, ws);
+        let m = Weights {
+            w: &panels,
+            ws,
+            inp,
+            out,
+        };
+        let run = |rows: usize, x: &[f32], fused: bool| {
+            let mut y = vec![0.0f32; rows * out];
+            if fused {
+                gemm_on::<true>(None, x, inp, rows, m, Some(&bias), &mut y, out, false);
+            } else {
+                gemm_on::<false>(None, x, inp, rows, m, Some(&bias), &mut y, out, false);
+            }
+            y
+        };
+        for fused in [false, fma] {
+            let alone: Vec<Vec<f32>> = (0..13)
+                .map(|r| run(1, &x[r * inp..(r + 1) * inp], fused))
+                .collect();
+            for rows in 1..=13 {
+                let y = run(rows, &x, fused);
+                for (r, want) in alone.iter().enumerate().take(rows) {
+                    assert_eq!(&y[r * out..(r + 1) * out], &want[..], "row {r} of {rows}");
+                }
+            }
+        }
+    }
+
     /// Products split between two threads (`Team`) equal the one-thread product exactly (the same
     /// tiles run on each column), for shapes above the split threshold with ragged widths, one and
     /// several rows, with a bias and accumulating.
@@ -346,10 +448,17 @@ mod tests {
         let fma = cfg!(target_arch = "x86_64")
             && std::is_x86_feature_detected!("avx2")
             && std::is_x86_feature_detected!("fma");
-        for &(rows, inp, out) in &[(1, 256, 1000), (5, 256, 768), (5, 256, 70), (3, 300, 130)] {
+        for &(rows, inp, out) in &[
+            (1, 256, 1000),
+            (5, 256, 768),
+            (5, 256, 70),
+            (3, 300, 130),
+            (10, 256, 256),
+        ] {
             let (ws, x, w, bias) = operands(rows, inp, out);
+            let panels = to_panels(&w, inp, ws);
             let m = Weights {
-                w: &w,
+                w: &panels,
                 ws,
                 inp,
                 out,

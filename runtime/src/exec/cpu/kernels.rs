@@ -6,9 +6,9 @@ use super::gemm::{self, Weights};
 use super::team::Team;
 use crate::model::{LayerNorm, Linear, LN_EPS};
 
-/// y = x W^T + b with W stored transposed and padded: `wt` is [inp][ws], `ws` = `out` rounded up to
-/// a multiple of 16 (zeros beyond `out`), so the register-blocked kernel in `gemm.rs` never needs a
-/// ragged edge.
+/// y = x W^T + b with W stored transposed, padded and in panels: `wt` holds [inp][ws] in
+/// `gemm`'s panel layout (`gemm::panel_index`), `ws` = `out` rounded up to a multiple of 16 (zeros
+/// beyond `out`), so the register-blocked kernel in `gemm.rs` never needs a ragged edge.
 #[derive(Clone, Debug)]
 pub struct Dense {
     pub wt: Vec<f32>,
@@ -29,17 +29,28 @@ impl Dense {
                 wt[i * ws + o] = w[o * inp + i];
             }
         }
+        Self::from_padded(wt, b, inp, out)
+    }
+
+    /// From a row-major, padded [inp][ws] matrix.
+    fn from_padded(row_major: Vec<f32>, b: Option<&[f32]>, inp: usize, out: usize) -> Self {
+        let ws = gemm::padded(out);
         let mut bias = vec![0.0; ws];
         if let Some(b) = b {
             bias[..out].copy_from_slice(b);
         }
         Dense {
-            wt,
+            wt: gemm::to_panels(&row_major, inp, ws),
             b: bias,
             inp,
             out,
             ws,
         }
+    }
+
+    /// W^T[i, o] (input i, output o).
+    fn at(&self, i: usize, o: usize) -> f32 {
+        self.wt[gemm::panel_index(self.inp, i, o)]
     }
 
     /// From a matrix already in [inp][out] layout (and optional bias).
@@ -49,17 +60,7 @@ impl Dense {
         for i in 0..inp {
             wt[i * ws..i * ws + out].copy_from_slice(&w[i * out..(i + 1) * out]);
         }
-        let mut bias = vec![0.0; ws];
-        if let Some(b) = b {
-            bias[..out].copy_from_slice(b);
-        }
-        Dense {
-            wt,
-            b: bias,
-            inp,
-            out,
-            ws,
-        }
+        Self::from_padded(wt, b, inp, out)
     }
 
     pub fn from_linear(l: &Linear) -> Self {
@@ -87,8 +88,9 @@ impl Dense {
         for p in parts {
             assert_eq!(p.inp, inp, "concat_outputs: input widths differ");
             for i in 0..inp {
-                w[i * out + off..i * out + off + p.out]
-                    .copy_from_slice(&p.wt[i * p.ws..i * p.ws + p.out]);
+                for o in 0..p.out {
+                    w[i * out + off + o] = p.at(i, o);
+                }
             }
             b.extend_from_slice(&p.b[..p.out]);
             off += p.out;

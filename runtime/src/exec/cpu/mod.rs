@@ -294,6 +294,13 @@ impl CpuExec {
         self
     }
 
+    /// Runs the portable kernels (what wasm32 and CPUs without AVX2/FMA run) even where the AVX2/FMA
+    /// tiles are available (as `NINA_CPU_PORTABLE=1` does), e.g. to test or time them natively.
+    pub fn with_portable_kernels(mut self) -> Self {
+        self.fma = false;
+        self
+    }
+
     /// Worker threads for large sample batches (default: the available cores; 1 on wasm32).
     pub fn with_threads(mut self, n: usize) -> Self {
         self.threads = n.max(1);
