@@ -123,6 +123,21 @@ pub struct TaskScore {
     pub dtw_mm: f64,
 }
 
+/// Which episodes an evaluation scores: the held-out ones (the metric), or the training ones (to
+/// choose settings such as the sampling temperature without looking at the held-out demonstrations).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Split {
+    HeldOut,
+    Train,
+}
+
+impl Split {
+    pub fn held_out(self) -> bool {
+        self == Split::HeldOut
+    }
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub kind: String,
@@ -132,18 +147,22 @@ pub struct Report {
     pub dtw_mm_single: Option<f64>,
     pub tasks: Vec<TaskScore>,
     pub held_out_episodes: usize,
+    /// The episodes scored (NLL and rollouts).
+    pub split: Split,
+    /// How many episodes the rollouts scored.
+    pub episodes: usize,
     /// Sampling temperature of the rollouts (NinA; 1 for the baselines).
     pub temperature: f32,
 }
 
-/// Held-out NLL per dimension of a NinA model (runtime forward pass, no training noise).
-pub fn nll_per_dim(model: &NinaModel, data: &Dataset, horizon: usize) -> Result<f64> {
+/// NLL per dimension of a NinA model on a split's chunks (runtime forward pass, no training noise).
+pub fn nll_per_dim(model: &NinaModel, data: &Dataset, horizon: usize, split: Split) -> Result<f64> {
     let enc = model
         .encoder
         .as_ref()
         .ok_or_else(|| anyhow::anyhow!("model has no encoder"))?;
-    let samples: Vec<Sample> = data.samples(true);
-    anyhow::ensure!(!samples.is_empty(), "no held-out episodes");
+    let samples: Vec<Sample> = data.samples(split.held_out());
+    anyhow::ensure!(!samples.is_empty(), "no {split:?} episodes in the dataset");
     let mut exec = CpuExec::new(model);
     let mut total = 0.0;
     for chunk in samples.chunks(256) {
@@ -162,13 +181,14 @@ pub fn nll_per_dim(model: &NinaModel, data: &Dataset, horizon: usize) -> Result<
     Ok(-total / (samples.len() * model.config.flat_dim()) as f64)
 }
 
-/// Closed-loop rollouts from each held-out demonstration's first state, as long as the demonstration,
-/// scored by DTW in millimetres (LASA: state units times `position_scale`).
+/// Closed-loop rollouts from each demonstration's first state in `split`, as long as the
+/// demonstration, scored by DTW in millimetres (LASA: state units times `position_scale`).
 pub fn rollouts(
     s: &mut dyn Sampler,
     data: &Dataset,
     horizon: usize,
     seed: u64,
+    split: Split,
 ) -> Result<Vec<TaskScore>> {
     let a2s = data
         .meta_f64("action_to_state")
@@ -180,7 +200,12 @@ pub fn rollouts(
         "rollouts integrate actions as state velocities: state and action dims differ"
     );
     let mut scores = Vec::new();
-    for (ei, e) in data.episodes.iter().enumerate().filter(|(_, e)| e.held_out) {
+    for (ei, e) in data
+        .episodes
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.held_out == split.held_out())
+    {
         let len = e.end - e.start;
         let demo = &data.states[e.start * sd..e.end * sd];
         let mut state = demo[..sd].to_vec();
@@ -218,8 +243,16 @@ fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
-pub fn report(kind: &str, nll: Option<f64>, tasks: Vec<TaskScore>, data: &Dataset) -> Report {
+pub fn report(
+    kind: &str,
+    nll: Option<f64>,
+    tasks: Vec<TaskScore>,
+    data: &Dataset,
+    split: Split,
+) -> Report {
     Report {
+        split,
+        episodes: tasks.len(),
         kind: kind.to_string(),
         nll_per_dim: nll,
         dtw_mm: mean(tasks.iter().map(|t| t.dtw_mm)),

@@ -112,6 +112,10 @@ struct EvalArgs {
     /// Scale of the base noise in rollouts (NinA only; 1 samples the model's distribution).
     #[arg(long, default_value_t = 1.0)]
     temperature: f32,
+    /// Episodes to score: the held-out ones, or the training ones (to pick a temperature without
+    /// looking at the held-out demonstrations)
+    #[arg(long, value_enum, default_value_t = eval::Split::HeldOut)]
+    split: eval::Split,
     #[arg(long)]
     json: Option<PathBuf>,
 }
@@ -260,7 +264,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
     let provisional = card(&a, &arch, &data, &t.state, wall, None, backend);
     export::save(&ema, &arch, provisional, None, &out)?;
     let metrics = if a.eval {
-        Some(evaluate_file(&out, &data, 0, 1.0)?)
+        Some(evaluate_file(&out, &data, 0, 1.0, eval::Split::HeldOut)?)
     } else {
         None
     };
@@ -289,6 +293,7 @@ fn evaluate_file(
     data: &Dataset,
     seed: u64,
     temperature: f32,
+    split: eval::Split,
 ) -> Result<eval::Report> {
     type Inner = burn::backend::NdArray<f32>;
     let device = Default::default();
@@ -302,7 +307,7 @@ fn evaluate_file(
         .as_ref()
         .map_or("nina".to_string(), |a| a.kind.as_str().to_string());
     let nll = match &nina {
-        Some(m) => Some(eval::nll_per_dim(m, data, horizon)?),
+        Some(m) => Some(eval::nll_per_dim(m, data, horizon, split)?),
         None => None,
     };
     let mut sampler: Box<dyn Sampler> = match nina {
@@ -320,19 +325,19 @@ fn evaluate_file(
         }),
     };
     let tasks = if data.meta_f64("action_to_state").is_some() {
-        eval::rollouts(sampler.as_mut(), data, horizon, seed)?
+        eval::rollouts(sampler.as_mut(), data, horizon, seed, split)?
     } else {
         Vec::new()
     };
     Ok(eval::Report {
         temperature,
-        ..eval::report(&kind, nll, tasks, data)
+        ..eval::report(&kind, nll, tasks, data, split)
     })
 }
 
 fn evaluate(a: EvalArgs) -> Result<()> {
     let data = Dataset::open(&a.data)?;
-    let r = evaluate_file(&a.model, &data, a.seed, a.temperature)?;
+    let r = evaluate_file(&a.model, &data, a.seed, a.temperature, a.split)?;
     let text = serde_json::to_string_pretty(&r)?;
     println!("{text}");
     if let Some(p) = &a.json {

@@ -407,3 +407,39 @@ fn bad_dataset_files_give_clear_errors() {
 
 #[allow(dead_code)]
 fn _assert_autodiff<B: AutodiffBackend>() {}
+
+/// `eval --split train` scores the training demonstrations and `held-out` the held-out ones: every
+/// episode of the split once, with the split named in the report.
+#[test]
+fn rollouts_score_the_chosen_split() {
+    use nina_train::eval::{report, rollouts, Split};
+    /// Stands still: every rollout stays at its demonstration's first state.
+    struct Still(usize);
+    impl Sampler for Still {
+        fn chunk(&mut self, _: &[f32], _: usize, _: u64) -> anyhow::Result<Vec<f32>> {
+            Ok(vec![0.0; self.0])
+        }
+    }
+    let data = lasa();
+    let mut still = Still(10 * data.action_dim);
+    for split in [Split::HeldOut, Split::Train] {
+        let tasks = rollouts(&mut still, &data, 10, 0, split).unwrap();
+        let want = data
+            .episodes
+            .iter()
+            .filter(|e| e.held_out == (split == Split::HeldOut))
+            .count();
+        assert_eq!(tasks.len(), want, "{split:?}");
+        // Standing still is far from every handwriting demonstration.
+        assert!(tasks.iter().all(|t| t.dtw_mm.is_finite() && t.dtw_mm > 1.0));
+        let r = report("mse", None, tasks, &data, split);
+        assert_eq!((r.split, r.episodes), (split, want));
+        let json = serde_json::to_value(&r).unwrap();
+        let name = if split == Split::Train {
+            "train"
+        } else {
+            "held-out"
+        };
+        assert_eq!(json["split"], name);
+    }
+}
