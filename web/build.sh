@@ -12,5 +12,5 @@ fi
 cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web
 rm -rf web/www/pkg
 wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg \
-  target/wasm32-unknown-unknown/wasm-release/nina_web.wasm
+  "${CARGO_TARGET_DIR:-target}/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
 echo "web/www/pkg: $(du -b web/www/pkg/nina_web_bg.wasm | cut -f1) bytes wasm, $(gzip -9c web/www/pkg/nina_web_bg.wasm | wc -c) gzipped"
