@@ -343,6 +343,15 @@ mod tests {
         (ws, x, w, bias)
     }
 
+    fn panel_weights(panels: &[f32], ws: usize, inp: usize, out: usize) -> Weights<'_> {
+        Weights {
+            w: panels,
+            ws,
+            inp,
+            out,
+        }
+    }
+
     #[test]
     fn gemm_matches_the_naive_product_for_every_tail() {
         for &(rows, inp, out) in &[
@@ -360,18 +369,13 @@ mod tests {
         ] {
             let (ws, x, w, bias) = operands(rows, inp, out);
             let panels = to_panels(&w, inp, ws);
-            let m = Weights {
-                w: &panels,
-                ws,
-                inp,
-                out,
-            };
+            let m = panel_weights(&panels, ws, inp, out);
             let mut y = vec![0.0f32; rows * out];
             gemm_on::<false>(None, &x, inp, rows, m, Some(&bias), &mut y, out, false);
             let mut y2 = y.clone();
             gemm_on::<false>(None, &x, inp, rows, m, None, &mut y2, out, true);
             #[cfg(target_arch = "x86_64")]
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            if super::super::has_avx2_fma() {
                 let mut yf = vec![0.0f32; rows * out];
                 gemm_on::<true>(None, &x, inp, rows, m, Some(&bias), &mut yf, out, false);
                 let mut yf2 = yf.clone();
@@ -406,18 +410,11 @@ mod tests {
     /// A row's result does not depend on how many rows share the call (which tile shape ran it).
     #[test]
     fn every_tile_shape_gives_a_row_the_same_bits() {
-        let fma = cfg!(target_arch = "x86_64")
-            && std::is_x86_feature_detected!("avx2")
-            && std::is_x86_feature_detected!("fma");
+        let fma = super::super::has_avx2_fma();
         let (inp, out) = (37, 150);
         let (ws, x, w, bias) = operands(13, inp, out);
         let panels = to_panels(&w, inp, ws);
-        let m = Weights {
-            w: &panels,
-            ws,
-            inp,
-            out,
-        };
+        let m = panel_weights(&panels, ws, inp, out);
         let run = |rows: usize, x: &[f32], fused: bool| {
             let mut y = vec![0.0f32; rows * out];
             if fused {
@@ -445,9 +442,7 @@ mod tests {
     /// several rows, with a bias and accumulating.
     #[test]
     fn a_team_split_matches_one_thread_exactly() {
-        let fma = cfg!(target_arch = "x86_64")
-            && std::is_x86_feature_detected!("avx2")
-            && std::is_x86_feature_detected!("fma");
+        let fma = super::super::has_avx2_fma();
         for &(rows, inp, out) in &[
             (1, 256, 1000),
             (5, 256, 768),
@@ -457,12 +452,7 @@ mod tests {
         ] {
             let (ws, x, w, bias) = operands(rows, inp, out);
             let panels = to_panels(&w, inp, ws);
-            let m = Weights {
-                w: &panels,
-                ws,
-                inp,
-                out,
-            };
+            let m = panel_weights(&panels, ws, inp, out);
             assert!(
                 rows * inp * ws >= SPLIT_MACS,
                 "shape below the split threshold"
