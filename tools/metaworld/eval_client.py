@@ -6,7 +6,9 @@ seed (tools/metaworld/mw_common.py; training demos use seeds 0..19), resets it, 
 noise stream with the same seed (so a run is reproducible), then loops: send the 39-d observation and the
 task id (`infer` with `obs` and `task`), execute the returned chunk of T actions open loop (T =
 act_window_size from `metadata`; --exec-steps k executes only the first k), until info["success"] or
-the step limit (--max-steps, default the env's max path length, 500). Records success, episode length
+the step limit (--max-steps, default the env's max path length, 500). With --num-samples N and
+--select max-log-prob, the server draws N chunks per request and the most likely one under the model is
+executed (best-of-N by exact likelihood, which only a flow gives cheaply). Records success, episode length
 (steps taken) and the round-trip latency of every request, writes a JSON report and prints a table.
 
 The model must have an observation encoder (state_dim 39) trained with the task ids of mw_common.MT10_TASKS.
@@ -39,7 +41,7 @@ def lat_stats(xs):
             "max_ms": float(np.max(xs)) if xs else None}
 
 
-def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperature, num_samples, action_map):
+def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperature, num_samples, select, action_map):
     env = mw_common.make_env(task, seed)
     limit = env.max_path_length if max_steps is None else min(max_steps, env.max_path_length)
     obs, _ = env.reset()
@@ -47,15 +49,21 @@ def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperatu
     steps, success, latencies, server_ms = 0, False, [], []
     while steps < limit and not success:
         t0 = time.perf_counter()
-        chunk = client.infer(obs=np.asarray(obs, dtype=np.float32), task=task_id, num_samples=num_samples,
-                             temperature=temperature)
+        want_lp = select == "max-log-prob"
+        reply = client.infer(obs=np.asarray(obs, dtype=np.float32), task=task_id, num_samples=num_samples,
+                             temperature=temperature, return_log_prob=want_lp)
+        chunk, lp = reply if want_lp else (reply, None)
         latencies.append((time.perf_counter() - t0) * 1e3)
         tm = (client.last_reply or {}).get("timing_ms") or {}
         if "server" in tm:
             server_ms.append(float(tm["server"]))
         if chunk.shape[2] != T:
             raise RuntimeError(f"server returned a chunk of {chunk.shape[2]} steps, metadata says {T}")
-        actions = chunk[0, 0]  # first observation, first sample: [T, D]
+        # first observation; the first sample, or the most likely of the n under the model
+        pick = int(np.argmax(lp[0])) if want_lp else 0
+        if want_lp and not np.all(np.isfinite(lp[0])):
+            raise RuntimeError(f"server returned a non-finite log_prob: {lp[0].tolist()}")
+        actions = chunk[0, pick]  # [T, D]
         for a in actions[:exec_steps]:
             a = np.clip(action_map(a), -1.0, 1.0)
             obs, _r, terminated, truncated, info = env.step(a)
@@ -80,7 +88,10 @@ def main():
     ap.add_argument("--exec-steps", type=int, default=None, help="execute only the first k actions of a chunk")
     ap.add_argument("--seed-base", type=int, default=mw_common.EVAL_SEED_BASE)
     ap.add_argument("--temperature", type=float, default=1.0)
-    ap.add_argument("--num-samples", type=int, default=1, help="samples per request (the first one is executed)")
+    ap.add_argument("--num-samples", type=int, default=1, help="samples per request (see --select)")
+    ap.add_argument("--select", choices=["first", "max-log-prob"], default="first",
+                    help="which of the --num-samples chunks to execute: the first, or the one with the highest "
+                         "log p(chunk | obs) (NinA models return exact log-likelihoods)")
     args = ap.parse_args()
 
     mw_common.quiet_warnings()
@@ -116,7 +127,7 @@ def main():
         eps = []
         for k in range(args.episodes):
             eps.append(run_episode(client, task, tid, args.seed_base + k, T, exec_steps, args.max_steps,
-                                   args.temperature, args.num_samples, action_map))
+                                   args.temperature, args.num_samples, args.select, action_map))
         lat = [x for e in eps for x in e["latency_ms"]]
         srv = [x for e in eps for x in e["server_ms"]]
         all_lat += lat
@@ -154,6 +165,7 @@ def main():
         "max_steps": args.max_steps,
         "temperature": args.temperature,
         "num_samples": args.num_samples,
+        "select": args.select,
         "mean_success_rate": float(np.mean(rates)) if rates else None,
         "latency": lat_stats(all_lat),
         "tasks": per_task,

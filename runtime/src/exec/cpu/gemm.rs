@@ -4,7 +4,7 @@
 //! tile stride across rows, one cache line per input: 2.2x slower at batch 1 on the paper-size
 //! Transformer, docs/performance.md). Register-blocked tiles keep the accumulators in registers
 //! across the whole reduction, so each FMA costs one broadcast or one weight load and no store.
-//! Tiles (AVX2 + FMA): up to 6 rows x 16 outputs (one panel; 4-row tiles while more than 6 rows
+//! Tiles (AVX2 + FMA): up to 6 rows x 16 outputs (one panel; 6-row tiles while more than 6 rows
 //! remain, so W is read once per row group and once in all for up to 6 rows), 1 row x 64 outputs
 //! for matrix-vector work; elsewhere (wasm32, other CPUs) a portable form of the same panel loop.
 //! Every output is summed over the inputs in order from its initial value, so every tile shape
@@ -228,14 +228,16 @@ pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize
     if FMA {
         let end = c1.min(g.out);
         let mut r0 = 0;
-        // 4-row tiles while more than 6 rows remain, then one tile for the last 1..=6 rows.
+        // 6-row tiles while more than 6 rows remain, then one tile for the last 1..=6 rows. (4-row
+        // tiles keep only 8 FMAs in flight, at the FMA latency x throughput limit: 1.7-2.3x slower
+        // on the MLP's small products, docs/performance.md.)
         while g.rows - r0 > 6 {
             let mut o0 = c0;
             while o0 < end {
-                avx2::tile::<4, 2>(g, r0, o0);
+                avx2::tile::<6, 2>(g, r0, o0);
                 o0 += 16;
             }
-            r0 += 4;
+            r0 += 6;
         }
         let last = g.rows - r0;
         if last == 1 {
@@ -244,9 +246,13 @@ pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize
                 avx2::tile::<1, 8>(g, r0, o0);
                 o0 += 64;
             }
-            while o0 < end {
-                avx2::tile::<1, 2>(g, r0, o0);
-                o0 += 16;
+            // The last 1..=3 panels as one tile: one dependent FMA chain per accumulator, so a
+            // panel at a time (2 chains) would wait on the FMA latency.
+            match end.saturating_sub(o0).div_ceil(16) {
+                0 => {}
+                1 => avx2::tile::<1, 2>(g, r0, o0),
+                2 => avx2::tile::<1, 4>(g, r0, o0),
+                _ => avx2::tile::<1, 6>(g, r0, o0),
             }
         } else if last > 1 {
             let mut o0 = c0;
@@ -357,6 +363,11 @@ mod tests {
         for &(rows, inp, out) in &[
             (1, 3, 1),
             (1, 291, 128),
+            (1, 64, 35),
+            (1, 20, 100),
+            (1, 20, 90),
+            (1, 70, 80),
+            (13, 20, 48),
             (2, 40, 100),
             (3, 35, 35),
             (4, 64, 64),

@@ -198,13 +198,64 @@ impl Norm {
     #[inline(always)]
     fn apply_row(&self, row: &mut [f32]) {
         let n = row.len() as f32;
-        let mean = row.iter().sum::<f32>() / n;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        let mean = lane_sum(row, |v| v) / n;
+        let var = lane_sum(row, |v| (v - mean) * (v - mean)) / n;
         let inv = 1.0 / (var + LN_EPS).sqrt();
         for ((v, g), b) in row.iter_mut().zip(&self.g).zip(&self.b) {
             *v = (*v - mean) * inv * g + b;
         }
     }
+}
+
+/// Sum of f(v) over `x` in 16 interleaved partial sums combined pairwise, then the tail in order: a
+/// fixed order (the same bits on every target), which the compiler turns into two 8-wide vector adds
+/// per 16 values instead of one serial chain of scalar adds (LayerNorm's mean and variance were 44%
+/// of NinA-MLP's batch-64 time as serial chains: docs/performance.md).
+#[inline(always)]
+pub fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    const L: usize = 16;
+    let mut acc = [0.0f32; L];
+    let mut chunks = x.chunks_exact(L);
+    for c in &mut chunks {
+        for k in 0..L {
+            acc[k] += f(c[k]);
+        }
+    }
+    let mut w = L;
+    while w > 1 {
+        w /= 2;
+        for k in 0..w {
+            acc[k] += acc[k + w];
+        }
+    }
+    chunks.remainder().iter().fold(acc[0], |a, &v| a + f(v))
+}
+
+/// One affine coupling on a row's second half x2 with scales `s` (already tanh-bounded) and shifts
+/// `t`: forward x2 = x2 e^s + t, inverse x2 = (x2 - t) e^-s. Returns sum(s), the forward log-det of
+/// the coupling, in f64 (four partial sums, so it vectorises).
+#[inline(always)]
+pub fn affine_row<const FMA: bool>(x2: &mut [f32], s: &[f32], t: &[f32], inverse: bool) -> f64 {
+    if inverse {
+        for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
+            *xv = (*xv - tv) * fastmath::exp_unit::<FMA>(-sv);
+        }
+    } else {
+        for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
+            *xv = fastmath::madd::<FMA>(*xv, fastmath::exp_unit::<FMA>(sv), tv);
+        }
+    }
+    let mut acc = [0.0f64; 4];
+    let mut chunks = s.chunks_exact(4);
+    for c in &mut chunks {
+        for k in 0..4 {
+            acc[k] += c[k] as f64;
+        }
+    }
+    chunks
+        .remainder()
+        .iter()
+        .fold((acc[0] + acc[2]) + (acc[1] + acc[3]), |a, &v| a + v as f64)
 }
 
 /// Exact (erf) GELU, as PyTorch's default `nn.GELU()`, with libm's erff (one value at a time).
@@ -264,4 +315,87 @@ pub fn permute_rows(x: &mut [f32], tmp: &mut [f32], idx: &[usize], group: usize,
         }
     }
     x[..rows * n].copy_from_slice(&tmp[..rows * n]);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i as u32).wrapping_mul(2654435761) ^ seed) % 1000) as f32 / 250.0 - 2.0)
+            .collect()
+    }
+
+    /// Every length (below, at and across the 16 lanes) sums to the f64 sum, and so does a mapped sum.
+    #[test]
+    fn lane_sum_matches_the_f64_sum_at_every_length() {
+        for n in 0..70 {
+            let x = values(n, 7);
+            let want: f64 = x.iter().map(|&v| v as f64).sum();
+            let got = lane_sum(&x, |v| v) as f64;
+            assert!(
+                (got - want).abs() < 1e-5 * (1.0 + want.abs()),
+                "n={n}: {got} vs {want}"
+            );
+            let want_sq: f64 = x.iter().map(|&v| (v as f64) * (v as f64)).sum();
+            let got_sq = lane_sum(&x, |v| v * v) as f64;
+            assert!(
+                (got_sq - want_sq).abs() < 1e-5 * want_sq.max(1.0),
+                "n={n} squares"
+            );
+        }
+    }
+
+    /// LayerNorm rows come out with mean b and spread g (unit gain, zero bias: mean 0, variance 1).
+    #[test]
+    fn norm_rows_have_zero_mean_and_unit_variance() {
+        for n in [2usize, 15, 16, 17, 64, 65, 256] {
+            let norm = Norm {
+                g: vec![1.0; n],
+                b: vec![0.0; n],
+            };
+            let mut x = values(2 * n, 3);
+            norm.apply(&mut x, n, 2);
+            for r in 0..2 {
+                let row = &x[r * n..(r + 1) * n];
+                let mean: f64 = row.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+                let var: f64 =
+                    row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+                assert!(mean.abs() < 1e-5, "n={n} row {r}: mean {mean}");
+                assert!((var - 1.0).abs() < 1e-3, "n={n} row {r}: variance {var}");
+            }
+        }
+    }
+
+    /// The inverse coupling undoes the forward one, and both return sum(s) (the forward log-det).
+    #[test]
+    fn affine_row_inverse_undoes_forward_and_returns_the_log_det() {
+        for n in [1usize, 3, 4, 5, 35, 64] {
+            let s: Vec<f32> = values(n, 11).iter().map(|v| v.tanh()).collect();
+            let t = values(n, 5);
+            let x0 = values(n, 9);
+            let mut x = x0.clone();
+            let want: f64 = s.iter().map(|&v| v as f64).sum();
+            let fwd = affine_row::<false>(&mut x, &s, &t, false);
+            for i in 0..n {
+                let y = x0[i] as f64 * (s[i] as f64).exp() + t[i] as f64;
+                assert!(
+                    (x[i] as f64 - y).abs() < 1e-5 * (1.0 + y.abs()),
+                    "forward n={n} i={i}"
+                );
+            }
+            let inv = affine_row::<false>(&mut x, &s, &t, true);
+            for i in 0..n {
+                assert!(
+                    (x[i] - x0[i]).abs() < 1e-5 * (1.0 + x0[i].abs()),
+                    "round trip n={n} i={i}"
+                );
+            }
+            assert!(
+                (fwd - want).abs() < 1e-12 && (inv - want).abs() < 1e-12,
+                "log-det n={n}"
+            );
+        }
+    }
 }

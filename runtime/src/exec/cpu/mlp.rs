@@ -2,8 +2,9 @@
 //! layers fused into one [half -> 2h] matrix, W and W^-1 of every PLU. Per observation (see
 //! `exec::pack::ContextPack`): c = cond_proj(h) and each coupling's conditioning term W0[:, half:] c + b0.
 
-use super::fastmath::{exp_unit, madd as madd_fwd};
-use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm};
+use super::kernels::{
+    affine_row, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
+};
 use super::{PluCpu, Scratch};
 use crate::model::{Coupling, FlowStep, MlpNet};
 
@@ -115,12 +116,8 @@ impl MlpStep {
                 &sc.s[r * half..(r + 1) * half],
                 &sc.t[r * half..(r + 1) * half],
             );
-            let mut sum = 0.0f64;
-            for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
-                *xv = (*xv - tv) * exp_unit::<FMA>(-sv);
-                sum += sv as f64;
-            }
-            ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
+            ld[r] +=
+                affine_row::<FMA>(x2, s, t, true) + self.plu.as_ref().map_or(0.0, |p| p.log_det);
         }
         permute_rows(x, &mut sc.tmp, &self.inv_perm, 1, rows);
     }
@@ -146,12 +143,8 @@ impl MlpStep {
                 &sc.s[r * half..(r + 1) * half],
                 &sc.t[r * half..(r + 1) * half],
             );
-            let mut sum = 0.0f64;
-            for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
-                *xv = madd_fwd::<FMA>(*xv, exp_unit::<FMA>(sv), tv);
-                sum += sv as f64;
-            }
-            ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
+            ld[r] +=
+                affine_row::<FMA>(x2, s, t, false) + self.plu.as_ref().map_or(0.0, |p| p.log_det);
         }
         if let Some(p) = &self.plu {
             matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);

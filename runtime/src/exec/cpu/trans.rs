@@ -4,8 +4,10 @@
 //! projections of the cross-attention drop out.
 //! Precomputed at load: transposed weights, the two heads' first layers fused into [h -> 4h].
 
-use super::fastmath::{exp_unit, madd};
-use super::kernels::{ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm};
+use super::fastmath::madd;
+use super::kernels::{
+    affine_row, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
+};
 use super::team::Team;
 use super::{PluCpu, Scratch};
 use crate::config::FlowConfig;
@@ -195,16 +197,8 @@ impl TransStep {
         for r in 0..samples {
             let x2 = &mut x[r * fdim + nd..(r + 1) * fdim];
             let (s, t) = (&sc.s[r * nd..(r + 1) * nd], &sc.t[r * nd..(r + 1) * nd]);
-            let mut sum = 0.0f64;
-            for ((xv, &sv), &tv) in x2.iter_mut().zip(s).zip(t) {
-                *xv = if inverse {
-                    (*xv - tv) * exp_unit::<FMA>(-sv)
-                } else {
-                    madd::<FMA>(*xv, exp_unit::<FMA>(sv), tv)
-                };
-                sum += sv as f64;
-            }
-            ld[r] += sum + self.plu.as_ref().map_or(0.0, |p| p.log_det);
+            ld[r] +=
+                affine_row::<FMA>(x2, s, t, inverse) + self.plu.as_ref().map_or(0.0, |p| p.log_det);
         }
     }
 
