@@ -4,8 +4,8 @@
 //! tile stride across rows, one cache line per input: 2.2x slower at batch 1 on the paper-size
 //! Transformer, docs/performance.md). Register-blocked tiles keep the accumulators in registers
 //! across the whole reduction, so each FMA costs one broadcast or one weight load and no store.
-//! Tiles (AVX2 + FMA): up to 6 rows x 16 outputs (one panel; 6-row tiles while more than 6 rows
-//! remain, so W is read once per row group and once in all for up to 6 rows), 1 row x 64 outputs
+//! Tiles (AVX2 + FMA): up to 6 rows x 16 outputs (one panel; per panel, 6-row tiles while more than
+//! 6 rows remain, so each panel is read from memory once per call), 1 row x 64 outputs
 //! for matrix-vector work; elsewhere (wasm32, other CPUs) a portable form of the same panel loop.
 //! Every output is summed over the inputs in order from its initial value, so every tile shape
 //! gives the same bits for a row whatever the other rows are (the FMA tiles and the portable form
@@ -227,45 +227,44 @@ pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize
     #[cfg(target_arch = "x86_64")]
     if FMA {
         let end = c1.min(g.out);
-        let mut r0 = 0;
-        // 6-row tiles while more than 6 rows remain, then one tile for the last 1..=6 rows. (4-row
-        // tiles keep only 8 FMAs in flight, at the FMA latency x throughput limit: 1.7-2.3x slower
-        // on the MLP's small products, docs/performance.md.)
-        while g.rows - r0 > 6 {
-            let mut o0 = c0;
-            while o0 < end {
-                avx2::tile::<6, 2>(g, r0, o0);
-                o0 += 16;
-            }
-            r0 += 6;
-        }
-        let last = g.rows - r0;
-        if last == 1 {
+        if g.rows == 1 {
             let mut o0 = c0;
             while o0 + 64 <= c1 {
-                avx2::tile::<1, 8>(g, r0, o0);
+                avx2::tile::<1, 8>(g, 0, o0);
                 o0 += 64;
             }
             // The last 1..=3 panels as one tile: one dependent FMA chain per accumulator, so a
             // panel at a time (2 chains) would wait on the FMA latency.
             match end.saturating_sub(o0).div_ceil(16) {
                 0 => {}
+                1 => avx2::tile::<1, 2>(g, 0, o0),
+                2 => avx2::tile::<1, 4>(g, 0, o0),
+                _ => avx2::tile::<1, 6>(g, 0, o0),
+            }
+            return;
+        }
+        // Panels outer, rows inner: a panel (inp x 16 floats) comes from memory once and every row
+        // tile reuses it from L1/L2 (rows outer re-read all of W per row group: the paper
+        // Transformer at batch 64 was bandwidth-bound on that). 6-row tiles while more than 6 rows
+        // remain, then one tile for the last 1..=6 (4-row tiles keep only 8 FMAs in flight, at the
+        // FMA latency x throughput limit: slower on small products, docs/performance.md).
+        let mut o0 = c0;
+        while o0 < end {
+            let mut r0 = 0;
+            while g.rows - r0 > 6 {
+                avx2::tile::<6, 2>(g, r0, o0);
+                r0 += 6;
+            }
+            match g.rows - r0 {
+                0 => {}
                 1 => avx2::tile::<1, 2>(g, r0, o0),
-                2 => avx2::tile::<1, 4>(g, r0, o0),
-                _ => avx2::tile::<1, 6>(g, r0, o0),
+                2 => avx2::tile::<2, 2>(g, r0, o0),
+                3 => avx2::tile::<3, 2>(g, r0, o0),
+                4 => avx2::tile::<4, 2>(g, r0, o0),
+                5 => avx2::tile::<5, 2>(g, r0, o0),
+                _ => avx2::tile::<6, 2>(g, r0, o0),
             }
-        } else if last > 1 {
-            let mut o0 = c0;
-            while o0 < end {
-                match last {
-                    2 => avx2::tile::<2, 2>(g, r0, o0),
-                    3 => avx2::tile::<3, 2>(g, r0, o0),
-                    4 => avx2::tile::<4, 2>(g, r0, o0),
-                    5 => avx2::tile::<5, 2>(g, r0, o0),
-                    _ => avx2::tile::<6, 2>(g, r0, o0),
-                }
-                o0 += 16;
-            }
+            o0 += 16;
         }
         return;
     }
