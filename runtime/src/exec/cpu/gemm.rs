@@ -272,8 +272,12 @@ pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize
 }
 
 /// Products at least this large (multiply-adds) are split across the team's two threads; below it
-/// the hand-off costs more than half the product (docs/performance.md).
-pub(crate) const SPLIT_MACS: usize = 64 * 1024;
+/// the hand-off costs more than half the product (docs/performance.md). 64k was measured on the
+/// 2026-12-14 host; on the slower 2026-12-16 VM a hand-off costs more, and the small MetaWorld models
+/// (largest product 82k) ran slower with the helper (NinA-Transformer server compute 0.65 against
+/// 0.47 ms on one thread). 256k keeps every paper-size split (the smallest, NinA-MLP's 1 x 1024 x 256
+/// cond_proj, is 262k).
+pub(crate) const SPLIT_MACS: usize = 256 * 1024;
 
 /// y[r, 0..out] = bias + x[r, 0..inp] W (or += x W when `accumulate`), rows at strides xs / ys.
 /// `bias`, when given, has `ws` entries. With a team, large products are split by output columns
@@ -454,10 +458,10 @@ mod tests {
     fn a_team_split_matches_one_thread_exactly() {
         let fma = super::super::has_avx2_fma();
         for &(rows, inp, out) in &[
-            (1, 256, 1000),
+            (1, 300, 1000),
             (5, 256, 768),
-            (5, 256, 70),
-            (3, 300, 130),
+            (5, 256, 230),
+            (3, 700, 130),
             (10, 256, 256),
         ] {
             let (ws, x, w, bias) = operands(rows, inp, out);
