@@ -47,9 +47,9 @@ def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperatu
     obs, _ = env.reset()
     client.reset(seed)
     steps, success, latencies, server_ms = 0, False, [], []
+    want_lp = select == "max-log-prob"
     while steps < limit and not success:
         t0 = time.perf_counter()
-        want_lp = select == "max-log-prob"
         reply = client.infer(obs=np.asarray(obs, dtype=np.float32), task=task_id, num_samples=num_samples,
                              temperature=temperature, return_log_prob=want_lp)
         chunk, lp = reply if want_lp else (reply, None)
@@ -60,9 +60,9 @@ def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperatu
         if chunk.shape[2] != T:
             raise RuntimeError(f"server returned a chunk of {chunk.shape[2]} steps, metadata says {T}")
         # first observation; the first sample, or the most likely of the n under the model
-        pick = int(np.argmax(lp[0])) if want_lp else 0
         if want_lp and not np.all(np.isfinite(lp[0])):
             raise RuntimeError(f"server returned a non-finite log_prob: {lp[0].tolist()}")
+        pick = int(np.argmax(lp[0])) if want_lp else 0
         actions = chunk[0, pick]  # [T, D]
         for a in actions[:exec_steps]:
             a = np.clip(action_map(a), -1.0, 1.0)

@@ -258,6 +258,30 @@ pub fn affine_row<const FMA: bool>(x2: &mut [f32], s: &[f32], t: &[f32], inverse
         .fold((acc[0] + acc[2]) + (acc[1] + acc[3]), |a, &v| a + v as f64)
 }
 
+/// The coupling on `rows` rows of `x` ([rows, fdim]): each row's values from `k` on are transformed
+/// by `affine_row` with that row's `k` scales and shifts from `s` and `t` ([rows, k]); `ld[r]` gains
+/// the coupling's log-det plus `extra_ld` (the step's PLU log-det). Shared by the MLP and Transformer
+/// steps.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub fn couple_rows<const FMA: bool>(
+    x: &mut [f32],
+    fdim: usize,
+    k: usize,
+    rows: usize,
+    s: &[f32],
+    t: &[f32],
+    ld: &mut [f64],
+    extra_ld: f64,
+    inverse: bool,
+) {
+    for r in 0..rows {
+        let x2 = &mut x[r * fdim + k..(r + 1) * fdim];
+        let (sr, tr) = (&s[r * k..(r + 1) * k], &t[r * k..(r + 1) * k]);
+        ld[r] += affine_row::<FMA>(x2, sr, tr, inverse) + extra_ld;
+    }
+}
+
 /// Exact (erf) GELU, as PyTorch's default `nn.GELU()`, with libm's erff (one value at a time).
 pub fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2))

@@ -3,7 +3,7 @@
 //! `exec::pack::ContextPack`): c = cond_proj(h) and each coupling's conditioning term W0[:, half:] c + b0.
 
 use super::kernels::{
-    affine_row, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
+    couple_rows, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
 };
 use super::{PluCpu, Scratch};
 use crate::model::{Coupling, FlowStep, MlpNet};
@@ -109,16 +109,8 @@ impl MlpStep {
             matvec_rows::<FMA>(x, &mut sc.tmp, &p.w_inv, fdim, rows);
         }
         self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
-        let half = self.half;
-        for r in 0..rows {
-            let x2 = &mut x[r * fdim + half..(r + 1) * fdim];
-            let (s, t) = (
-                &sc.s[r * half..(r + 1) * half],
-                &sc.t[r * half..(r + 1) * half],
-            );
-            ld[r] +=
-                affine_row::<FMA>(x2, s, t, true) + self.plu.as_ref().map_or(0.0, |p| p.log_det);
-        }
+        let plu_ld = self.plu.as_ref().map_or(0.0, |p| p.log_det);
+        couple_rows::<FMA>(x, fdim, self.half, rows, &sc.s, &sc.t, ld, plu_ld, true);
         permute_rows(x, &mut sc.tmp, &self.inv_perm, 1, rows);
     }
 
@@ -136,16 +128,8 @@ impl MlpStep {
         ensure(&mut sc.tmp, rows * fdim);
         permute_rows(x, &mut sc.tmp, &self.perm, 1, rows);
         self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
-        let half = self.half;
-        for r in 0..rows {
-            let x2 = &mut x[r * fdim + half..(r + 1) * fdim];
-            let (s, t) = (
-                &sc.s[r * half..(r + 1) * half],
-                &sc.t[r * half..(r + 1) * half],
-            );
-            ld[r] +=
-                affine_row::<FMA>(x2, s, t, false) + self.plu.as_ref().map_or(0.0, |p| p.log_det);
-        }
+        let plu_ld = self.plu.as_ref().map_or(0.0, |p| p.log_det);
+        couple_rows::<FMA>(x, fdim, self.half, rows, &sc.s, &sc.t, ld, plu_ld, false);
         if let Some(p) = &self.plu {
             matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);
         }

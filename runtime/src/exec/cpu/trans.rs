@@ -6,7 +6,7 @@
 
 use super::fastmath::madd;
 use super::kernels::{
-    affine_row, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
+    couple_rows, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
 };
 use super::team::Team;
 use super::{PluCpu, Scratch};
@@ -194,12 +194,8 @@ impl TransStep {
         inverse: bool,
     ) {
         let nd = self.half_tokens * self.d;
-        for r in 0..samples {
-            let x2 = &mut x[r * fdim + nd..(r + 1) * fdim];
-            let (s, t) = (&sc.s[r * nd..(r + 1) * nd], &sc.t[r * nd..(r + 1) * nd]);
-            ld[r] +=
-                affine_row::<FMA>(x2, s, t, inverse) + self.plu.as_ref().map_or(0.0, |p| p.log_det);
-        }
+        let plu_ld = self.plu.as_ref().map_or(0.0, |p| p.log_det);
+        couple_rows::<FMA>(x, fdim, nd, samples, &sc.s, &sc.t, ld, plu_ld, inverse);
     }
 
     #[inline(always)]
