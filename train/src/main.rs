@@ -80,9 +80,14 @@ struct TrainArgs {
     /// Run directory (checkpoints, logs).
     #[arg(long)]
     out: PathBuf,
-    /// Continue the run in OUT/checkpoint.
+    /// Continue the run in OUT/checkpoint, to the total steps it was started with (--steps is
+    /// ignored; see --extend-to).
     #[arg(long)]
     resume: bool,
+    /// With --resume: continue to this many steps in all, the learning-rate schedule becoming that
+    /// of a run of this length from the saved step on (a warm restart of a finished run).
+    #[arg(long, requires = "resume")]
+    extend_to: Option<usize>,
     #[arg(long, default_value_t = 1000)]
     checkpoint_every: usize,
     #[arg(long, value_enum, default_value = "cpu")]
@@ -208,12 +213,18 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
     }
     let ckpt = nina_train::trainer::run_dir(&a.out);
     let mut t = if a.resume {
-        let t = Trainer::<B>::resume(&ckpt, data.clone(), device.clone())?;
+        let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), a.extend_to)?;
         eprintln!(
-            "resumed {} at step {}/{}",
+            "resumed {} at step {}/{}{} (learning rate now {:.3e})",
             ckpt.display(),
             t.state.step,
-            t.state.hyper.steps
+            t.state.hyper.steps,
+            if a.extend_to.is_some() {
+                ", extended"
+            } else {
+                ""
+            },
+            t.lr()
         );
         t
     } else {

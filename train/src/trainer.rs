@@ -266,12 +266,34 @@ impl<B: AutodiffBackend> Trainer<B> {
 
     /// Restores a run from a checkpoint directory.
     pub fn resume(dir: &Path, data: Arc<Dataset>, device: B::Device) -> Result<Self> {
-        let state: State = serde_json::from_str(
+        Self::resume_with(dir, data, device, None)
+    }
+
+    /// `resume`, and with `extend_to = Some(n)` the run continues to n steps instead of the
+    /// checkpoint's own total: the learning-rate schedule becomes that of an n-step run from the
+    /// saved step on (a warm restart when the saved run had finished), the optimiser moments and the
+    /// EMA carry over. n must not be below the saved step.
+    pub fn resume_with(
+        dir: &Path,
+        data: Arc<Dataset>,
+        device: B::Device,
+        extend_to: Option<usize>,
+    ) -> Result<Self> {
+        let mut state: State = serde_json::from_str(
             &std::fs::read_to_string(dir.join("state.json")).with_context(|| {
                 format!("{} is not a checkpoint (no state.json)", dir.display())
             })?,
         )
         .context("reading state.json")?;
+        if let Some(n) = extend_to {
+            anyhow::ensure!(
+                n >= state.step,
+                "cannot extend {} to {n} steps: it is already at step {}",
+                dir.display(),
+                state.step
+            );
+            state.hyper.steps = n;
+        }
         let mut t = Self::new(
             state.arch.clone(),
             state.hyper.clone(),
@@ -305,6 +327,11 @@ impl<B: AutodiffBackend> Trainer<B> {
         t.nodecay_ids = nodecay;
         t.state = state;
         Ok(t)
+    }
+
+    /// The learning rate the next step will use.
+    pub fn lr(&self) -> f64 {
+        self.sched.lr(self.state.step)
     }
 
     pub fn valid_ema(&self) -> Policy<B::InnerBackend> {

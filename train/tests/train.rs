@@ -229,6 +229,57 @@ fn resume_gives_the_same_state_as_an_uninterrupted_run() {
     }
 }
 
+/// `--extend-to`: a finished run continues to a new total on the longer run's schedule (a warm
+/// restart); a total below the saved step is refused with a message naming that step.
+#[test]
+fn a_finished_run_extends_on_the_longer_schedule() {
+    use nina_train::optim::TriStage;
+    let _guard = serial();
+    let data = lasa();
+    let dir = tmp("extend");
+    let h = hyper(4);
+    let mut t = Trainer::<Cpu>::new(
+        arch(Kind::NinaMlp, &data),
+        h.clone(),
+        data.clone(),
+        "lasa",
+        Default::default(),
+    )
+    .unwrap();
+    for _ in 0..4 {
+        t.step();
+    }
+    t.save(&dir).unwrap();
+    let before = param_values(&t.model.valid());
+    drop(t);
+    let same = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
+    assert_eq!((same.state.step, same.state.hyper.steps), (4, 4));
+    drop(same);
+    let mut t =
+        Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), Some(20)).unwrap();
+    assert_eq!((t.state.step, t.state.hyper.steps), (4, 20));
+    let (short, long) = (
+        TriStage::reference(h.lr, 4).lr(4),
+        TriStage::reference(h.lr, 20).lr(4),
+    );
+    assert!((t.lr() - long).abs() < 1e-12 && (long - short).abs() > 1e-4 * h.lr);
+    assert_eq!(
+        param_values(&t.model.valid()),
+        before,
+        "resume changed the weights"
+    );
+    while t.state.step < t.state.hyper.steps {
+        t.step();
+    }
+    assert_eq!(t.state.step, 20);
+    assert_ne!(param_values(&t.model.valid()), before);
+    let err = Trainer::<Cpu>::resume_with(&dir, data, Default::default(), Some(2))
+        .err()
+        .expect("extending below the saved step must fail")
+        .to_string();
+    assert!(err.contains("already at step 4"), "{err}");
+}
+
 #[test]
 fn baselines_train_export_and_load() {
     let _guard = serial();
