@@ -59,11 +59,10 @@ fn burn_ndarray_matches_reference_on_every_fixture() {
     }
 }
 
-/// Each sample's chunk and log p are the same bits however the CPU path groups the samples: one
-/// thread or two, all rows at once or in blocks of 4 (the same rows through different GEMM tiles and
-/// block boundaries).
+/// Each sample's chunk and log p are the same bits whether the CPU path runs the samples on one
+/// thread or splits them across two (different GEMM tiles over the same rows).
 #[test]
-fn cpu_path_rows_do_not_depend_on_threads_or_blocks() {
+fn cpu_path_rows_do_not_depend_on_the_thread_split() {
     for name in cases() {
         let case = load_case(&name);
         let (v, f, n) = (case.model.config.vlm_dim, case.model.config.flat_dim(), 37);
@@ -71,28 +70,12 @@ fn cpu_path_rows_do_not_depend_on_threads_or_blocks() {
         let z: Vec<f32> = (0..n * f)
             .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 2.0)
             .collect();
-        let run = |e: CpuExec| {
-            let mut e = e;
+        let run = |threads: usize| {
+            let mut e = CpuExec::new(&case.model).with_threads(threads);
             let inv = e.inverse(h, 1, &z, n).unwrap();
             let fwd = e.forward(h, 1, &inv.actions, n).unwrap();
             (inv.actions, inv.log_prob, fwd.latent, fwd.log_prob)
         };
-        let base = run(CpuExec::new(&case.model).with_threads(1).with_block(0));
-        for (what, e) in [
-            (
-                "2 threads",
-                CpuExec::new(&case.model).with_threads(2).with_block(0),
-            ),
-            (
-                "blocks of 4",
-                CpuExec::new(&case.model).with_threads(1).with_block(4),
-            ),
-            (
-                "2 threads, blocks of 5",
-                CpuExec::new(&case.model).with_threads(2).with_block(5),
-            ),
-        ] {
-            assert!(run(e) == base, "{name}: {what} changed the results");
-        }
+        assert!(run(2) == run(1), "{name}: two threads changed the results");
     }
 }

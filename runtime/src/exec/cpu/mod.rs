@@ -115,35 +115,8 @@ impl Plan {
     }
 
     /// Every step, in the direction asked, on `rows` rows of `x`; log-dets accumulate into `ld`.
-    /// With `block > 0` the rows run in blocks of at most `block` rows, every step over one block
-    /// before the next (each row's values do not depend on which rows share its call).
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     fn flow<const FMA: bool>(
-        &self,
-        x: &mut [f32],
-        ld: &mut [f64],
-        rows: usize,
-        ctx: &[f32],
-        sc: &mut Scratch,
-        inverse: bool,
-        team: Option<&Team>,
-        block: usize,
-    ) {
-        let f = self.cfg.flat_dim();
-        let block = if block == 0 { rows.max(1) } else { block };
-        let mut r0 = 0;
-        while r0 < rows {
-            let n = block.min(rows - r0);
-            let (xb, lb) = (&mut x[r0 * f..(r0 + n) * f], &mut ld[r0..r0 + n]);
-            self.flow_block::<FMA>(xb, lb, n, ctx, sc, inverse, team);
-            r0 += n;
-        }
-    }
-
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn flow_block<const FMA: bool>(
         &self,
         x: &mut [f32],
         ld: &mut [f64],
@@ -210,16 +183,11 @@ unsafe fn flow_fma(
     ctx: &[f32],
     inverse: bool,
     team: Option<&Team>,
-    block: usize,
 ) {
-    plan.flow::<true>(
-        &mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse, team, block,
-    )
+    plan.flow::<true>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse, team)
 }
 
-/// Runs one worker's rows on the best instruction set available, in blocks of `block` rows (0:
-/// all at once).
-#[allow(clippy::too_many_arguments)]
+/// Runs one worker's rows on the best instruction set available.
 fn flow(
     plan: &Plan,
     w: &mut Worker,
@@ -228,17 +196,14 @@ fn flow(
     inverse: bool,
     fma: bool,
     team: Option<&Team>,
-    block: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
     if fma {
         // SAFETY: `fma` is true only when the CPU reported AVX2 and FMA.
-        return unsafe { flow_fma(plan, w, rows, ctx, inverse, team, block) };
+        return unsafe { flow_fma(plan, w, rows, ctx, inverse, team) };
     }
     let _ = fma;
-    plan.flow::<false>(
-        &mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse, team, block,
-    )
+    plan.flow::<false>(&mut w.x, &mut w.ld, rows, ctx, &mut w.sc, inverse, team)
 }
 
 /// The context for one observation on the best instruction set available.
@@ -270,8 +235,6 @@ pub struct CpuExec {
     c: Vec<f32>,
     ctx: Vec<f32>,
     threads: usize,
-    /// Rows per block within a worker (`Plan::flow`; 0: one block). `NINA_CPU_BLOCK` overrides it.
-    block: usize,
     info: BackendInfo,
     /// AVX2 + FMA available (x86_64), detected at construction.
     fma: bool,
@@ -320,7 +283,6 @@ impl CpuExec {
             c: Vec::new(),
             ctx: Vec::new(),
             threads: default_threads(),
-            block: default_block(),
             info: BackendInfo::cpu(),
             fma: has_avx2_fma(),
         }
@@ -342,13 +304,6 @@ impl CpuExec {
     /// Worker threads for large sample batches (default: the available cores; 1 on wasm32).
     pub fn with_threads(mut self, n: usize) -> Self {
         self.threads = n.max(1);
-        self
-    }
-
-    /// Rows per block within a worker (0: all of a worker's rows at once); the results are the
-    /// same bits either way, only the cache footprint changes.
-    pub fn with_block(mut self, rows: usize) -> Self {
-        self.block = rows;
         self
     }
 
@@ -427,36 +382,18 @@ impl CpuExec {
                 w.ld.clear();
                 w.ld.resize(r1 - r0, 0.0);
             }
-            let (plan, ctx, fma, block) = (&self.plan, &self.ctx[..], self.fma, self.block);
+            let (plan, ctx, fma) = (&self.plan, &self.ctx[..], self.fma);
             let n_rows = |p: usize| ((p + 1) * chunk).min(rows).saturating_sub(p * chunk);
             let (first, rest) = self.workers[..parts].split_at_mut(1);
             if rest.is_empty() {
-                flow(
-                    plan,
-                    &mut first[0],
-                    n_rows(0),
-                    ctx,
-                    inverse,
-                    fma,
-                    team,
-                    block,
-                );
+                flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma, team);
             } else {
                 std::thread::scope(|s| {
                     for (i, w) in rest.iter_mut().enumerate() {
                         let r = n_rows(i + 1);
-                        s.spawn(move || flow(plan, w, r, ctx, inverse, fma, None, block));
+                        s.spawn(move || flow(plan, w, r, ctx, inverse, fma, None));
                     }
-                    flow(
-                        plan,
-                        &mut first[0],
-                        n_rows(0),
-                        ctx,
-                        inverse,
-                        fma,
-                        None,
-                        block,
-                    );
+                    flow(plan, &mut first[0], n_rows(0), ctx, inverse, fma, None);
                 });
             }
             for (p, w) in self.workers[..parts].iter().enumerate() {
@@ -476,20 +413,6 @@ impl CpuExec {
         }
         (out, lp)
     }
-}
-
-/// Rows per block (`Plan::flow`): what keeps one block's activations in the first cache levels.
-const BLOCK_ROWS: usize = 0;
-
-fn default_block() -> usize {
-    #[cfg(not(target_arch = "wasm32"))]
-    if let Some(b) = std::env::var("NINA_CPU_BLOCK")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
-        return b;
-    }
-    BLOCK_ROWS
 }
 
 fn default_threads() -> usize {
