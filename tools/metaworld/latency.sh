@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Same-host MT10 server latency (docs/metaworld.md, "Server latency"): serves each policy in turn on
+# 127.0.0.1 and runs 3 episodes each of reach, drawer-close and window-open through the evaluation
+# client, then prints each report's server-side median per task. Run it on a quiet machine (stop
+# trainings first: `pkill -STOP -x nina-train`, then `-CONT`).
+#
+#   bash tools/metaworld/latency.sh [OUTDIR] [TAG]      # default runs/latency, today's date
+#
+# Needs target/release/nina (cargo build --release -p nina-cli) and the client's Python packages.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+out=${1:-runs/latency}
+tag=${2:-$(date +%Y-%m-%d)}
+nina=target/release/nina
+[ -x "$nina" ] || { echo "missing $nina: cargo build --release -p nina-cli" >&2; exit 1; }
+mkdir -p "$out"
+port=8801
+# name backend model
+specs=(
+  "flower burn-ndarray models/mt10-flower.safetensors"
+  "mlp cpu models/mt10-mlp.safetensors"
+  "transformer cpu models/mt10-transformer.safetensors"
+  "transformer burn-ndarray models/mt10-transformer.safetensors"
+)
+for spec in "${specs[@]}"; do
+  read -r name backend model <<< "$spec"
+  log="$out/serve-$name-$backend.log"
+  "$nina" serve --model "$model" --backend "$backend" --port "$port" > "$log" 2>&1 &
+  pid=$!
+  for _ in $(seq 100); do grep -q "listening on" "$log" && break; sleep 0.1; done
+  grep -q "listening on" "$log" || { kill "$pid"; echo "nina serve did not start: $log" >&2; exit 1; }
+  report="$out/mt10-$name-$backend-latency-$tag.json"
+  python3 tools/metaworld/eval_client.py --url "ws://127.0.0.1:$port/ws" --episodes 3 \
+    --tasks reach-v3,drawer-close-v3,window-open-v3 --out "$report" > "$out/eval-$name-$backend.log"
+  kill "$pid"; wait "$pid" 2> /dev/null || true
+  python3 -c '
+import json, sys
+d = json.load(open(sys.argv[1]))
+med = ", ".join("%s %.3f" % (t, v["server_latency"]["median_ms"]) for t, v in d["tasks"].items())
+print("%-12s %-13s server median ms: %s" % (sys.argv[2], sys.argv[3], med))' "$report" "$name" "$backend"
+  port=$((port + 1))
+done
