@@ -80,6 +80,10 @@ struct TrainArgs {
     /// Run directory (checkpoints, logs).
     #[arg(long)]
     out: PathBuf,
+    /// NinA kinds: coupling steps (the flow's n_layers) instead of the size preset's (small: 12 for
+    /// nina-mlp, 6 for nina-transformer; paper: 28 and 18).
+    #[arg(long)]
+    flow_steps: Option<usize>,
     /// Continue the run in OUT/checkpoint, to the total steps it was started with (--steps is
     /// ignored; see --extend-to).
     #[arg(long)]
@@ -228,6 +232,15 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
         );
         t
     } else {
+        if a.flow_steps.is_some() && !matches!(a.kind, Kind::NinaMlp | Kind::NinaTransformer) {
+            bail!(
+                "--flow-steps applies to nina-mlp and nina-transformer, not {}",
+                a.kind.as_str()
+            );
+        }
+        if a.flow_steps == Some(0) {
+            bail!("--flow-steps must be at least 1");
+        }
         let arch = Arch {
             kind: a.kind,
             size: a.size,
@@ -235,6 +248,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             action_dim: data.action_dim,
             encoder: nina_train::encoder_for(&data, a.task_dim, a.encoder_hidden),
             vlm_dim: a.vlm_dim,
+            flow_steps: a.flow_steps,
         };
         let hyper = Hyper {
             steps: a.steps,
@@ -366,6 +380,7 @@ fn throughput<B: AutodiffBackend>(a: ThroughputArgs, device: B::Device) -> Resul
         action_dim: 7,
         encoder: nina_train::encoder_for(&data, 16, 1024),
         vlm_dim: 1024,
+        flow_steps: None,
     };
     let hyper = Hyper {
         steps: a.steps,

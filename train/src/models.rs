@@ -54,6 +54,10 @@ pub struct Arch {
     pub encoder: EncoderConfig,
     /// Width of the encoder output (the head's `vlm_dim`).
     pub vlm_dim: usize,
+    /// NinA kinds: coupling steps (`n_layers`) instead of the size preset's. Runs saved before this
+    /// field existed have none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flow_steps: Option<usize>,
 }
 
 impl Arch {
@@ -64,7 +68,7 @@ impl Arch {
             vlm_dim: self.vlm_dim,
             ..FlowConfig::nina_mlp()
         };
-        match (self.kind, self.size) {
+        let cfg = match (self.kind, self.size) {
             (Kind::NinaMlp, Size::Paper) => base,
             (Kind::NinaMlp, Size::Small) => FlowConfig {
                 n_layers: 12,
@@ -90,6 +94,10 @@ impl Arch {
                 ..base
             },
             _ => base,
+        };
+        FlowConfig {
+            n_layers: self.flow_steps.unwrap_or(cfg.n_layers),
+            ..cfg
         }
     }
 

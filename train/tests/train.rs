@@ -42,6 +42,7 @@ fn arch(kind: Kind, data: &Dataset) -> Arch {
         action_dim: data.action_dim,
         encoder: nina_train::encoder_for(data, 8, 32),
         vlm_dim: 16,
+        flow_steps: None,
     }
 }
 
@@ -227,6 +228,36 @@ fn resume_gives_the_same_state_as_an_uninterrupted_run() {
         );
         assert_eq!(d, 0.0, "{}: resume diverged", kind.as_str());
     }
+}
+
+/// `--flow-steps`: the flow gets that many coupling steps, the exported file says so and loads with
+/// them in the runtime; a run saved before the field existed reads as the preset.
+#[test]
+fn flow_steps_override_the_preset_and_survive_export() {
+    let _guard = serial();
+    let data = lasa();
+    let preset = arch(Kind::NinaTransformer, &data);
+    assert_eq!(preset.flow_config().n_layers, 6);
+    let a = Arch {
+        flow_steps: Some(3),
+        ..preset.clone()
+    };
+    assert_eq!(a.flow_config().n_layers, 3);
+    let mut old = serde_json::to_value(&preset).unwrap();
+    assert!(
+        old.get("flow_steps").is_none(),
+        "None is not written: {old}"
+    );
+    old.as_object_mut().unwrap().remove("flow_steps");
+    let back: Arch = serde_json::from_value(old).unwrap();
+    assert_eq!(back, preset);
+    let t = Trainer::<Cpu>::new(a, hyper(1), data, "lasa", Default::default()).unwrap();
+    let path = tmp("flow-steps").join("m.safetensors");
+    let arch = t.state.arch.clone();
+    export::save(&t.valid_ema(), &arch, serde_json::json!({}), None, &path).unwrap();
+    let m = nina_runtime::io::load_model(&path, None).unwrap();
+    assert_eq!(m.config.n_layers, 3);
+    assert_eq!(m.steps.len(), 3);
 }
 
 /// `--extend-to`: a finished run continues to a new total on the longer run's schedule (a warm
