@@ -81,8 +81,8 @@ struct TrainArgs {
     #[arg(long)]
     out: PathBuf,
     /// NinA kinds: coupling steps (the flow's n_layers) instead of the size preset's (small: 12 for
-    /// nina-mlp, 6 for nina-transformer; paper: 28 and 18).
-    #[arg(long)]
+    /// nina-mlp, 6 for nina-transformer; paper: 28 and 18). A resumed run keeps its own.
+    #[arg(long, conflicts_with = "resume")]
     flow_steps: Option<usize>,
     /// Continue the run in OUT/checkpoint, to the total steps it was started with (--steps is
     /// ignored; see --extend-to).
@@ -232,15 +232,6 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
         );
         t
     } else {
-        if a.flow_steps.is_some() && !matches!(a.kind, Kind::NinaMlp | Kind::NinaTransformer) {
-            bail!(
-                "--flow-steps applies to nina-mlp and nina-transformer, not {}",
-                a.kind.as_str()
-            );
-        }
-        if a.flow_steps == Some(0) {
-            bail!("--flow-steps must be at least 1");
-        }
         let arch = Arch {
             kind: a.kind,
             size: a.size,

@@ -168,6 +168,12 @@ impl<B: Backend> Policy<B> {
     /// `dropout` applies to the NinA-Transformer conditioner only (see `Hyper::dropout`).
     pub fn init(arch: &Arch, seed: u64, dropout: f64, device: &B::Device) -> anyhow::Result<Self> {
         let enc = ObsEncoder::random(arch.encoder.clone(), arch.vlm_dim, seed ^ 0x5eed)?;
+        if let (Some(_), Kind::Flower | Kind::Mse) = (arch.flow_steps, arch.kind) {
+            anyhow::bail!(
+                "flow steps (--flow-steps) apply to nina-mlp and nina-transformer, not {}",
+                arch.kind.as_str()
+            );
+        }
         Ok(match arch.kind {
             Kind::NinaMlp | Kind::NinaTransformer => {
                 let mut m = NinaModel::random(arch.flow_config(), seed)?;

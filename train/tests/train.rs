@@ -46,6 +46,11 @@ fn arch(kind: Kind, data: &Dataset) -> Arch {
     }
 }
 
+/// A CPU trainer on `data` (named "lasa" in its state).
+fn trainer(arch: Arch, hyper: Hyper, data: &Arc<Dataset>) -> Trainer<Cpu> {
+    Trainer::<Cpu>::new(arch, hyper, data.clone(), "lasa", Default::default()).unwrap()
+}
+
 fn hyper(steps: usize) -> Hyper {
     Hyper {
         steps,
@@ -61,14 +66,7 @@ fn hyper(steps: usize) -> Hyper {
 fn the_loss_falls_over_a_short_run() {
     let _guard = serial();
     let data = lasa();
-    let mut t = Trainer::<Cpu>::new(
-        arch(Kind::NinaMlp, &data),
-        hyper(80),
-        data,
-        "lasa",
-        Default::default(),
-    )
-    .unwrap();
+    let mut t = trainer(arch(Kind::NinaMlp, &data), hyper(80), &data);
     let losses: Vec<f64> = (0..80).map(|_| t.step()).collect();
     let (first, last) = (
         losses[..10].iter().sum::<f64>() / 10.0,
@@ -83,14 +81,7 @@ fn exported_models_give_the_training_codes_samples_in_the_runtime() {
     let _guard = serial();
     let data = lasa();
     for kind in [Kind::NinaMlp, Kind::NinaTransformer] {
-        let mut t = Trainer::<Cpu>::new(
-            arch(kind, &data),
-            hyper(3),
-            data.clone(),
-            "lasa",
-            Default::default(),
-        )
-        .unwrap();
+        let mut t = trainer(arch(kind, &data), hyper(3), &data);
         for _ in 0..3 {
             t.step();
         }
@@ -156,25 +147,11 @@ fn resume_gives_the_same_state_as_an_uninterrupted_run() {
     let _guard = serial();
     let data = lasa();
     for kind in [Kind::NinaTransformer, Kind::Flower] {
-        let mut straight = Trainer::<Cpu>::new(
-            arch(kind, &data),
-            hyper(6),
-            data.clone(),
-            "lasa",
-            Default::default(),
-        )
-        .unwrap();
+        let mut straight = trainer(arch(kind, &data), hyper(6), &data);
         for _ in 0..6 {
             straight.step();
         }
-        let mut again = Trainer::<Cpu>::new(
-            arch(kind, &data),
-            hyper(6),
-            data.clone(),
-            "lasa",
-            Default::default(),
-        )
-        .unwrap();
+        let mut again = trainer(arch(kind, &data), hyper(6), &data);
         for _ in 0..6 {
             again.step();
         }
@@ -189,14 +166,7 @@ fn resume_gives_the_same_state_as_an_uninterrupted_run() {
             .fold(0.0f32, f32::max);
         println!("{}: two uninterrupted runs differ by {d0:e}", kind.as_str());
         let dir = tmp(&format!("resume-{}", kind.as_str()));
-        let mut first = Trainer::<Cpu>::new(
-            arch(kind, &data),
-            hyper(6),
-            data.clone(),
-            "lasa",
-            Default::default(),
-        )
-        .unwrap();
+        let mut first = trainer(arch(kind, &data), hyper(6), &data);
         for _ in 0..3 {
             first.step();
         }
@@ -251,7 +221,16 @@ fn flow_steps_override_the_preset_and_survive_export() {
     old.as_object_mut().unwrap().remove("flow_steps");
     let back: Arch = serde_json::from_value(old).unwrap();
     assert_eq!(back, preset);
-    let t = Trainer::<Cpu>::new(a, hyper(1), data, "lasa", Default::default()).unwrap();
+    let flower = Arch {
+        flow_steps: Some(3),
+        ..arch(Kind::Flower, &data)
+    };
+    let err = Trainer::<Cpu>::new(flower, hyper(1), data.clone(), "lasa", Default::default())
+        .err()
+        .expect("flow steps on FLOWER must be refused")
+        .to_string();
+    assert!(err.contains("not flower"), "{err}");
+    let t = trainer(a, hyper(1), &data);
     let path = tmp("flow-steps").join("m.safetensors");
     let arch = t.state.arch.clone();
     export::save(&t.valid_ema(), &arch, serde_json::json!({}), None, &path).unwrap();
@@ -269,14 +248,7 @@ fn a_finished_run_extends_on_the_longer_schedule() {
     let data = lasa();
     let dir = tmp("extend");
     let h = hyper(4);
-    let mut t = Trainer::<Cpu>::new(
-        arch(Kind::NinaMlp, &data),
-        h.clone(),
-        data.clone(),
-        "lasa",
-        Default::default(),
-    )
-    .unwrap();
+    let mut t = trainer(arch(Kind::NinaMlp, &data), h.clone(), &data);
     for _ in 0..4 {
         t.step();
     }
@@ -316,14 +288,7 @@ fn baselines_train_export_and_load() {
     let _guard = serial();
     let data = lasa();
     for kind in [Kind::Flower, Kind::Mse] {
-        let mut t = Trainer::<Cpu>::new(
-            arch(kind, &data),
-            hyper(30),
-            data.clone(),
-            "lasa",
-            Default::default(),
-        )
-        .unwrap();
+        let mut t = trainer(arch(kind, &data), hyper(30), &data);
         let l: Vec<f64> = (0..30).map(|_| t.step()).collect();
         assert!(l.iter().all(|v| v.is_finite()));
         assert!(
