@@ -10,7 +10,7 @@ pub mod trainer;
 
 pub use data::Dataset;
 pub use models::{Arch, Kind, Policy, Size};
-pub use trainer::{Hyper, Trainer};
+pub use trainer::{Hyper, Reschedule, Trainer};
 
 /// The CPU training backend (CI): burn-ndarray under Autodiff.
 pub type CpuBackend = burn::backend::Autodiff<burn::backend::NdArray<f32>>;

@@ -92,6 +92,12 @@ struct TrainArgs {
     /// of a run of this length from the saved step on (a warm restart of a finished run).
     #[arg(long, requires = "resume")]
     extend_to: Option<usize>,
+    /// Anneal the learning rate linearly to zero over the last N steps, from where the tri-stage
+    /// schedule is at that point (the reference's schedule ends at half its peak; default 0 = off).
+    /// With --resume it replaces the run's own: `--resume --extend-to 30000 --cooldown 4000` gives
+    /// a finished 26000-step run a 4000-step anneal.
+    #[arg(long)]
+    cooldown: Option<usize>,
     #[arg(long, default_value_t = 1000)]
     checkpoint_every: usize,
     #[arg(long, value_enum, default_value = "cpu")]
@@ -186,6 +192,8 @@ fn card(
     backend: &str,
 ) -> serde_json::Value {
     let m = &data.meta;
+    // The run's own hyperparameters: on --resume the command line's defaults are not what it used.
+    let h = &state.hyper;
     serde_json::json!({
         "name": a.name.clone().unwrap_or_else(|| format!("{}-{}", data.name, arch.kind.as_str())),
         "kind": arch.kind.as_str(),
@@ -197,10 +205,11 @@ fn card(
             "held_out_episodes": data.episodes.iter().filter(|e| e.held_out).count(),
         },
         "training": {
-            "steps": state.step, "batch": a.batch, "peak_lr": a.lr, "schedule": "tri-stage (0.05, 0.1, 0.85), cosine",
-            "optimizer": "AdamW (0.9, 0.95), eps 1e-8", "weight_decay": a.weight_decay, "sigma": a.sigma,
+            "steps": state.step, "batch": h.batch, "peak_lr": h.lr, "schedule": "tri-stage (0.05, 0.1, 0.85), cosine",
+            "cooldown_steps": h.cooldown,
+            "optimizer": "AdamW (0.9, 0.95), eps 1e-8", "weight_decay": h.weight_decay, "sigma": h.sigma,
             "dropout": if arch.kind == Kind::NinaTransformer { Some(state.hyper.dropout) } else { None },
-            "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": a.seed,
+            "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": h.seed,
             "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
         },
         "final_loss": state.losses.last().map(|l| l.1),
@@ -217,9 +226,13 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
     }
     let ckpt = nina_train::trainer::run_dir(&a.out);
     let mut t = if a.resume {
-        let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), a.extend_to)?;
+        let change = nina_train::Reschedule {
+            extend_to: a.extend_to,
+            cooldown: a.cooldown,
+        };
+        let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), change)?;
         eprintln!(
-            "resumed {} at step {}/{}{} (learning rate now {:.3e})",
+            "resumed {} at step {}/{}{}{} (learning rate now {:.3e})",
             ckpt.display(),
             t.state.step,
             t.state.hyper.steps,
@@ -227,6 +240,10 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
                 ", extended"
             } else {
                 ""
+            },
+            match t.state.hyper.cooldown {
+                0 => String::new(),
+                n => format!(", cooldown over the last {n} steps"),
             },
             t.lr()
         );
@@ -250,6 +267,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             seed: a.seed,
             checkpoint_every: a.checkpoint_every,
             dropout: a.dropout,
+            cooldown: a.cooldown.unwrap_or(0),
         };
         Trainer::<B>::new(
             arch,

@@ -10,7 +10,8 @@ use std::collections::{HashMap, HashSet};
 
 /// `TriStageLRScheduler`: linear warm-up from `init` to `peak`, hold, cosine from `peak` to `final_`,
 /// then constant; phases as fractions of `total` steps (reference: 0.05, 0.1, 0.85; init = peak / 10,
-/// final = peak / 2).
+/// final = peak / 2). With `cooldown` = n > 0 (not in the reference), the last n steps instead fall
+/// linearly from the schedule's value at step `total - n` to zero at `total` (a WSD-style anneal).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TriStage {
     pub peak: f64,
@@ -18,6 +19,7 @@ pub struct TriStage {
     pub final_: f64,
     pub total: usize,
     pub phases: [f64; 3],
+    pub cooldown: usize,
 }
 
 impl TriStage {
@@ -28,10 +30,26 @@ impl TriStage {
             final_: peak / 2.0,
             total,
             phases: [0.05, 0.1, 0.85],
+            cooldown: 0,
         }
     }
 
+    /// The same schedule with its last `n` steps annealed linearly to zero (n = 0: unchanged).
+    pub fn with_cooldown(mut self, n: usize) -> Self {
+        self.cooldown = n.min(self.total);
+        self
+    }
+
     pub fn lr(&self, step: usize) -> f64 {
+        let start = self.total - self.cooldown;
+        if self.cooldown == 0 || step < start {
+            return self.tri_stage(step);
+        }
+        let left = self.total.saturating_sub(step) as f64;
+        self.tri_stage(start) * left / self.cooldown as f64
+    }
+
+    fn tri_stage(&self, step: usize) -> f64 {
         let t = self.total as f64;
         let (w, h, d) = (self.phases[0] * t, self.phases[1] * t, self.phases[2] * t);
         let s = step as f64;
@@ -192,6 +210,26 @@ mod tests {
             "cosine midpoint"
         );
         assert!((s.lr(60_000) - 1e-5).abs() < 1e-12, "after the schedule");
+        let c = s.clone().with_cooldown(10_000);
+        assert_eq!(c.lr(39_999), s.lr(39_999), "before the cooldown");
+        assert_eq!(
+            c.lr(40_000),
+            s.lr(40_000),
+            "the cooldown starts where the schedule is"
+        );
+        assert!(
+            (c.lr(45_000) - s.lr(40_000) / 2.0).abs() < 1e-15,
+            "halfway down"
+        );
+        assert!(c.lr(49_999) > 0.0 && c.lr(49_999) < s.lr(40_000) / 9_999.0);
+        assert_eq!(c.lr(50_000), 0.0, "zero at the end");
+        assert_eq!(c.lr(60_000), 0.0);
+        assert_eq!(s.clone().with_cooldown(0).lr(45_000), s.lr(45_000));
+        assert_eq!(
+            s.clone().with_cooldown(80_000).cooldown,
+            50_000,
+            "clamped to the run"
+        );
         assert_eq!(ema_decay(0), 0.0);
         assert!((ema_decay(1_000) - 0.99).abs() < 1e-3);
         assert!((ema_decay(100_000) - 0.9995).abs() < 1e-4);

@@ -35,6 +35,10 @@ pub struct Hyper {
     /// reference uses 0.1). Other kinds have none. Runs saved before this field default to 0.1.
     #[serde(default = "reference_dropout")]
     pub dropout: f64,
+    /// The last `cooldown` steps anneal the learning rate linearly to zero (0: the reference's
+    /// schedule, which ends at half its peak). Runs saved before this field have 0.
+    #[serde(default)]
+    pub cooldown: usize,
 }
 
 fn reference_dropout() -> f64 {
@@ -52,6 +56,7 @@ impl Default for Hyper {
             seed: 42,
             checkpoint_every: 1_000,
             dropout: reference_dropout(),
+            cooldown: 0,
         }
     }
 }
@@ -108,11 +113,17 @@ impl<B: AutodiffBackend> Trainer<B> {
         };
         let train = data.samples(false);
         anyhow::ensure!(!train.is_empty(), "the dataset has no training episodes");
+        anyhow::ensure!(
+            hyper.cooldown <= hyper.steps,
+            "a cooldown of {} steps does not fit in a run of {} steps",
+            hyper.cooldown,
+            hyper.steps
+        );
         Ok(Trainer {
             ema: Ema::new(&model),
             opt_decay: adam(hyper.weight_decay),
             opt_nodecay: adam(0.0),
-            sched: TriStage::reference(hyper.lr, hyper.steps),
+            sched: TriStage::reference(hyper.lr, hyper.steps).with_cooldown(hyper.cooldown),
             state: State {
                 arch,
                 hyper,
@@ -266,18 +277,16 @@ impl<B: AutodiffBackend> Trainer<B> {
 
     /// Restores a run from a checkpoint directory.
     pub fn resume(dir: &Path, data: Arc<Dataset>, device: B::Device) -> Result<Self> {
-        Self::resume_with(dir, data, device, None)
+        Self::resume_with(dir, data, device, Reschedule::default())
     }
 
-    /// `resume`, and with `extend_to = Some(n)` the run continues to n steps instead of the
-    /// checkpoint's own total: the learning-rate schedule becomes that of an n-step run from the
-    /// saved step on (a warm restart when the saved run had finished), the optimiser moments and the
-    /// EMA carry over. n must not be below the saved step.
+    /// `resume`, with the schedule changed as `change` says (the optimiser moments and the EMA carry
+    /// over either way).
     pub fn resume_with(
         dir: &Path,
         data: Arc<Dataset>,
         device: B::Device,
-        extend_to: Option<usize>,
+        change: Reschedule,
     ) -> Result<Self> {
         let mut state: State = serde_json::from_str(
             &std::fs::read_to_string(dir.join("state.json")).with_context(|| {
@@ -285,7 +294,7 @@ impl<B: AutodiffBackend> Trainer<B> {
             })?,
         )
         .context("reading state.json")?;
-        if let Some(n) = extend_to {
+        if let Some(n) = change.extend_to {
             anyhow::ensure!(
                 n >= state.step,
                 "cannot extend {} to {n} steps: it is already at step {}",
@@ -293,6 +302,9 @@ impl<B: AutodiffBackend> Trainer<B> {
                 state.step
             );
             state.hyper.steps = n;
+        }
+        if let Some(n) = change.cooldown {
+            state.hyper.cooldown = n;
         }
         let mut t = Self::new(
             state.arch.clone(),
@@ -343,6 +355,17 @@ impl<B: AutodiffBackend> Trainer<B> {
     }
 }
 
+/// How a resumed run's schedule changes (`Default`: not at all).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Reschedule {
+    /// Continue to this many steps in all, the learning-rate schedule becoming that of a run of
+    /// this length from the saved step on (a warm restart when the saved run had finished). Must
+    /// not be below the saved step.
+    pub extend_to: Option<usize>,
+    /// Replace the run's cooldown (`Hyper::cooldown`): e.g. anneal a finished, extended run to zero.
+    pub cooldown: Option<usize>,
+}
+
 /// The directory layout of a run.
 pub fn run_dir(out: &Path) -> PathBuf {
     out.join("checkpoint")
@@ -358,12 +381,13 @@ mod tests {
     fn runs_saved_without_dropout_resume_with_the_reference_value() {
         let old = r#"{"steps":10,"batch":8,"lr":0.001,"weight_decay":0.05,"sigma":0.03,"seed":1,"checkpoint_every":5}"#;
         let h: Hyper = serde_json::from_str(old).expect("old state.json");
-        assert_eq!(h.dropout, 0.1);
+        assert_eq!((h.dropout, h.cooldown), (0.1, 0));
         let new = Hyper {
             dropout: 0.0,
+            cooldown: 7,
             ..Hyper::default()
         };
         let back: Hyper = serde_json::from_str(&serde_json::to_string(&new).unwrap()).unwrap();
-        assert_eq!(back.dropout, 0.0);
+        assert_eq!((back.dropout, back.cooldown), (0.0, 7));
     }
 }

@@ -6,7 +6,7 @@ use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 use nina_train::data::{synthetic, Dataset};
 use nina_train::eval::{BurnSampler, NinaSampler, Sampler};
-use nina_train::{export, Arch, Hyper, Kind, Size, Trainer};
+use nina_train::{export, Arch, Hyper, Kind, Reschedule, Size, Trainer};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -259,7 +259,8 @@ fn a_finished_run_extends_on_the_longer_schedule() {
     assert_eq!((same.state.step, same.state.hyper.steps), (4, 4));
     drop(same);
     let mut t =
-        Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), Some(20)).unwrap();
+        Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), extend(20, None))
+            .unwrap();
     assert_eq!((t.state.step, t.state.hyper.steps), (4, 20));
     let (short, long) = (
         TriStage::reference(h.lr, 4).lr(4),
@@ -276,11 +277,49 @@ fn a_finished_run_extends_on_the_longer_schedule() {
     }
     assert_eq!(t.state.step, 20);
     assert_ne!(param_values(&t.model.valid()), before);
-    let err = Trainer::<Cpu>::resume_with(&dir, data, Default::default(), Some(2))
+    let err = Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), extend(2, None))
         .err()
         .expect("extending below the saved step must fail")
         .to_string();
     assert!(err.contains("already at step 4"), "{err}");
+    // `--cooldown`: the extended run anneals to zero over its last 8 steps, from where the 20-step
+    // schedule is at step 12; one that does not fit is refused.
+    let mut t =
+        Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), extend(20, Some(8)))
+            .unwrap();
+    assert_eq!(t.state.hyper.cooldown, 8);
+    assert!((t.lr() - long).abs() < 1e-12, "the cooldown starts later");
+    let top = TriStage::reference(h.lr, 20).lr(12);
+    let mut lrs = Vec::new();
+    while t.state.step < 20 {
+        lrs.push(t.lr());
+        t.step();
+    }
+    assert!((lrs[8] - top).abs() < 1e-12, "{lrs:?}");
+    assert!((lrs[15] - top / 8.0).abs() < 1e-12, "{lrs:?}");
+    assert!(lrs[8..].windows(2).all(|w| w[1] < w[0]), "{lrs:?}");
+    assert_eq!(t.lr(), 0.0);
+    t.save(&dir).unwrap();
+    let again = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
+    assert_eq!(
+        again.state.hyper.cooldown, 8,
+        "the cooldown is saved with the run"
+    );
+    let err = Trainer::<Cpu>::resume_with(&dir, data, Default::default(), extend(30, Some(31)))
+        .err()
+        .expect("a cooldown longer than the run must fail")
+        .to_string();
+    assert!(
+        err.contains("cooldown of 31 steps does not fit in a run of 30"),
+        "{err}"
+    );
+}
+
+fn extend(steps: usize, cooldown: Option<usize>) -> Reschedule {
+    Reschedule {
+        extend_to: Some(steps),
+        cooldown,
+    }
 }
 
 #[test]
