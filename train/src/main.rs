@@ -208,7 +208,7 @@ fn card(
             "steps": state.step, "batch": h.batch, "peak_lr": h.lr, "schedule": "tri-stage (0.05, 0.1, 0.85), cosine",
             "cooldown_steps": h.cooldown,
             "optimizer": "AdamW (0.9, 0.95), eps 1e-8", "weight_decay": h.weight_decay, "sigma": h.sigma,
-            "dropout": if arch.kind == Kind::NinaTransformer { Some(state.hyper.dropout) } else { None },
+            "dropout": if arch.kind == Kind::NinaTransformer { Some(h.dropout) } else { None },
             "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": h.seed,
             "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
         },
