@@ -52,7 +52,7 @@ else
 fi
 
 if python3 -c 'import metaworld, msgpack, websockets, packaging' 2> /dev/null; then
-  step "MetaWorld smoke test: nina serve (shipped mt10-mlp) + tools/metaworld/eval_client.py, 2 episodes of reach-v3"
+  step "MetaWorld smoke test: nina serve (shipped mt10-mlp) + tools/metaworld/eval_client.py, 2 episodes of reach-v3, + protocol.py"
   python3 tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors
 else
   echo; echo "== MetaWorld smoke test skipped: python3 packages metaworld, msgpack, websockets, packaging missing (run .ci/run)"

@@ -19,6 +19,8 @@ Needs: numpy, msgpack, websockets (>= 13, for websockets.sync).
 import inspect
 import itertools
 import json
+import subprocess
+import threading
 import time
 import urllib.parse
 import urllib.request
@@ -27,7 +29,21 @@ import msgpack
 import numpy as np
 from websockets.sync.client import connect
 
-__all__ = ["NinaClient", "NinaError"]
+__all__ = ["NinaClient", "NinaError", "spawn_server"]
+
+
+def spawn_server(nina, model, backend="cpu", port=0, extra_args=()):
+    """Starts `NINA serve --model MODEL --backend BACKEND --port PORT` (port 0: a free one) and returns
+    (process, url) once it says where it listens. The rest of its stdout is drained by a daemon thread
+    so a long run never blocks on a full pipe; stop it with process.terminate()."""
+    cmd = [nina, "serve", "--model", model, "--backend", backend, "--port", str(port), *extra_args]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    line = p.stdout.readline()
+    if "ws://" not in line:
+        p.kill()
+        raise RuntimeError(f"{' '.join(cmd)} did not start: {line!r}")
+    threading.Thread(target=lambda: [None for _ in p.stdout], daemon=True).start()
+    return p, "ws://" + line.split("ws://", 1)[1].split()[0]
 
 
 class NinaError(RuntimeError):

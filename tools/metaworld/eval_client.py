@@ -78,6 +78,103 @@ def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperatu
             "latency_ms": latencies, "server_ms": server_ms}
 
 
+def check_model(meta):
+    """The served model's chunk length T and its action map ([-1, 1] -> env units); raises SystemExit
+    when the model cannot drive MetaWorld (no encoder, or an encoder for another observation size)."""
+    cfg = meta.get("config") or {}
+    T = int(cfg["act_window_size"])
+    D = int(cfg["action_dim"])
+    if D != 4:
+        print(f"warning: model action_dim {D}, MetaWorld needs 4", file=sys.stderr)
+    enc = meta.get("encoder")
+    if not enc:
+        raise SystemExit("the served model has no observation encoder; MT10 evaluation sends raw 39-d obs")
+    if int(enc.get("state_dim", 39)) != 39:
+        raise SystemExit(f"the model's encoder expects state_dim {enc.get('state_dim')}, MetaWorld obs are 39-d")
+    stats = meta.get("action_stats")
+    if stats:
+        low, high = np.asarray(stats["low"], np.float64), np.asarray(stats["high"], np.float64)
+
+        def action_map(a):
+            return low + (np.asarray(a, np.float64) + 1.0) * 0.5 * (high - low)
+    else:
+        def action_map(a):
+            return np.asarray(a, np.float64)
+    return T, action_map
+
+
+def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exec_steps=None, max_steps=None,
+             temperature=1.0, num_samples=1, select="first", url=None, progress=True):
+    """Runs `episodes` episodes (seeds seed_base + k) of each task in `task_ids` against the connected
+    server and returns the JSON report (per-task success, lengths, latencies, the conditions)."""
+    meta = client.metadata()
+    cfg = meta.get("config") or {}
+    T, action_map = check_model(meta)
+    exec_steps = T if exec_steps is None else max(1, min(exec_steps, T))
+    t_start = time.time()
+    per_task = {}
+    all_lat = []
+    for tid in task_ids:
+        task = mw_common.MT10_TASKS[tid]
+        eps = []
+        for k in range(episodes):
+            eps.append(run_episode(client, task, tid, seed_base + k, T, exec_steps, max_steps,
+                                   temperature, num_samples, select, action_map))
+        lat = [x for e in eps for x in e["latency_ms"]]
+        srv = [x for e in eps for x in e["server_ms"]]
+        all_lat += lat
+        per_task[task] = {
+            "task_id": tid,
+            "episodes": len(eps),
+            "successes": sum(e["success"] for e in eps),
+            "success_rate": sum(e["success"] for e in eps) / max(1, len(eps)),
+            "mean_length": float(np.mean([e["length"] for e in eps])),
+            "mean_length_success": (float(np.mean([e["length"] for e in eps if e["success"]]))
+                                    if any(e["success"] for e in eps) else None),
+            "latency": lat_stats(lat),
+            "server_latency": lat_stats(srv),
+            "per_episode": [{k: e[k] for k in ("seed", "success", "length", "requests")} for e in eps],
+        }
+        r = per_task[task]
+        if progress:
+            print(f"{task:24s} {r['successes']:3d}/{r['episodes']:<3d} len {r['mean_length']:6.1f} "
+                  f"rtt p50 {r['latency']['median_ms'] or 0:7.2f} ms p90 {r['latency']['p90_ms'] or 0:7.2f} ms",
+                  flush=True)
+    rates = [r["success_rate"] for r in per_task.values()]
+    return {
+        "benchmark": "metaworld-mt10",
+        "url": url or client.url,
+        "model": meta.get("model"),
+        "backend": meta.get("backend"),
+        "adapter": meta.get("adapter"),
+        "config": cfg,
+        "act_window_size": T,
+        "exec_steps": exec_steps,
+        "episodes_per_task": episodes,
+        "seeds": f"{seed_base}..{seed_base + episodes - 1}",
+        "max_steps": max_steps,
+        "temperature": temperature,
+        "num_samples": num_samples,
+        "select": select,
+        "mean_success_rate": float(np.mean(rates)) if rates else None,
+        "latency": lat_stats(all_lat),
+        "tasks": per_task,
+        "versions": mw_common.versions(),
+        "wall_seconds": round(time.time() - t_start, 1),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def print_table(report):
+    print(f"{'task':24s} {'success':>9s} {'len':>6s} {'rtt p50':>9s} {'rtt p90':>9s}")
+    for task, r in report["tasks"].items():
+        print(f"{task:24s} {r['success_rate']*100:8.1f}% {r['mean_length']:6.1f} "
+              f"{r['latency']['median_ms'] or 0:7.2f}ms {r['latency']['p90_ms'] or 0:7.2f}ms")
+    L = report["latency"]
+    print(f"{'mean':24s} {report['mean_success_rate']*100:8.1f}% {'':6s} "
+          f"{L['median_ms'] or 0:7.2f}ms {L['p90_ms'] or 0:7.2f}ms")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", default="ws://127.0.0.1:8000/ws")
@@ -97,94 +194,14 @@ def main():
     mw_common.quiet_warnings()
     task_ids = mw_common.mt10_task_ids([t for t in args.tasks.split(",") if t])
     client = NinaClient(args.url)
-    meta = client.metadata()
-    cfg = meta.get("config") or {}
-    T = int(cfg["act_window_size"])
-    D = int(cfg["action_dim"])
-    if D != 4:
-        print(f"warning: model action_dim {D}, MetaWorld needs 4", file=sys.stderr)
-    enc = meta.get("encoder")
-    if not enc:
-        raise SystemExit("the served model has no observation encoder; MT10 evaluation sends raw 39-d obs")
-    if int(enc.get("state_dim", 39)) != 39:
-        raise SystemExit(f"the model's encoder expects state_dim {enc.get('state_dim')}, MetaWorld obs are 39-d")
-    exec_steps = T if args.exec_steps is None else max(1, min(args.exec_steps, T))
-    stats = meta.get("action_stats")
-    if stats:
-        low, high = np.asarray(stats["low"], np.float64), np.asarray(stats["high"], np.float64)
-
-        def action_map(a):
-            return low + (np.asarray(a, np.float64) + 1.0) * 0.5 * (high - low)
-    else:
-        def action_map(a):
-            return np.asarray(a, np.float64)
-
-    t_start = time.time()
-    per_task = {}
-    all_lat = []
-    for tid in task_ids:
-        task = mw_common.MT10_TASKS[tid]
-        eps = []
-        for k in range(args.episodes):
-            eps.append(run_episode(client, task, tid, args.seed_base + k, T, exec_steps, args.max_steps,
-                                   args.temperature, args.num_samples, args.select, action_map))
-        lat = [x for e in eps for x in e["latency_ms"]]
-        srv = [x for e in eps for x in e["server_ms"]]
-        all_lat += lat
-        per_task[task] = {
-            "task_id": tid,
-            "episodes": len(eps),
-            "successes": sum(e["success"] for e in eps),
-            "success_rate": sum(e["success"] for e in eps) / max(1, len(eps)),
-            "mean_length": float(np.mean([e["length"] for e in eps])),
-            "mean_length_success": (float(np.mean([e["length"] for e in eps if e["success"]]))
-                                    if any(e["success"] for e in eps) else None),
-            "latency": lat_stats(lat),
-            "server_latency": lat_stats(srv),
-            "per_episode": [{k: e[k] for k in ("seed", "success", "length", "requests")} for e in eps],
-        }
-        r = per_task[task]
-        print(f"{task:24s} {r['successes']:3d}/{r['episodes']:<3d} len {r['mean_length']:6.1f} "
-              f"rtt p50 {r['latency']['median_ms'] or 0:7.2f} ms p90 {r['latency']['p90_ms'] or 0:7.2f} ms",
-              flush=True)
+    report = evaluate(client, task_ids, args.episodes, args.seed_base, args.exec_steps, args.max_steps,
+                      args.temperature, args.num_samples, args.select, url=args.url)
     client.close()
-    wall = time.time() - t_start
-
-    rates = [r["success_rate"] for r in per_task.values()]
-    report = {
-        "benchmark": "metaworld-mt10",
-        "url": args.url,
-        "model": meta.get("model"),
-        "backend": meta.get("backend"),
-        "adapter": meta.get("adapter"),
-        "config": cfg,
-        "act_window_size": T,
-        "exec_steps": exec_steps,
-        "episodes_per_task": args.episodes,
-        "seeds": f"{args.seed_base}..{args.seed_base + args.episodes - 1}",
-        "max_steps": args.max_steps,
-        "temperature": args.temperature,
-        "num_samples": args.num_samples,
-        "select": args.select,
-        "mean_success_rate": float(np.mean(rates)) if rates else None,
-        "latency": lat_stats(all_lat),
-        "tasks": per_task,
-        "versions": mw_common.versions(),
-        "wall_seconds": round(wall, 1),
-        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    }
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1)
-
     print()
-    print(f"{'task':24s} {'success':>9s} {'len':>6s} {'rtt p50':>9s} {'rtt p90':>9s}")
-    for task, r in per_task.items():
-        print(f"{task:24s} {r['success_rate']*100:8.1f}% {r['mean_length']:6.1f} "
-              f"{r['latency']['median_ms'] or 0:7.2f}ms {r['latency']['p90_ms'] or 0:7.2f}ms")
-    L = report["latency"]
-    print(f"{'mean':24s} {report['mean_success_rate']*100:8.1f}% {'':6s} "
-          f"{L['median_ms'] or 0:7.2f}ms {L['p90_ms'] or 0:7.2f}ms")
-    print(f"wrote {args.out} ({wall:.1f}s)")
+    print_table(report)
+    print(f"wrote {args.out} ({report['wall_seconds']:.1f}s)")
     return 0
 
 

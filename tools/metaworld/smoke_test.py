@@ -5,7 +5,8 @@ Starts a real `nina serve` on a free port with a small shipped MT10 model, then 
 tools/metaworld/eval_client.py against it for a few short episodes of one task, and checks that the
 protocol worked: the report has every episode, every request got a [1, 1, T, 4] chunk (the client
 raises otherwise), latencies were recorded, the server reported its timing, and a seeded `reset`
-reproduces the same chunk bit for bit. It asserts no success rate: a few 60-step episodes say nothing
+reproduces the same chunk bit for bit; then runs tools/metaworld/protocol.py (sweep, pick, held out) on
+one 20-step episode per phase and checks its reports and summary. It asserts no success rate: a few 60-step episodes say nothing
 about a policy's quality.
 
     python3 tools/metaworld/smoke_test.py --nina target/debug/nina --model models/mt10-mlp.safetensors
@@ -24,18 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.append(os.path.dirname(HERE))
 import mw_common  # noqa: E402
-from nina_client import NinaClient, NinaError  # noqa: E402
-
-
-def start_server(nina, model, backend):
-    p = subprocess.Popen([nina, "serve", "--model", model, "--backend", backend, "--port", "0"],
-                         stdout=subprocess.PIPE, text=True)
-    line = p.stdout.readline()
-    if "ws://" not in line:
-        p.kill()
-        raise SystemExit(f"nina serve did not start: {line!r}")
-    url = "ws://" + line.split("ws://", 1)[1].split()[0]
-    return p, url
+from nina_client import NinaClient, NinaError, spawn_server  # noqa: E402
 
 
 def main():
@@ -48,7 +38,7 @@ def main():
     ap.add_argument("--max-steps", type=int, default=60)
     args = ap.parse_args()
 
-    server, url = start_server(args.nina, args.model, args.backend)
+    server, url = spawn_server(args.nina, args.model, args.backend)
     try:
         with NinaClient(url) as c:
             meta = c.metadata()
@@ -86,6 +76,19 @@ def main():
             assert 0 < e["length"] <= args.max_steps and e["requests"] >= 1, e
         assert r["latency"]["n"] == sum(e["requests"] for e in r["per_episode"]), r["latency"]
         assert r["server_latency"]["n"] == r["latency"]["n"], "server timing missing from replies"
+        # The protocol driver (sweep on training seeds, pick, held out) on the same binary and model, tiny.
+        pdir = tempfile.mkdtemp()
+        subprocess.run([sys.executable, os.path.join(HERE, "protocol.py"), "--nina", args.nina, "--model", args.model,
+                        "--backend", args.backend, "--name", "smoke", "--out-dir", pdir, "--tasks", args.task,
+                        "--temperatures", "1,0.5", "--sweep-episodes", "1", "--episodes", "1",
+                        "--max-steps", "20"], check=True)
+        summ = json.load(open(os.path.join(pdir, "smoke-protocol.json")))
+        assert summ["pick"] in (1.0, 0.5) and set(summ["sweep"]["mean_success"]) == {"1.0", "0.5"}, summ
+        assert summ["sweep"]["seeds"] == "0..0" and summ["heldout"]["seeds"] == f"{mw_common.EVAL_SEED_BASE}..{mw_common.EVAL_SEED_BASE}", summ
+        for name in ("smoke-trainseeds1-T1.0.json", "smoke-trainseeds1-T0.5.json", "smoke-T1.0-eval.json"):
+            rep = json.load(open(os.path.join(pdir, name)))
+            assert rep["tasks"][args.task]["episodes"] == 1 and rep["backend"], name
+        assert f"smoke-T{summ['pick']}-eval.json" in os.listdir(pdir), os.listdir(pdir)
         print(f"metaworld smoke test passed: {args.episodes} episodes of {args.task} through {url} "
               f"({r['latency']['n']} requests, rtt p50 {r['latency']['median_ms']:.2f} ms, "
               f"{time.time() - t0:.1f} s, backend {rep['backend']})")
