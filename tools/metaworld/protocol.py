@@ -83,6 +83,9 @@ def main():
             json.dump(report, f, indent=1)
         return path
 
+    def written(report, name):  # the summary names its reports relative to itself (they move together)
+        return os.path.basename(write(report, name))
+
     def per_task(report):
         return {t: round(100 * r["success_rate"], 1) for t, r in report["tasks"].items()}
 
@@ -103,7 +106,7 @@ def main():
                 rep = evaluate(client, task_ids, args.sweep_episodes, args.sweep_seed_base,
                                max_steps=args.max_steps, temperature=t, url=url)
                 sweep[t] = rep["mean_success_rate"]
-                files[f"sweep T={t}"] = write(rep, f"{args.name}-trainseeds{args.sweep_episodes}-T{t}.json")
+                files[f"sweep T={t}"] = written(rep, f"{args.name}-trainseeds{args.sweep_episodes}-T{t}.json")
             pick = pick_temperature(sweep)
             heldout_temps = []
             for x in heldout_spec:
@@ -117,7 +120,7 @@ def main():
                 rep = evaluate(client, task_ids, args.episodes, args.seed_base, max_steps=args.max_steps,
                                temperature=t, url=url)
                 heldout[t] = {"mean": round(100 * rep["mean_success_rate"], 1), "tasks": per_task(rep)}
-                files[f"held out T={t}"] = write(rep, f"{args.name}-T{t}-eval.json")
+                files[f"held out T={t}"] = written(rep, f"{args.name}-T{t}-eval.json")
     finally:
         server.terminate()
         try:

@@ -89,6 +89,7 @@ def main():
             rep = json.load(open(os.path.join(pdir, name)))
             assert rep["tasks"][args.task]["episodes"] == 1 and rep["backend"], name
         assert f"smoke-T{summ['pick']}-eval.json" in os.listdir(pdir), os.listdir(pdir)
+        assert all(os.path.isfile(os.path.join(pdir, f)) for f in summ["reports"].values()), summ["reports"]
         print(f"metaworld smoke test passed: {args.episodes} episodes of {args.task} through {url} "
               f"({r['latency']['n']} requests, rtt p50 {r['latency']['median_ms']:.2f} ms, "
               f"{time.time() - t0:.1f} s, backend {rep['backend']})")
