@@ -16,6 +16,7 @@ reply raises `NinaError` (the connection stays usable). The reply of the last re
 
 Needs: numpy, msgpack, websockets (>= 13, for websockets.sync).
 """
+import collections
 import inspect
 import itertools
 import json
@@ -29,21 +30,31 @@ import msgpack
 import numpy as np
 from websockets.sync.client import connect
 
-__all__ = ["NinaClient", "NinaError", "spawn_server"]
+__all__ = ["NinaClient", "NinaError", "spawn_server", "stop_server"]
 
 
 def spawn_server(nina, model, backend="cpu", port=0, extra_args=()):
     """Starts `NINA serve --model MODEL --backend BACKEND --port PORT` (port 0: a free one) and returns
     (process, url) once it says where it listens. The rest of its stdout is drained by a daemon thread
-    so a long run never blocks on a full pipe; stop it with process.terminate()."""
+    so a long run never blocks on a full pipe; stop it with stop_server(process)."""
     cmd = [nina, "serve", "--model", model, "--backend", backend, "--port", str(port), *extra_args]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     line = p.stdout.readline()
     if "ws://" not in line:
         p.kill()
         raise RuntimeError(f"{' '.join(cmd)} did not start: {line!r}")
-    threading.Thread(target=lambda: [None for _ in p.stdout], daemon=True).start()
+    threading.Thread(target=collections.deque, args=(p.stdout, 0), daemon=True).start()
     return p, "ws://" + line.split("ws://", 1)[1].split()[0]
+
+
+def stop_server(p, timeout=10.0):
+    """Stops a server started by spawn_server: SIGTERM, then SIGKILL if it has not exited in `timeout` s."""
+    p.terminate()
+    try:
+        p.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
 
 
 class NinaError(RuntimeError):

@@ -104,7 +104,7 @@ def check_model(meta):
 
 
 def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exec_steps=None, max_steps=None,
-             temperature=1.0, num_samples=1, select="first", url=None, progress=True):
+             temperature=1.0, num_samples=1, select="first"):
     """Runs `episodes` episodes (seeds seed_base + k) of each task in `task_ids` against the connected
     server and returns the JSON report (per-task success, lengths, latencies, the conditions)."""
     meta = client.metadata()
@@ -136,14 +136,13 @@ def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exe
             "per_episode": [{k: e[k] for k in ("seed", "success", "length", "requests")} for e in eps],
         }
         r = per_task[task]
-        if progress:
-            print(f"{task:24s} {r['successes']:3d}/{r['episodes']:<3d} len {r['mean_length']:6.1f} "
-                  f"rtt p50 {r['latency']['median_ms'] or 0:7.2f} ms p90 {r['latency']['p90_ms'] or 0:7.2f} ms",
-                  flush=True)
+        print(f"{task:24s} {r['successes']:3d}/{r['episodes']:<3d} len {r['mean_length']:6.1f} "
+              f"rtt p50 {r['latency']['median_ms'] or 0:7.2f} ms p90 {r['latency']['p90_ms'] or 0:7.2f} ms",
+              flush=True)
     rates = [r["success_rate"] for r in per_task.values()]
     return {
         "benchmark": "metaworld-mt10",
-        "url": url or client.url,
+        "url": client.url,
         "model": meta.get("model"),
         "backend": meta.get("backend"),
         "adapter": meta.get("adapter"),
@@ -195,7 +194,7 @@ def main():
     task_ids = mw_common.mt10_task_ids([t for t in args.tasks.split(",") if t])
     client = NinaClient(args.url)
     report = evaluate(client, task_ids, args.episodes, args.seed_base, args.exec_steps, args.max_steps,
-                      args.temperature, args.num_samples, args.select, url=args.url)
+                      args.temperature, args.num_samples, args.select)
     client.close()
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1)

@@ -4,7 +4,12 @@
 # client, then prints each report's server-side median per task. Run it on a quiet machine (stop
 # trainings first: `pkill -STOP -x nina-train`, then `-CONT`).
 #
-#   bash tools/metaworld/latency.sh [OUTDIR] [TAG]      # default runs/latency, today's date
+#   bash tools/metaworld/latency.sh [OUTDIR] [TAG] ["NAME BACKEND MODEL" ...]
+#
+# OUTDIR defaults to runs/latency, TAG to today's date; without specs it measures the four below. The
+# K=12 A/B of docs/metaworld.md: ... latency.sh runs/latency-f12 2026-12-17 "flower burn-ndarray
+# models/mt10-flower.safetensors" "transformer cpu models/mt10-transformer.safetensors" "transformer-f12
+# cpu runs/mt10-transformer-f12-d0-12k/model.safetensors".
 #
 # Needs target/release/nina (cargo build --release -p nina-cli) and the client's Python packages.
 set -euo pipefail
@@ -13,6 +18,7 @@ out=${1:-runs/latency}
 tag=${2:-$(date +%Y-%m-%d)}
 nina=target/release/nina
 [ -x "$nina" ] || { echo "missing $nina: cargo build --release -p nina-cli" >&2; exit 1; }
+shift $(( $# < 2 ? $# : 2 ))
 mkdir -p "$out"
 port=8801
 # name backend model
@@ -22,6 +28,7 @@ specs=(
   "transformer cpu models/mt10-transformer.safetensors"
   "transformer burn-ndarray models/mt10-transformer.safetensors"
 )
+[ $# -gt 0 ] && specs=("$@")
 for spec in "${specs[@]}"; do
   read -r name backend model <<< "$spec"
   log="$out/serve-$name-$backend.log"

@@ -28,7 +28,7 @@ sys.path.insert(0, HERE)
 sys.path.append(os.path.dirname(HERE))
 import mw_common  # noqa: E402
 from eval_client import evaluate  # noqa: E402
-from nina_client import NinaClient, spawn_server  # noqa: E402
+from nina_client import NinaClient, spawn_server, stop_server  # noqa: E402
 
 
 def floats(s, what):
@@ -64,10 +64,10 @@ def main():
     args = ap.parse_args()
 
     temps = floats(args.temperatures, "--temperatures")
-    heldout_spec = [x.strip() for x in args.heldout.split(",") if x.strip()]
+    heldout_spec = [x if x == "pick" else floats(x, "--heldout")[0]
+                    for x in (x.strip() for x in args.heldout.split(",")) if x]
     if not heldout_spec:
         raise SystemExit('--heldout: expected temperatures and/or "pick"')
-    fixed = floats(",".join(x for x in heldout_spec if x != "pick") or "1", "--heldout")
     if args.sweep_episodes < 1 or args.episodes < 1:
         raise SystemExit("--sweep-episodes and --episodes must be at least 1")
     if args.sweep_seed_base + args.sweep_episodes > args.seed_base and args.seed_base + args.episodes > args.sweep_seed_base:
@@ -97,36 +97,27 @@ def main():
     summary = {"model": args.model, "backend": args.backend, "url": url, "tasks": [mw_common.MT10_TASKS[i] for i in task_ids]}
     try:
         with NinaClient(url) as client:
-            meta = client.metadata()
-            summary["server_backend"], summary["adapter"] = meta.get("backend"), meta.get("adapter")
             sweep, files = {}, {}
             for t in temps:
                 print(f"== sweep T={t}: {args.sweep_episodes} episodes per task, seeds "
                       f"{args.sweep_seed_base}..{args.sweep_seed_base + args.sweep_episodes - 1}", flush=True)
                 rep = evaluate(client, task_ids, args.sweep_episodes, args.sweep_seed_base,
-                               max_steps=args.max_steps, temperature=t, url=url)
+                               max_steps=args.max_steps, temperature=t)
+                summary["server_backend"], summary["adapter"] = rep["backend"], rep["adapter"]
                 sweep[t] = rep["mean_success_rate"]
                 files[f"sweep T={t}"] = written(rep, f"{args.name}-trainseeds{args.sweep_episodes}-T{t}.json")
             pick = pick_temperature(sweep)
-            heldout_temps = []
-            for x in heldout_spec:
-                t = pick if x == "pick" else fixed.pop(0)
-                if t not in heldout_temps:
-                    heldout_temps.append(t)
+            heldout_temps = list(dict.fromkeys(pick if x == "pick" else x for x in heldout_spec))
             heldout = {}
             for t in heldout_temps:
                 print(f"== held out T={t}{' (the pick)' if t == pick else ''}: {args.episodes} episodes per task, "
                       f"seeds {args.seed_base}..{args.seed_base + args.episodes - 1}", flush=True)
                 rep = evaluate(client, task_ids, args.episodes, args.seed_base, max_steps=args.max_steps,
-                               temperature=t, url=url)
+                               temperature=t)
                 heldout[t] = {"mean": round(100 * rep["mean_success_rate"], 1), "tasks": per_task(rep)}
                 files[f"held out T={t}"] = written(rep, f"{args.name}-T{t}-eval.json")
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=10)
-        except Exception:
-            server.kill()
+        stop_server(server)
 
     summary.update({
         "sweep": {"episodes_per_task": args.sweep_episodes,

@@ -25,7 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.append(os.path.dirname(HERE))
 import mw_common  # noqa: E402
-from nina_client import NinaClient, NinaError, spawn_server  # noqa: E402
+from nina_client import NinaClient, NinaError, spawn_server, stop_server  # noqa: E402
 
 
 def main():
@@ -94,11 +94,7 @@ def main():
               f"({r['latency']['n']} requests, rtt p50 {r['latency']['median_ms']:.2f} ms, "
               f"{time.time() - t0:.1f} s, backend {rep['backend']})")
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_server(server)
     return 0
 
 
