@@ -61,6 +61,11 @@ struct TrainArgs {
     /// Training noise on the actions (NinA): x + sigma eps, then clamp.
     #[arg(long, default_value_t = 0.03)]
     sigma: f64,
+    /// NinA: score x + sigma eps without the reference's clamp to [-1, 1] (saturated actions then
+    /// stay Gaussian bumps, not point masses: docs/training.md). With --resume it applies from the
+    /// saved step on.
+    #[arg(long)]
+    no_noise_clamp: bool,
     #[arg(long, default_value_t = 42)]
     seed: u64,
     /// NinA-Transformer conditioner dropout: attention, residual and head dropouts (the reference
@@ -208,6 +213,7 @@ fn card(
             "steps": state.step, "batch": h.batch, "peak_lr": h.lr, "schedule": "tri-stage (0.05, 0.1, 0.85), cosine",
             "cooldown_steps": h.cooldown,
             "optimizer": "AdamW (0.9, 0.95), eps 1e-8", "weight_decay": h.weight_decay, "sigma": h.sigma,
+            "noise_clamp": h.noise_clamp,
             "dropout": if arch.kind == Kind::NinaTransformer { Some(h.dropout) } else { None },
             "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": h.seed,
             "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
@@ -229,6 +235,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
         let change = nina_train::Reschedule {
             extend_to: a.extend_to,
             cooldown: a.cooldown,
+            noise_clamp: a.no_noise_clamp.then_some(false),
         };
         let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), change)?;
         eprintln!(
@@ -268,6 +275,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             checkpoint_every: a.checkpoint_every,
             dropout: a.dropout,
             cooldown: a.cooldown.unwrap_or(0),
+            noise_clamp: !a.no_noise_clamp,
         };
         Trainer::<B>::new(
             arch,

@@ -218,12 +218,17 @@ impl<B: Backend> Policy<B> {
         })
     }
 
-    /// The training loss (a scalar, [1]).
-    pub fn loss(&self, b: &Batch<B>, sigma: f64) -> Tensor<B, 1> {
+    /// The training loss (a scalar, [1]); `sigma` and `clamp` are NinA's action noise (`Hyper`).
+    pub fn loss(&self, b: &Batch<B>, sigma: f64, clamp: bool) -> Tensor<B, 1> {
         match self {
             Policy::Nina(p) => {
                 // Reference: x~ = clamp(x + sigma eps, -1, 1), loss = -mean log p(x~ | c) in nats.
-                let x = (b.chunks.clone() + b.noise.clone() * sigma).clamp(-1.0, 1.0);
+                let noised = b.chunks.clone() + b.noise.clone() * sigma;
+                let x = if clamp {
+                    noised.clamp(-1.0, 1.0)
+                } else {
+                    noised
+                };
                 let h = p
                     .head
                     .encoder

@@ -39,6 +39,16 @@ pub struct Hyper {
     /// schedule, which ends at half its peak). Runs saved before this field have 0.
     #[serde(default)]
     pub cooldown: usize,
+    /// Clamp the noised chunk to [-1, 1] before the likelihood, as the reference does (NinA only).
+    /// Off, x + sigma eps is scored as it is: actions saturated at +-1 (a quarter to 70% of
+    /// MetaWorld's) become Gaussian bumps instead of point masses the flow keeps sharpening.
+    /// Runs saved before this field clamped.
+    #[serde(default = "clamp_by_default")]
+    pub noise_clamp: bool,
+}
+
+fn clamp_by_default() -> bool {
+    true
 }
 
 fn reference_dropout() -> f64 {
@@ -57,6 +67,7 @@ impl Default for Hyper {
             checkpoint_every: 1_000,
             dropout: reference_dropout(),
             cooldown: 0,
+            noise_clamp: true,
         }
     }
 }
@@ -184,7 +195,9 @@ impl<B: AutodiffBackend> Trainer<B> {
             self.state.hyper.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
         );
         let batch = self.batch(k);
-        let loss = self.model.loss(&batch, self.state.hyper.sigma);
+        let loss = self
+            .model
+            .loss(&batch, self.state.hyper.sigma, self.state.hyper.noise_clamp);
         let value = loss
             .clone()
             .into_data()
@@ -306,6 +319,9 @@ impl<B: AutodiffBackend> Trainer<B> {
         if let Some(n) = change.cooldown {
             state.hyper.cooldown = n;
         }
+        if let Some(on) = change.noise_clamp {
+            state.hyper.noise_clamp = on;
+        }
         let mut t = Self::new(
             state.arch.clone(),
             state.hyper.clone(),
@@ -355,7 +371,8 @@ impl<B: AutodiffBackend> Trainer<B> {
     }
 }
 
-/// How a resumed run's schedule changes (`Default`: not at all).
+/// How a resumed run changes: its schedule, and whether the noised chunks are clamped
+/// (`Default`: not at all).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Reschedule {
     /// Continue to this many steps in all, the learning-rate schedule becoming that of a run of
@@ -364,6 +381,8 @@ pub struct Reschedule {
     pub extend_to: Option<usize>,
     /// Replace the run's cooldown (`Hyper::cooldown`): e.g. anneal a finished, extended run to zero.
     pub cooldown: Option<usize>,
+    /// Replace the run's `Hyper::noise_clamp` (fine-tune a clamped run without the clamp).
+    pub noise_clamp: Option<bool>,
 }
 
 /// The directory layout of a run.
@@ -381,13 +400,17 @@ mod tests {
     fn runs_saved_without_dropout_resume_with_the_reference_value() {
         let old = r#"{"steps":10,"batch":8,"lr":0.001,"weight_decay":0.05,"sigma":0.03,"seed":1,"checkpoint_every":5}"#;
         let h: Hyper = serde_json::from_str(old).expect("old state.json");
-        assert_eq!((h.dropout, h.cooldown), (0.1, 0));
+        assert_eq!((h.dropout, h.cooldown, h.noise_clamp), (0.1, 0, true));
         let new = Hyper {
             dropout: 0.0,
             cooldown: 7,
+            noise_clamp: false,
             ..Hyper::default()
         };
         let back: Hyper = serde_json::from_str(&serde_json::to_string(&new).unwrap()).unwrap();
-        assert_eq!((back.dropout, back.cooldown), (0.0, 7));
+        assert_eq!(
+            (back.dropout, back.cooldown, back.noise_clamp),
+            (0.0, 7, false)
+        );
     }
 }

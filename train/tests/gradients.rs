@@ -59,7 +59,7 @@ fn tiny_batch<B: Backend>(d: &B::Device) -> Batch<B> {
 fn loss_of(head: &NinaHead<F64>) -> f64 {
     let d = Default::default();
     let p = Policy::Nina(NinaPolicy { head: head.clone() });
-    p.loss(&tiny_batch::<F64>(&d), 0.0)
+    p.loss(&tiny_batch::<F64>(&d), 0.0, true)
         .into_data()
         .convert::<f64>()
         .into_vec::<f64>()
@@ -119,7 +119,7 @@ fn gradients_match_finite_differences_on_a_tiny_flow() {
         let p = Policy::Nina(NinaPolicy {
             head: NinaHead::<AdF64>::new(&m, &d),
         });
-        let loss = p.loss(&tiny_batch::<AdF64>(&d), 0.0);
+        let loss = p.loss(&tiny_batch::<AdF64>(&d), 0.0, true);
         let grads = burn::optim::GradientsParams::from_grads(loss.backward(), &p);
         let Policy::Nina(np) = &p else { unreachable!() };
         let inner: NinaHead<F64> = np.head.valid();
@@ -231,4 +231,47 @@ fn gradients_match_finite_differences_on_a_tiny_flow() {
             );
         }
     }
+}
+
+/// The action-noise clamp: on, the loss scores clamp(x + sigma eps, -1, 1) (the same as scoring the
+/// clamped chunk with no noise); off, it scores x + sigma eps itself, which differs once a value
+/// leaves [-1, 1].
+#[test]
+fn the_noise_clamp_scores_the_clamped_chunk_and_off_scores_it_raw() {
+    let m = tiny(Backbone::Trans);
+    let d = Default::default();
+    let p = Policy::Nina(NinaPolicy {
+        head: NinaHead::<F64>::new(&m, &d),
+    });
+    let value = |b: &Batch<F64>, sigma: f64, clamp: bool| -> f64 {
+        p.loss(b, sigma, clamp)
+            .into_data()
+            .convert::<f64>()
+            .into_vec::<f64>()
+            .unwrap()[0]
+    };
+    let noised = |b: &mut Batch<F64>| {
+        // 0.9 + 0.2 = 1.1 and -0.8 - 0.2 = -1.0 (two values leave or touch the box).
+        let sign: Vec<f64> = [
+            1.0, -1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, -1.0,
+        ]
+        .into();
+        b.noise = Tensor::from_data(TensorData::new(sign, [3, 4]), &d);
+    };
+    let mut b = tiny_batch::<F64>(&d);
+    noised(&mut b);
+    let (on, off) = (value(&b, 0.2, true), value(&b, 0.2, false));
+    let mut pre = tiny_batch::<F64>(&d);
+    pre.chunks = (b.chunks.clone() + b.noise.clone() * 0.2).clamp(-1.0, 1.0);
+    assert!((on - value(&pre, 0.0, false)).abs() < 1e-12, "{on}");
+    let mut raw = tiny_batch::<F64>(&d);
+    raw.chunks = b.chunks.clone() + b.noise.clone() * 0.2;
+    assert!((off - value(&raw, 0.0, false)).abs() < 1e-12, "{off}");
+    assert!(
+        (on - off).abs() > 1e-6,
+        "clamp on {on} and off {off} must differ here"
+    );
+    // Inside the box the clamp changes nothing.
+    let small = tiny_batch::<F64>(&d);
+    assert_eq!(value(&small, 0.0, true), value(&small, 0.0, false));
 }

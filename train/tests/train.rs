@@ -319,6 +319,7 @@ fn extend(steps: usize, cooldown: Option<usize>) -> Reschedule {
     Reschedule {
         extend_to: Some(steps),
         cooldown,
+        noise_clamp: None,
     }
 }
 
