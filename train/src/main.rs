@@ -58,7 +58,7 @@ struct TrainArgs {
     lr: f64,
     #[arg(long, default_value_t = 0.05)]
     weight_decay: f64,
-    /// Training noise on the actions (NinA): x + sigma eps, then clamp.
+    /// Training noise on the actions (NinA): x + sigma eps, then clamp (see --no-noise-clamp).
     #[arg(long, default_value_t = 0.03)]
     sigma: f64,
     /// NinA: score x + sigma eps without the reference's clamp to [-1, 1] (saturated actions then
