@@ -239,7 +239,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
         };
         let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), change)?;
         eprintln!(
-            "resumed {} at step {}/{}{}{} (learning rate now {:.3e})",
+            "resumed {} at step {}/{}{}{}{} (learning rate now {:.3e})",
             ckpt.display(),
             t.state.step,
             t.state.hyper.steps,
@@ -251,6 +251,11 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             match t.state.hyper.cooldown {
                 0 => String::new(),
                 n => format!(", cooldown over the last {n} steps"),
+            },
+            if t.state.hyper.noise_clamp {
+                ""
+            } else {
+                ", noised chunks not clamped"
             },
             t.lr()
         );
