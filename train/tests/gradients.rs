@@ -250,16 +250,13 @@ fn the_noise_clamp_scores_the_clamped_chunk_and_off_scores_it_raw() {
             .into_vec::<f64>()
             .unwrap()[0]
     };
-    let noised = |b: &mut Batch<F64>| {
-        // 0.9 + 0.2 = 1.1 and -0.8 - 0.2 = -1.0 (two values leave or touch the box).
-        let sign: Vec<f64> = [
-            1.0, -1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, -1.0,
-        ]
-        .into();
-        b.noise = Tensor::from_data(TensorData::new(sign, [3, 4]), &d);
-    };
+    // 0.9 + 0.2 = 1.1 and -0.8 - 0.2 = -1.0: two values leave or touch the box.
+    let sign: Vec<f64> = [
+        1.0, -1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, -1.0,
+    ]
+    .into();
     let mut b = tiny_batch::<F64>(&d);
-    noised(&mut b);
+    b.noise = Tensor::from_data(TensorData::new(sign, [3, 4]), &d);
     let (on, off) = (value(&b, 0.2, true), value(&b, 0.2, false));
     let mut pre = tiny_batch::<F64>(&d);
     pre.chunks = (b.chunks.clone() + b.noise.clone() * 0.2).clamp(-1.0, 1.0);
