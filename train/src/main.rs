@@ -59,8 +59,10 @@ struct TrainArgs {
     #[arg(long, default_value_t = 0.05)]
     weight_decay: f64,
     /// Training noise on the actions (NinA): x + sigma eps, then clamp (see --no-noise-clamp).
-    #[arg(long, default_value_t = 0.03)]
-    sigma: f64,
+    /// Default 0.03 (the paper's); with --resume, given, it replaces the run's own from the saved
+    /// step on.
+    #[arg(long)]
+    sigma: Option<f64>,
     /// NinA: score x + sigma eps without the reference's clamp to [-1, 1] (saturated actions then
     /// stay Gaussian bumps, not point masses: docs/training.md). With --resume it applies from the
     /// saved step on.
@@ -236,10 +238,11 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             extend_to: a.extend_to,
             cooldown: a.cooldown,
             noise_clamp: a.no_noise_clamp.then_some(false),
+            sigma: a.sigma,
         };
         let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), change)?;
         eprintln!(
-            "resumed {} at step {}/{}{}{}{} (learning rate now {:.3e})",
+            "resumed {} at step {}/{}{}{}{} (action noise sigma {}, learning rate now {:.3e})",
             ckpt.display(),
             t.state.step,
             t.state.hyper.steps,
@@ -257,6 +260,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             } else {
                 ", noised chunks not clamped"
             },
+            t.state.hyper.sigma,
             t.lr()
         );
         t
@@ -275,7 +279,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             batch: a.batch,
             lr: a.lr,
             weight_decay: a.weight_decay,
-            sigma: a.sigma,
+            sigma: a.sigma.unwrap_or(0.03),
             seed: a.seed,
             checkpoint_every: a.checkpoint_every,
             dropout: a.dropout,

@@ -130,6 +130,11 @@ impl<B: AutodiffBackend> Trainer<B> {
             hyper.cooldown,
             hyper.steps
         );
+        anyhow::ensure!(
+            hyper.sigma.is_finite() && hyper.sigma >= 0.0,
+            "the action noise sigma must be a finite number >= 0, got {}",
+            hyper.sigma
+        );
         Ok(Trainer {
             ema: Ema::new(&model),
             opt_decay: adam(hyper.weight_decay),
@@ -322,6 +327,9 @@ impl<B: AutodiffBackend> Trainer<B> {
         if let Some(on) = change.noise_clamp {
             state.hyper.noise_clamp = on;
         }
+        if let Some(sigma) = change.sigma {
+            state.hyper.sigma = sigma;
+        }
         let mut t = Self::new(
             state.arch.clone(),
             state.hyper.clone(),
@@ -371,8 +379,8 @@ impl<B: AutodiffBackend> Trainer<B> {
     }
 }
 
-/// How a resumed run changes: its schedule, and whether the noised chunks are clamped
-/// (`Default`: not at all).
+/// How a resumed run changes: its schedule and its action noise (the amplitude, and whether the
+/// noised chunks are clamped). `Default`: not at all.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Reschedule {
     /// Continue to this many steps in all, the learning-rate schedule becoming that of a run of
@@ -383,6 +391,9 @@ pub struct Reschedule {
     pub cooldown: Option<usize>,
     /// Replace the run's `Hyper::noise_clamp` (fine-tune a clamped run without the clamp).
     pub noise_clamp: Option<bool>,
+    /// Replace the run's `Hyper::sigma` from the saved step on (a noise-amplitude ablation over a
+    /// fine-tune or a cooldown).
+    pub sigma: Option<f64>,
 }
 
 /// The directory layout of a run.

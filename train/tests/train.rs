@@ -305,14 +305,54 @@ fn a_finished_run_extends_on_the_longer_schedule() {
         again.state.hyper.cooldown, 8,
         "the cooldown is saved with the run"
     );
-    let err = Trainer::<Cpu>::resume_with(&dir, data, Default::default(), extend(30, Some(31)))
-        .err()
-        .expect("a cooldown longer than the run must fail")
-        .to_string();
+    let err =
+        Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), extend(30, Some(31)))
+            .err()
+            .expect("a cooldown longer than the run must fail")
+            .to_string();
     assert!(
         err.contains("cooldown of 31 steps does not fit in a run of 30"),
         "{err}"
     );
+    // `--resume --sigma`: the action-noise amplitude is replaced from the saved step on (the batch
+    // and its noise draws are the step's own, so only sigma can change the loss), saved with the
+    // run; a negative or NaN amplitude is refused.
+    let first_loss = |sigma: Option<f64>| {
+        let change = Reschedule {
+            extend_to: Some(21),
+            sigma,
+            ..Default::default()
+        };
+        let mut t =
+            Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), change).unwrap();
+        (t.step(), t)
+    };
+    let (kept, _) = first_loss(None);
+    let (same, _) = first_loss(Some(h.sigma));
+    let (wider, t) = first_loss(Some(0.3));
+    assert_eq!(
+        kept, same,
+        "an explicit sigma equal to the run's changes nothing"
+    );
+    assert!((wider - kept).abs() > 1e-3, "{kept} vs {wider}");
+    assert_eq!(t.state.hyper.sigma, 0.3);
+    t.save(&dir).unwrap();
+    let again = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
+    assert_eq!(again.state.hyper.sigma, 0.3, "sigma is saved with the run");
+    for bad in [-0.01, f64::NAN] {
+        let change = Reschedule {
+            sigma: Some(bad),
+            ..Default::default()
+        };
+        let err = Trainer::<Cpu>::resume_with(&dir, data.clone(), Default::default(), change)
+            .err()
+            .expect("a bad sigma must fail")
+            .to_string();
+        assert!(
+            err.contains("action noise sigma must be a finite number >= 0"),
+            "{err}"
+        );
+    }
 }
 
 fn extend(steps: usize, cooldown: Option<usize>) -> Reschedule {
@@ -320,6 +360,7 @@ fn extend(steps: usize, cooldown: Option<usize>) -> Reschedule {
         extend_to: Some(steps),
         cooldown,
         noise_clamp: None,
+        sigma: None,
     }
 }
 
