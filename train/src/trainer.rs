@@ -82,6 +82,11 @@ pub struct State {
     /// (step, mean training loss over the last logging window).
     pub losses: Vec<(usize, f64)>,
     pub samples_per_s: f64,
+    /// Every resume that changed the run (`Reschedule`), with the step it applied from, so a model
+    /// card can say which settings held over which steps (`hyper` holds the latest). Empty in
+    /// runs saved before it existed.
+    #[serde(default)]
+    pub reschedules: Vec<(usize, Reschedule)>,
 }
 
 type Opt<B> = OptimizerAdaptor<AdamW, Policy<B>, B>;
@@ -147,6 +152,7 @@ impl<B: AutodiffBackend> Trainer<B> {
                 step: 0,
                 losses: Vec::new(),
                 samples_per_s: 0.0,
+                reschedules: Vec::new(),
             },
             model,
             decay_ids,
@@ -330,6 +336,9 @@ impl<B: AutodiffBackend> Trainer<B> {
         if let Some(sigma) = change.sigma {
             state.hyper.sigma = sigma;
         }
+        if change != Reschedule::default() {
+            state.reschedules.push((state.step, change));
+        }
         let mut t = Self::new(
             state.arch.clone(),
             state.hyper.clone(),
@@ -381,7 +390,7 @@ impl<B: AutodiffBackend> Trainer<B> {
 
 /// How a resumed run changes: its schedule and its action noise (the amplitude, and whether the
 /// noised chunks are clamped). `Default`: not at all.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Reschedule {
     /// Continue to this many steps in all, the learning-rate schedule becoming that of a run of
     /// this length from the saved step on (a warm restart when the saved run had finished). Must

@@ -339,6 +339,21 @@ fn a_finished_run_extends_on_the_longer_schedule() {
     t.save(&dir).unwrap();
     let again = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
     assert_eq!(again.state.hyper.sigma, 0.3, "sigma is saved with the run");
+    // The run remembers which resume changed what, and from which step (for the model card); a
+    // plain resume adds nothing.
+    let steps: Vec<(usize, Option<usize>, Option<usize>, Option<f64>)> = again
+        .state
+        .reschedules
+        .iter()
+        .map(|(k, r)| (*k, r.extend_to, r.cooldown, r.sigma))
+        .collect();
+    assert_eq!(
+        steps,
+        [
+            (4, Some(20), Some(8), None),
+            (20, Some(21), None, Some(0.3))
+        ]
+    );
     for bad in [-0.01, f64::NAN] {
         let change = Reschedule {
             sigma: Some(bad),
@@ -353,6 +368,14 @@ fn a_finished_run_extends_on_the_longer_schedule() {
             "{err}"
         );
     }
+    // A state.json saved before `reschedules` existed resumes with an empty list.
+    let path = dir.join("state.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert!(v.as_object_mut().unwrap().remove("reschedules").is_some());
+    std::fs::write(&path, v.to_string()).unwrap();
+    let old = Trainer::<Cpu>::resume(&dir, data, Default::default()).unwrap();
+    assert!(old.state.reschedules.is_empty() && old.state.hyper.sigma == 0.3);
 }
 
 fn extend(steps: usize, cooldown: Option<usize>) -> Reschedule {
