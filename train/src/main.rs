@@ -217,10 +217,9 @@ fn card(
             "optimizer": "AdamW (0.9, 0.95), eps 1e-8", "weight_decay": h.weight_decay, "sigma": h.sigma,
             "noise_clamp": h.noise_clamp,
             // The settings above are the run's last; these say from which step each resume changed them.
-            "reschedules": state.reschedules.iter().map(|(step, r)| serde_json::json!({
-                "from_step": step, "extend_to": r.extend_to, "cooldown": r.cooldown,
-                "noise_clamp": r.noise_clamp, "sigma": r.sigma,
-            })).collect::<Vec<_>>(),
+            "reschedules": state.reschedules.iter()
+                .map(|(step, r)| serde_json::json!({ "from_step": step, "changes": r }))
+                .collect::<Vec<_>>(),
             "dropout": if arch.kind == Kind::NinaTransformer { Some(h.dropout) } else { None },
             "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": h.seed,
             "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
@@ -284,7 +283,7 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             batch: a.batch,
             lr: a.lr,
             weight_decay: a.weight_decay,
-            sigma: a.sigma.unwrap_or(0.03),
+            sigma: a.sigma.unwrap_or(Hyper::default().sigma),
             seed: a.seed,
             checkpoint_every: a.checkpoint_every,
             dropout: a.dropout,
