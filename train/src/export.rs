@@ -3,11 +3,13 @@
 //! load. The two baselines are written in the same container (`nina.kind` = `flower` or `mse`) for the
 //! training crate's evaluation and the benchmark server.
 
-use crate::models::{Arch, MsePolicy, Policy};
+use crate::models::{Arch, Kind, MsePolicy, NinaPolicy, Policy, Size};
 use anyhow::{Context, Result};
 use burn::prelude::*;
 use nina_runtime::flow::convert::linear_back;
+use nina_runtime::flow::TransDropout;
 use nina_runtime::io::{self, names::meta, tensors, OutTensor};
+use nina_runtime::FlowConfig;
 use nina_runtime::NinaModel;
 use std::collections::HashMap;
 use std::path::Path;
@@ -91,7 +93,90 @@ pub fn load<B: Backend>(
     path: &Path,
     device: &B::Device,
 ) -> Result<(Policy<B>, Option<Arch>, Option<NinaModel>)> {
-    use crate::models::{FlowerPolicy, NinaPolicy};
+    load_with_dropout(path, TransDropout::NONE, device)
+}
+
+/// An exported policy to train further (`nina-train train --init`): its weights (the EMA weights the
+/// file holds), its architecture, and the file's model card (`null` if it has none). `dropout` is the
+/// NinA-Transformer conditioner's (see `Hyper::dropout`); other kinds have none. NinA files carry no
+/// `nina.arch`: the architecture is rebuilt from their flow config and encoder, and a config that no
+/// nina-train size preset (with its coupling-step count) gives is refused.
+pub fn load_for_training<B: Backend>(
+    path: &Path,
+    dropout: f64,
+    device: &B::Device,
+) -> Result<(Policy<B>, Arch, serde_json::Value)> {
+    let card = nina_runtime::io::TensorFile::open(path)?
+        .metadata()
+        .get(meta::MODEL_CARD)
+        .map(|s| serde_json::from_str(s))
+        .transpose()
+        .with_context(|| format!("{}: the model card is not valid JSON", path.display()))?
+        .unwrap_or(serde_json::Value::Null);
+    let trans = TransDropout {
+        attn: dropout,
+        resid: dropout,
+        mlp: dropout,
+    };
+    let (p, arch, nina) = load_with_dropout(path, trans, device)?;
+    let arch = match (arch, nina) {
+        (Some(a), _) => a,
+        (None, Some(m)) => nina_arch(&m)
+            .with_context(|| format!("{}: cannot train this NinA model further", path.display()))?,
+        (None, None) => anyhow::bail!("{}: no architecture (`nina.arch`)", path.display()),
+    };
+    Ok((p, arch, card))
+}
+
+/// The [`Arch`] whose `flow_config()` is this NinA model's config.
+fn nina_arch(m: &NinaModel) -> Result<Arch> {
+    let c = &m.config;
+    let encoder = m
+        .encoder
+        .as_ref()
+        .map(|e| e.config.clone())
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "it has no observation encoder (a head conditioned on external embeddings)"
+            )
+        })?;
+    let kind = match c.backbone {
+        nina_runtime::Backbone::Trans => Kind::NinaTransformer,
+        _ => Kind::NinaMlp,
+    };
+    for size in [Size::Small, Size::Paper] {
+        let a = Arch {
+            kind,
+            size,
+            horizon: c.act_window_size,
+            action_dim: c.action_dim,
+            encoder: encoder.clone(),
+            vlm_dim: c.vlm_dim,
+            flow_steps: None,
+        };
+        let preset = a.flow_config();
+        if (FlowConfig {
+            n_layers: c.n_layers,
+            ..preset.clone()
+        }) == *c
+        {
+            let flow_steps = (preset.n_layers != c.n_layers).then_some(c.n_layers);
+            return Ok(Arch { flow_steps, ..a });
+        }
+    }
+    anyhow::bail!(
+        "its flow config ({}) is no nina-train size preset (small or paper) of a {}",
+        serde_json::to_string(c).unwrap_or_default(),
+        kind.as_str()
+    )
+}
+
+fn load_with_dropout<B: Backend>(
+    path: &Path,
+    dropout: TransDropout,
+    device: &B::Device,
+) -> Result<(Policy<B>, Option<Arch>, Option<NinaModel>)> {
+    use crate::models::FlowerPolicy;
     use nina_runtime::baseline::{Flower, FlowerConfig, FlowerWeights};
     use nina_runtime::encoder::{EncoderConfig, ObsEncoder};
     use nina_runtime::flow::convert::linear;
@@ -108,7 +193,16 @@ pub fn load<B: Backend>(
         None | Some("nina") => {
             let m = io::model_from_file(&f, None)?;
             let p = Policy::Nina(NinaPolicy {
-                head: nina_runtime::flow::NinaHead::new(&m, device),
+                // Dropout belongs to the Transformer conditioner only (as in `Policy::init`).
+                head: nina_runtime::flow::NinaHead::with_dropout(
+                    &m,
+                    if m.config.backbone == nina_runtime::Backbone::Trans {
+                        dropout
+                    } else {
+                        TransDropout::NONE
+                    },
+                    device,
+                ),
             });
             Ok((p, arch, Some(m)))
         }

@@ -95,6 +95,12 @@ struct TrainArgs {
     /// ignored; see --extend-to).
     #[arg(long)]
     resume: bool,
+    /// Start from an exported policy's weights instead of fresh ones (more training, or fine-tuning
+    /// on new data): architecture and observation normalization are the file's, so the
+    /// architecture flags are refused with it; --kind must name the file's kind. A fresh optimizer
+    /// and schedule (--steps, --lr, ...); the card records the file as `training.init`.
+    #[arg(long, conflicts_with_all = ["resume", "flow_steps", "size", "horizon", "vlm_dim", "task_dim", "encoder_hidden"])]
+    init: Option<PathBuf>,
     /// With --resume: continue to this many steps in all, the learning-rate schedule becoming that
     /// of a run of this length from the saved step on (a warm restart of a finished run).
     #[arg(long, requires = "resume")]
@@ -220,6 +226,7 @@ fn card(
             "reschedules": state.reschedules.iter()
                 .map(|(step, r)| serde_json::json!({ "from_step": step, "changes": r }))
                 .collect::<Vec<_>>(),
+            "init": state.init,
             "dropout": if arch.kind == Kind::NinaTransformer { Some(h.dropout) } else { None },
             "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": h.seed,
             "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
@@ -290,13 +297,32 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             cooldown: a.cooldown.unwrap_or(0),
             noise_clamp: !a.no_noise_clamp,
         };
-        Trainer::<B>::new(
-            arch,
-            hyper,
-            data.clone(),
-            &a.data.display().to_string(),
-            device.clone(),
-        )?
+        let data_path = a.data.display().to_string();
+        match &a.init {
+            None => Trainer::<B>::new(arch, hyper, data.clone(), &data_path, device.clone())?,
+            Some(init) => {
+                let t = Trainer::<B>::from_export(
+                    init,
+                    hyper,
+                    data.clone(),
+                    &data_path,
+                    device.clone(),
+                )
+                .with_context(|| format!("--init {}", init.display()))?;
+                if t.state.arch.kind != a.kind {
+                    bail!(
+                        "--kind {} but --init {} is a {} policy",
+                        a.kind.as_str(),
+                        init.display(),
+                        t.state.arch.kind.as_str()
+                    );
+                }
+                if let Some(i) = &t.state.init {
+                    eprintln!("starting from {i}");
+                }
+                t
+            }
+        }
     };
     let arch = t.state.arch.clone();
     eprintln!(

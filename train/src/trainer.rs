@@ -87,6 +87,10 @@ pub struct State {
     /// runs saved before it existed.
     #[serde(default)]
     pub reschedules: Vec<(usize, Reschedule)>,
+    /// The exported policy this run started from (`Trainer::from_export`): its file and what its
+    /// model card says it is; `None` for a run from fresh weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<serde_json::Value>,
 }
 
 type Opt<B> = OptimizerAdaptor<AdamW, Policy<B>, B>;
@@ -118,6 +122,60 @@ impl<B: AutodiffBackend> Trainer<B> {
         device: B::Device,
     ) -> Result<Self> {
         let model = Policy::<B>::init(&arch, hyper.seed, hyper.dropout, &device)?;
+        Self::with_model(model, arch, hyper, data, data_path, device)
+    }
+
+    /// A new run that starts from an exported policy's weights (fine-tuning, or more training on
+    /// more data): the architecture, observation normalization and weights are the file's; `hyper`
+    /// is this run's (`hyper.dropout` applies to a NinA-Transformer's conditioner). The dataset must
+    /// have the file's observation and action sizes and task count. The optimizer starts fresh, and
+    /// the EMA starts at the file's weights.
+    pub fn from_export(
+        path: &Path,
+        hyper: Hyper,
+        data: Arc<Dataset>,
+        data_path: &str,
+        device: B::Device,
+    ) -> Result<Self> {
+        let (model, arch, card) =
+            crate::export::load_for_training::<B>(path, hyper.dropout, &device)?;
+        let e = &arch.encoder;
+        let tasks = data.num_tasks();
+        let problems: Vec<String> = [
+            ("observation size", e.state_dim, data.state_dim),
+            ("action size", arch.action_dim, data.action_dim),
+            ("task count", e.num_tasks, if tasks > 1 { tasks } else { 0 }),
+        ]
+        .into_iter()
+        .filter(|(_, a, b)| a != b)
+        .map(|(what, a, b)| format!("{what} {a} (the dataset's: {b})"))
+        .collect();
+        anyhow::ensure!(
+            problems.is_empty(),
+            "{} does not fit this dataset: {}",
+            path.display(),
+            problems.join(", ")
+        );
+        let init = serde_json::json!({
+            "file": path.display().to_string(),
+            "name": card["name"],
+            "kind": arch.kind.as_str(),
+            "steps": card["training"]["steps"],
+            "data": card["data"]["file"],
+        });
+        let mut t = Self::with_model(model, arch, hyper, data, data_path, device)?;
+        t.state.init = Some(init);
+        Ok(t)
+    }
+
+    fn with_model(
+        model: Policy<B>,
+        arch: Arch,
+        hyper: Hyper,
+        data: Arc<Dataset>,
+        data_path: &str,
+        device: B::Device,
+    ) -> Result<Self> {
         let (decay_ids, nodecay_ids, _) = groups::<B, _>(&model);
         let adam = |wd: f64| {
             AdamWConfig::new()
@@ -153,6 +211,7 @@ impl<B: AutodiffBackend> Trainer<B> {
                 losses: Vec::new(),
                 samples_per_s: 0.0,
                 reschedules: Vec::new(),
+                init: None,
             },
             model,
             decay_ids,

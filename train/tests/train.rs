@@ -594,3 +594,87 @@ fn rollouts_score_the_chosen_split() {
         assert_eq!(json["split"], name);
     }
 }
+
+#[test]
+fn a_run_starts_from_an_exported_policy() {
+    let _guard = serial();
+    let data = lasa();
+    let dir = tmp("init");
+    let mut deep = arch(Kind::NinaTransformer, &data);
+    deep.flow_steps = Some(4);
+    for a in [
+        arch(Kind::NinaMlp, &data),
+        arch(Kind::NinaTransformer, &data),
+        deep,
+        arch(Kind::Flower, &data),
+        arch(Kind::Mse, &data),
+    ] {
+        let kind = a.kind.as_str();
+        let mut src = trainer(a, hyper(40), &data);
+        for _ in 0..40 {
+            src.step();
+        }
+        let path = dir.join(format!(
+            "{kind}-{:?}.safetensors",
+            src.state.arch.flow_steps
+        ));
+        let card = serde_json::json!({"name": "source", "training": {"steps": 40}, "data": {"file": "lasa"}});
+        export::save(&src.valid_ema(), &src.state.arch, card, None, &path).unwrap();
+
+        let mut t =
+            Trainer::<Cpu>::from_export(&path, hyper(5), data.clone(), "lasa", Default::default())
+                .unwrap();
+        // NinA files hold no `nina.arch`: the architecture is rebuilt from the flow config.
+        assert_eq!(t.state.arch, src.state.arch, "{kind}");
+        // The run's weights, and its EMA's, are the file's (the source's EMA weights).
+        let want = param_values(&src.valid_ema());
+        assert_eq!(param_values(&t.model.valid()), want, "{kind}");
+        assert_eq!(param_values(&t.valid_ema()), want, "{kind}");
+        let init = t.state.init.clone().expect("the run records its init");
+        assert_eq!(
+            (
+                init["name"].as_str(),
+                init["steps"].as_u64(),
+                init["kind"].as_str()
+            ),
+            (Some("source"), Some(40), Some(kind))
+        );
+        assert_eq!(
+            init["file"].as_str(),
+            Some(path.display().to_string().as_str())
+        );
+        // It starts where the source left off: on the same seeded batch, a lower loss than fresh
+        // weights (40 steps at lr 3e-3 are well past the first loss).
+        let mut fresh = trainer(src.state.arch.clone(), hyper(5), &data);
+        let (from_file, from_scratch) = (t.step(), fresh.step());
+        println!("{kind}: first loss from the export {from_file:.3}, from fresh weights {from_scratch:.3}");
+        assert!(
+            from_file < from_scratch,
+            "{kind}: {from_file} vs {from_scratch}"
+        );
+
+        // A dataset of other sizes is refused, naming each mismatch.
+        let other = Arc::new(synthetic(data.state_dim, 3, 12, 4, 0));
+        let e =
+            Trainer::<Cpu>::from_export(&path, hyper(5), other, "synthetic", Default::default())
+                .err()
+                .expect("mismatched data")
+                .to_string();
+        assert!(
+            e.contains("does not fit this dataset")
+                && e.contains("action size 2 (the dataset's: 3)")
+                && e.contains(&format!(
+                    "task count {} (the dataset's: 0)",
+                    data.num_tasks()
+                )),
+            "{e}"
+        );
+    }
+    // A file that is no policy at all.
+    let junk = dir.join("junk.safetensors");
+    std::fs::write(&junk, b"not a safetensors file").unwrap();
+    assert!(
+        Trainer::<Cpu>::from_export(&junk, hyper(5), data.clone(), "lasa", Default::default())
+            .is_err()
+    );
+}
