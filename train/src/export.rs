@@ -3,11 +3,10 @@
 //! load. The two baselines are written in the same container (`nina.kind` = `flower` or `mse`) for the
 //! training crate's evaluation and the benchmark server.
 
-use crate::models::{Arch, Kind, MsePolicy, NinaPolicy, Policy, Size};
+use crate::models::{conditioner_dropout, Arch, Kind, MsePolicy, NinaPolicy, Policy, Size};
 use anyhow::{Context, Result};
 use burn::prelude::*;
 use nina_runtime::flow::convert::linear_back;
-use nina_runtime::flow::TransDropout;
 use nina_runtime::io::{self, names::meta, tensors, OutTensor};
 use nina_runtime::FlowConfig;
 use nina_runtime::NinaModel;
@@ -93,7 +92,7 @@ pub fn load<B: Backend>(
     path: &Path,
     device: &B::Device,
 ) -> Result<(Policy<B>, Option<Arch>, Option<NinaModel>)> {
-    load_with_dropout(path, TransDropout::NONE, device)
+    load_opened(path, &io::TensorFile::open(path)?, 0.0, device)
 }
 
 /// An exported policy to train further (`nina-train train --init`): its weights (the EMA weights the
@@ -106,19 +105,15 @@ pub fn load_for_training<B: Backend>(
     dropout: f64,
     device: &B::Device,
 ) -> Result<(Policy<B>, Arch, serde_json::Value)> {
-    let card = nina_runtime::io::TensorFile::open(path)?
+    let f = io::TensorFile::open(path)?;
+    let card = f
         .metadata()
         .get(meta::MODEL_CARD)
         .map(|s| serde_json::from_str(s))
         .transpose()
         .with_context(|| format!("{}: the model card is not valid JSON", path.display()))?
         .unwrap_or(serde_json::Value::Null);
-    let trans = TransDropout {
-        attn: dropout,
-        resid: dropout,
-        mlp: dropout,
-    };
-    let (p, arch, nina) = load_with_dropout(path, trans, device)?;
+    let (p, arch, nina) = load_opened(path, &f, dropout, device)?;
     let arch = match (arch, nina) {
         (Some(a), _) => a,
         (None, Some(m)) => nina_arch(&m)
@@ -171,9 +166,12 @@ fn nina_arch(m: &NinaModel) -> Result<Arch> {
     )
 }
 
-fn load_with_dropout<B: Backend>(
+/// [`load`] from an opened file (`path` names it in errors), with the NinA-Transformer conditioner
+/// dropout `dropout` (0 for inference).
+fn load_opened<B: Backend>(
     path: &Path,
-    dropout: TransDropout,
+    f: &io::TensorFile,
+    dropout: f64,
     device: &B::Device,
 ) -> Result<(Policy<B>, Option<Arch>, Option<NinaModel>)> {
     use crate::models::FlowerPolicy;
@@ -181,8 +179,6 @@ fn load_with_dropout<B: Backend>(
     use nina_runtime::encoder::{EncoderConfig, ObsEncoder};
     use nina_runtime::flow::convert::linear;
     use nina_runtime::flow::encoder::Encoder;
-    use nina_runtime::io::TensorFile;
-    let f = TensorFile::open(path)?;
     let md = f.metadata().clone();
     let arch: Option<Arch> = md
         .get("nina.arch")
@@ -191,16 +187,14 @@ fn load_with_dropout<B: Backend>(
         .context("nina.arch")?;
     match md.get(KIND).map(String::as_str) {
         None | Some("nina") => {
-            let m = io::model_from_file(&f, None)?;
+            let m = io::model_from_file(f, None)?;
             let p = Policy::Nina(NinaPolicy {
-                // Dropout belongs to the Transformer conditioner only (as in `Policy::init`).
                 head: nina_runtime::flow::NinaHead::with_dropout(
                     &m,
-                    if m.config.backbone == nina_runtime::Backbone::Trans {
-                        dropout
-                    } else {
-                        TransDropout::NONE
-                    },
+                    conditioner_dropout(
+                        m.config.backbone == nina_runtime::Backbone::Trans,
+                        dropout,
+                    ),
                     device,
                 ),
             });
@@ -217,7 +211,7 @@ fn load_with_dropout<B: Backend>(
                 md.get(meta::ENCODER)
                     .ok_or_else(|| anyhow::anyhow!("no encoder"))?,
             )?;
-            let enc = Encoder::new(&ObsEncoder::load(&f, ec, arch.vlm_dim)?, device);
+            let enc = Encoder::new(&ObsEncoder::load(f, ec, arch.vlm_dim)?, device);
             let p = match kind {
                 "flower" => {
                     let cfg: FlowerConfig = serde_json::from_str(
@@ -226,7 +220,7 @@ fn load_with_dropout<B: Backend>(
                     )?;
                     Policy::Flower(FlowerPolicy {
                         encoder: enc,
-                        flower: Flower::new(&FlowerWeights::load(&f, cfg)?, device)?,
+                        flower: Flower::new(&FlowerWeights::load(f, cfg)?, device)?,
                     })
                 }
                 "mse" => {
@@ -234,7 +228,7 @@ fn load_with_dropout<B: Backend>(
                     let l = |i: usize, o: usize, inp: usize| -> Result<_> {
                         Ok(linear::<B>(
                             &nina_runtime::model::Linear::load(
-                                &f,
+                                f,
                                 &format!("mse.net.{}", 2 * i),
                                 o,
                                 inp,

@@ -22,16 +22,23 @@ pub type CudaBackend = burn::backend::Autodiff<burn::backend::Cuda<f32>>;
 
 /// The encoder for a dataset: normalised state and (for multi-task data) a task embedding, one hidden
 /// layer, into `vlm_dim`.
+/// The task count an observation encoder for `data` embeds (0: a single-task dataset, no embedding).
+pub fn encoder_tasks(data: &Dataset) -> usize {
+    match data.num_tasks() {
+        n if n > 1 => n,
+        _ => 0,
+    }
+}
+
 pub fn encoder_for(
     data: &Dataset,
     task_dim: usize,
     hidden: usize,
 ) -> nina_runtime::encoder::EncoderConfig {
     let (mean, std) = data.state_stats();
-    let tasks = data.num_tasks();
     nina_runtime::encoder::EncoderConfig {
         state_dim: data.state_dim,
-        num_tasks: if tasks > 1 { tasks } else { 0 },
+        num_tasks: encoder_tasks(data),
         task_dim,
         hidden: vec![hidden],
         state_mean: mean,

@@ -276,15 +276,6 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
         );
         t
     } else {
-        let arch = Arch {
-            kind: a.kind,
-            size: a.size,
-            horizon: a.horizon,
-            action_dim: data.action_dim,
-            encoder: nina_train::encoder_for(&data, a.task_dim, a.encoder_hidden),
-            vlm_dim: a.vlm_dim,
-            flow_steps: a.flow_steps,
-        };
         let hyper = Hyper {
             steps: a.steps,
             batch: a.batch,
@@ -299,7 +290,19 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
         };
         let data_path = a.data.display().to_string();
         match &a.init {
-            None => Trainer::<B>::new(arch, hyper, data.clone(), &data_path, device.clone())?,
+            None => {
+                // Fresh weights: the architecture from the command line (with --init, the file's).
+                let arch = Arch {
+                    kind: a.kind,
+                    size: a.size,
+                    horizon: a.horizon,
+                    action_dim: data.action_dim,
+                    encoder: nina_train::encoder_for(&data, a.task_dim, a.encoder_hidden),
+                    vlm_dim: a.vlm_dim,
+                    flow_steps: a.flow_steps,
+                };
+                Trainer::<B>::new(arch, hyper, data.clone(), &data_path, device.clone())?
+            }
             Some(init) => {
                 let t = Trainer::<B>::from_export(
                     init,

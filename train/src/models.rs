@@ -155,6 +155,20 @@ pub struct MsePolicy<B: Backend> {
     pub l2: Linear<B>,
 }
 
+/// The dropouts of a NinA head: `p` on the Transformer conditioner's attention, residual and head
+/// dropouts alike (`Hyper::dropout`); none for the MLP backbone.
+pub fn conditioner_dropout(transformer: bool, p: f64) -> TransDropout {
+    if transformer {
+        TransDropout {
+            attn: p,
+            resid: p,
+            mlp: p,
+        }
+    } else {
+        TransDropout::NONE
+    }
+}
+
 /// The trained policy, whichever kind.
 #[derive(Module, Debug)]
 pub enum Policy<B: Backend> {
@@ -178,15 +192,7 @@ impl<B: Backend> Policy<B> {
             Kind::NinaMlp | Kind::NinaTransformer => {
                 let mut m = NinaModel::random(arch.flow_config(), seed)?;
                 m.encoder = Some(enc);
-                let dropout = if arch.kind == Kind::NinaTransformer {
-                    TransDropout {
-                        attn: dropout,
-                        resid: dropout,
-                        mlp: dropout,
-                    }
-                } else {
-                    TransDropout::NONE
-                };
+                let dropout = conditioner_dropout(arch.kind == Kind::NinaTransformer, dropout);
                 Policy::Nina(NinaPolicy {
                     head: NinaHead::with_dropout(&m, dropout, device),
                 })

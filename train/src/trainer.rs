@@ -140,11 +140,10 @@ impl<B: AutodiffBackend> Trainer<B> {
         let (model, arch, card) =
             crate::export::load_for_training::<B>(path, hyper.dropout, &device)?;
         let e = &arch.encoder;
-        let tasks = data.num_tasks();
         let problems: Vec<String> = [
             ("observation size", e.state_dim, data.state_dim),
             ("action size", arch.action_dim, data.action_dim),
-            ("task count", e.num_tasks, if tasks > 1 { tasks } else { 0 }),
+            ("task count", e.num_tasks, crate::encoder_tasks(&data)),
         ]
         .into_iter()
         .filter(|(_, a, b)| a != b)
