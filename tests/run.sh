@@ -2,7 +2,8 @@
 # The test command (README): formatting; every crate's tests in the dev profile (the WGSL kernels on
 # a real wgpu adapter when lavapipe is installed); a type-check of the CUDA training build; the browser
 # package built and driven in headless Chromium (WebGPU and the CPU fallback, parity with the native
-# CLI); the MetaWorld client against a real `nina serve`. Prerequisites are installed by .ci/run.
+# CLI); the MetaWorld client against a real `nina serve`; the result tables in docs/ against
+# docs/results/. Prerequisites are installed by .ci/run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -58,5 +59,8 @@ else
   echo; echo "== MetaWorld smoke test skipped: python3 packages metaworld, msgpack, websockets, packaging missing (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1
 fi
+
+step "result tables in docs/ match docs/results (tools/results.py --check; standard library only)"
+python3 tools/results.py --check
 
 echo; echo "all tests passed in $(( $(date +%s) - t0 )) s"

@@ -9,10 +9,15 @@ Table 1: success per task and mean, per-chunk server latency, parameters) and a 
 --latency takes a report of a separate run on a quiet machine (eval_client.py with few episodes) whose
 server latency replaces the one recorded during the full evaluation (which may have shared the CPU with
 other work). Parameters come from the report's model metadata (head, without the observation encoder).
-Needs matplotlib for --svg.
+--ci adds the Wilson score 95% interval of the mean (all episodes pooled) to the mean column.
+Needs matplotlib for --svg (the table needs only the standard library).
+
+The helpers below (task names, pooled successes, Wilson interval, server latency summary) are shared
+with tools/results.py, which generates the result tables in docs/ from docs/results/.
 """
 import argparse
 import json
+import math
 
 SHORT = {
     "reach-v3": "reach", "push-v3": "push", "pick-place-v3": "pick-place", "door-open-v3": "door-open",
@@ -20,6 +25,35 @@ SHORT = {
     "button-press-topdown-v3": "button-top", "peg-insert-side-v3": "peg-insert",
     "window-open-v3": "window-open", "window-close-v3": "window-close",
 }
+
+
+Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
+
+
+def pooled(r):
+    """(successes, episodes) over all tasks of an eval_client report."""
+    k = sum(t["successes"] for t in r["tasks"].values())
+    n = sum(t["episodes"] for t in r["tasks"].values())
+    return k, n
+
+
+def wilson(k, n, z=Z95):
+    """Wilson score interval (lo, hi) of a binomial proportion k / n, as fractions."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z / den * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def server_ms(r):
+    """(p50, p90) server ms per chunk of a report: the median over tasks of each task's median (and p90)."""
+    srv = [t["server_latency"] for t in r["tasks"].values()]
+    p50 = sorted(s["median_ms"] for s in srv if s["median_ms"] is not None)
+    p90 = sorted(s["p90_ms"] for s in srv if s["p90_ms"] is not None)
+    return (p50[len(p50) // 2] if p50 else float("nan"), p90[len(p90) // 2] if p90 else float("nan"))
 
 
 def pairs(items):
@@ -34,6 +68,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--eval", action="append", required=True, help="NAME=eval_client report")
     ap.add_argument("--latency", action="append", help="NAME=report of a quiet latency run")
+    ap.add_argument("--ci", action="store_true", help="add the Wilson 95%% interval to the mean")
     ap.add_argument("--md")
     ap.add_argument("--svg")
     args = ap.parse_args()
@@ -46,15 +81,13 @@ def main():
     rows = [head, sep]
     for name, r in evals:
         cells = [f"{100 * r['tasks'][t]['success_rate']:.0f}" for t in tasks]
-        src = lat.get(name, r)
-        srv = [t["server_latency"] for t in src["tasks"].values()]
-        # the summary is the median over tasks of each task's median (and p90)
-        p50 = sorted(s["median_ms"] for s in srv if s["median_ms"] is not None)
-        p90 = sorted(s["p90_ms"] for s in srv if s["p90_ms"] is not None)
-        p50 = p50[len(p50) // 2] if p50 else float("nan")
-        p90 = p90[len(p90) // 2] if p90 else float("nan")
+        p50, p90 = server_ms(lat.get(name, r))
         params = (r.get("model") or {}).get("params")
-        rows.append(f"| {name} | " + " | ".join(cells) + f" | **{100 * r['mean_success_rate']:.1f}** | "
+        mean = f"**{100 * r['mean_success_rate']:.1f}**"
+        if args.ci:
+            lo, hi = wilson(*pooled(r))
+            mean += f" [{100 * lo:.1f}, {100 * hi:.1f}]"
+        rows.append(f"| {name} | " + " | ".join(cells) + f" | {mean} | "
                     f"{p50:.3f} / {p90:.3f} | {params if params is not None else '?'} |")
     eps = evals[0][1]["episodes_per_task"]
     rows.append("")
