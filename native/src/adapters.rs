@@ -39,15 +39,7 @@ pub fn run(a: Args) -> Result<()> {
             },
         }));
     }
-    let threads = nina_runtime::exec::cpu::CpuExec::new(&nina_runtime::NinaModel::random(
-        nina_runtime::FlowConfig {
-            n_layers: 1,
-            affine_dim: 2,
-            ..nina_runtime::FlowConfig::nina_mlp()
-        },
-        0,
-    )?)
-    .threads();
+    let threads = nina_runtime::exec::cpu::default_threads();
     let cpu = serde_json::json!({
         "path": "cpu",
         "threads": threads,
@@ -56,18 +48,18 @@ pub fn run(a: Args) -> Result<()> {
         "auto_fallback_reason": auto.as_ref().err().map(|e| e.to_string()),
     });
     if a.json {
-        println!(
+        crate::outln!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({"adapters": rows, "cpu": cpu}))?
         );
         return Ok(());
     }
     if rows.is_empty() {
-        println!("no wgpu adapters found");
+        crate::outln!("no wgpu adapters found");
     }
     for r in &rows {
         let l = &r["limits"];
-        println!(
+        crate::outln!(
             "#{} {} ({}, {}{}){}\n    driver: {}\n    workgroup memory {} B, {} invocations/workgroup, {} workgroups/dim, storage binding {} MiB, {} storage buffers/stage, uniform offset align {}, shader-f16 {}",
             r["index"],
             r["name"].as_str().unwrap_or(""),
@@ -85,7 +77,7 @@ pub fn run(a: Args) -> Result<()> {
             if r["shader_f16"] == true { "yes" } else { "no" },
         );
     }
-    println!(
+    crate::outln!(
         "cpu path: {} threads, AVX2+FMA {}{}",
         threads,
         if cpu["avx2_fma"] == true { "yes" } else { "no" },

@@ -6,11 +6,15 @@
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+#[cfg(feature = "burn")]
 use nina_runtime::baseline::{FlowerConfig, FlowerRunner, FlowerWeights};
+#[cfg(feature = "burn")]
 use nina_runtime::exec::burn::{NdArray, Wgpu};
-use nina_runtime::exec::select::{self, BackendChoice};
-use nina_runtime::exec::{Executor, PathKind};
+use nina_runtime::exec::select::BackendChoice;
+use nina_runtime::exec::PathKind;
+use nina_runtime::policy::{Noise, Policy, Request};
 use nina_runtime::{FlowConfig, NinaModel};
+use std::sync::Arc;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -145,15 +149,13 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i]
 }
 
-/// A seeded standard-normal vector.
+/// A seeded standard-normal vector (benchmark inputs; the policy layer draws a request's noise).
 pub fn noise(n: usize, seed: u64) -> Vec<f32> {
-    let mut z = vec![0.0; n];
-    nina_runtime::policy::gaussian_noise(
-        &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
-        &mut z,
-        1.0,
-    );
-    z
+    use rand_distr::Distribution;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+        .collect()
 }
 
 /// Times `f` after warm-up: `runs` runs, or until `budget` (at least 10 runs; 3 when one call takes
@@ -190,9 +192,18 @@ pub fn time_runs(
 
 /// What a model is benchmarked as.
 enum Subject {
-    Nina(NinaModel),
+    Nina(Arc<NinaModel>),
+    #[cfg(feature = "burn")]
     Flower(FlowerWeights),
 }
+
+/// The path every other path is checked against: burn op by op, or (in a build without burn) the
+/// CPU fast path, which the parity tests hold to the PyTorch reference.
+const REFERENCE: PathKind = if cfg!(feature = "burn") {
+    PathKind::BurnNdarray
+} else {
+    PathKind::Cpu
+};
 
 impl Subject {
     fn build(name: &str, file: Option<&PathBuf>, seed: u64) -> Result<(String, Subject)> {
@@ -202,14 +213,15 @@ impl Subject {
             let stem = f
                 .file_stem()
                 .map_or("model".into(), |s| s.to_string_lossy().into_owned());
-            return Ok((stem, Subject::Nina(m)));
+            return Ok((stem, Subject::Nina(Arc::new(m))));
         }
         if let Some(cfg) = FlowConfig::preset(name) {
             return Ok((
                 name.to_string(),
-                Subject::Nina(NinaModel::random(cfg, seed)?),
+                Subject::Nina(Arc::new(NinaModel::random(cfg, seed)?)),
             ));
         }
+        #[cfg(feature = "burn")]
         if let Some(cfg) = FlowerConfig::preset(name) {
             return Ok((
                 name.to_string(),
@@ -222,6 +234,7 @@ impl Subject {
     fn chunk(&self) -> usize {
         match self {
             Subject::Nina(m) => m.config.flat_dim(),
+            #[cfg(feature = "burn")]
             Subject::Flower(w) => w.config.act_window_size * w.config.action_dim,
         }
     }
@@ -230,13 +243,16 @@ impl Subject {
     fn observation(&self, seed: u64) -> Vec<f32> {
         match self {
             Subject::Nina(m) => noise(m.config.vlm_dim, seed),
+            #[cfg(feature = "burn")]
             Subject::Flower(w) => noise(w.config.context_len * w.config.vlm_dim, seed),
         }
     }
 
     fn runs_on(&self, kind: PathKind) -> bool {
+        let _ = kind;
         match self {
             Subject::Nina(_) => true,
+            #[cfg(feature = "burn")]
             Subject::Flower(_) => matches!(kind, PathKind::BurnNdarray | PathKind::BurnWgpu),
         }
     }
@@ -252,14 +268,15 @@ impl Subject {
     ) -> Result<Box<dyn Runner>> {
         match self {
             Subject::Nina(m) => {
-                let exec = select::build(m, BackendChoice::Path(kind), filter)?;
+                let policy = Policy::open(m.clone(), BackendChoice::Path(kind), filter)?;
                 Ok(Box::new(NinaRun {
-                    exec,
+                    policy,
                     h: obs,
                     z,
                     batch,
                 }))
             }
+            #[cfg(feature = "burn")]
             Subject::Flower(w) => {
                 let s = w.config.context_len;
                 match kind {
@@ -294,8 +311,10 @@ trait Runner {
     }
 }
 
+/// A NinA chunk call through the front door (the policy layer's checks included), unclamped so the
+/// raw inverse is compared.
 struct NinaRun {
-    exec: Box<dyn Executor>,
+    policy: Policy,
     h: Vec<f32>,
     z: Vec<f32>,
     batch: usize,
@@ -303,14 +322,18 @@ struct NinaRun {
 
 impl Runner for NinaRun {
     fn call(&mut self) -> Result<Vec<f32>> {
-        Ok(self.exec.inverse(&self.h, 1, &self.z, self.batch)?.actions)
+        let req = Request::sample(&self.h[..], 1, self.batch)
+            .with_noise(Noise::Given(self.z.as_slice().into()))
+            .with_clamp(false);
+        Ok(self.policy.run(req)?.values)
     }
     fn stats(&self) -> (usize, usize) {
-        let s = self.exec.stats();
+        let s = self.policy.stats();
         (s.dispatches, s.submissions)
     }
 }
 
+#[cfg(feature = "burn")]
 struct FlowerRun<B: burn::prelude::Backend> {
     r: FlowerRunner<B>,
     f: Vec<f32>,
@@ -319,6 +342,7 @@ struct FlowerRun<B: burn::prelude::Backend> {
     batch: usize,
 }
 
+#[cfg(feature = "burn")]
 impl<B: burn::prelude::Backend> Runner for FlowerRun<B> {
     fn call(&mut self) -> Result<Vec<f32>> {
         Ok(self.r.sample(&self.f, 1, self.s, &self.z, self.batch)?)
@@ -364,10 +388,29 @@ fn targets(
     Ok(out)
 }
 
-pub fn run(a: Args) -> Result<()> {
+/// Without burn, the op-by-op paths and the diffusion presets are left out, saying so.
+fn lean_filter(a: &mut Args) {
+    if cfg!(feature = "burn") {
+        return;
+    }
+    let burn_paths: Vec<String> = a.paths.iter().filter(|p| p.starts_with("burn") || p.as_str() == "ndarray").cloned().collect();
+    let flower: Vec<String> = a.models.iter().filter(|m| m.starts_with("flower")).cloned().collect();
+    if !burn_paths.is_empty() || !flower.is_empty() {
+        eprintln!(
+            "note: this nina was built without burn, so the op-by-op rows ({}) and the diffusion rows ({}) are not run, and each path is checked against the CPU path; `cargo build --release -p nina-cli --features burn` builds the nina that runs them",
+            if burn_paths.is_empty() { "none asked".into() } else { burn_paths.join(", ") },
+            if flower.is_empty() { "none asked".into() } else { flower.join(", ") },
+        );
+    }
+    a.paths.retain(|p| !burn_paths.contains(p));
+    a.models.retain(|m| !flower.contains(m));
+}
+
+pub fn run(mut a: Args) -> Result<()> {
     if !a.merge.is_empty() {
         return merge(&a);
     }
+    lean_filter(&mut a);
     let subjects: Vec<(String, Subject)> = match &a.model {
         Some(f) => vec![Subject::build("", Some(f), a.seed)?],
         None => a
@@ -393,10 +436,10 @@ pub fn run(a: Args) -> Result<()> {
         for &batch in &a.batch {
             let z = noise(batch * subject.chunk(), a.seed + 2);
             bar.set_message(format!(
-                "{mname} batch {batch}: reference output (burn-ndarray)"
+                "{mname} batch {batch}: reference output ({REFERENCE})"
             ));
             let mut reference =
-                subject.runner(PathKind::BurnNdarray, None, obs.clone(), z.clone(), batch)?;
+                subject.runner(REFERENCE, None, obs.clone(), z.clone(), batch)?;
             let x_ref = reference.call()?;
             drop(reference);
             let scale = x_ref.iter().fold(1.0f32, |m, v| m.max(v.abs())) as f64;
@@ -475,7 +518,7 @@ pub fn run(a: Args) -> Result<()> {
 }
 
 fn output(file: &BenchFile, a: &Args) -> Result<()> {
-    print!("{}", table(file));
+    crate::outln!("{}", table(file));
     if let Some(p) = &a.json {
         std::fs::write(p, serde_json::to_string_pretty(file)?)
             .with_context(|| format!("writing {}", p.display()))?;

@@ -1,5 +1,6 @@
 use anyhow::{bail, Context, Result};
 use nina_runtime::io::{tensors, OutTensor, TensorFile};
+use nina_runtime::policy::{InputNames, Noise, Request};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -27,11 +28,27 @@ pub struct Args {
     adapter: Option<String>,
 }
 
+/// How `nina infer`'s errors name the tensors of its input file.
+const NAMES: InputNames = InputNames {
+    h: "h (in --input)",
+    obs: "h (in --input)",
+    task: "task",
+    batch: "h (in --input)",
+    samples: "samples",
+    temperature: "temperature",
+    noise: "z (in --input)",
+    actions: "actions (in --input)",
+    log_prob: "log p",
+};
+
 pub fn run(a: Args) -> Result<()> {
     // Reject a bad --backend before any file is read.
-    let _: nina_runtime::exec::select::BackendChoice = a.backend.parse()?;
-    let model = crate::load::model(&a.model, a.config.as_deref(), 0)?;
-    let cfg = model.config.clone();
+    let backend = crate::load::backend(&a.backend)?;
+    let t0 = Instant::now();
+    let mut policy =
+        crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
+    let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let cfg = policy.config().clone();
     let vectors = TensorFile::open(&a.input)?;
     let b = match vectors.shape("h") {
         Some(s) if s.len() == 2 => s[0],
@@ -58,24 +75,26 @@ pub fn run(a: Args) -> Result<()> {
             a.input.display()
         );
     }
-    let t0 = Instant::now();
-    let mut exec = crate::load::executor(&model, &a.backend, a.adapter.as_deref())?;
-    let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let info = exec.info().clone();
     let mut out: Vec<(String, OutTensor)> = Vec::new();
     let t1 = Instant::now();
+    let mut info = policy.backend().clone();
     if let Some(z) = &z {
-        let inv = exec
-            .inverse(&h, b, z, 1)
-            .context("inverse (sampling) pass")?;
-        out.push(("sample".into(), OutTensor::f32(&chunk, &inv.actions)));
+        let req = Request::sample(&h[..], b, 1)
+            .with_noise(Noise::Given(z.as_slice().into()))
+            .with_clamp(false)
+            .with_log_prob(false)
+            .with_names(NAMES);
+        let inv = policy.run(req).context("inverse (sampling) pass")?;
+        info = inv.backend;
+        out.push(("sample".into(), OutTensor::f32(&chunk, &inv.values)));
     }
     if let Some(x) = &actions {
-        let fwd = exec
-            .forward(&h, b, x, 1)
-            .context("forward (density) pass")?;
-        out.push(("latent".into(), OutTensor::f32(&chunk, &fwd.latent)));
-        out.push(("log_prob".into(), OutTensor::f32(&[b], &fwd.log_prob)));
+        let req = Request::latent(&h[..], b, x.as_slice(), 1).with_names(NAMES);
+        let fwd = policy.run(req).context("forward (density) pass")?;
+        info = fwd.backend;
+        out.push(("latent".into(), OutTensor::f32(&chunk, &fwd.values)));
+        let lp = fwd.log_prob.unwrap_or_default();
+        out.push(("log_prob".into(), OutTensor::f32(&[b], &lp)));
     }
     let run_ms = t1.elapsed().as_secs_f64() * 1e3;
     let mut md = HashMap::new();

@@ -1,33 +1,58 @@
-//! Shared CLI plumbing: loading a model (a file, or a named preset with seeded random weights) and
-//! choosing the execution path.
+//! Shared CLI plumbing: every command opens its model through the runtime's policy layer (one loader,
+//! one backend-name parser, one set of limits for every front end).
 
 use anyhow::{Context, Result};
-use nina_runtime::exec::select::{self, BackendChoice};
-use nina_runtime::{io, Executor, FlowConfig, NinaModel};
-use std::path::{Path, PathBuf};
+use nina_runtime::exec::select::BackendChoice;
+use nina_runtime::policy::load::{load_model_spec, Loaded};
+use nina_runtime::policy::{LoadOptions, Policy};
+use nina_runtime::NinaModel;
+use std::path::Path;
 
-/// `--model` accepts a file or one of the presets `nina-mlp`, `nina-transformer` (seeded random weights).
-pub fn model(spec: &str, config: Option<&Path>, seed: u64) -> Result<NinaModel> {
-    let path = PathBuf::from(spec);
-    if !path.exists() {
-        if let Some(cfg) = FlowConfig::preset(spec) {
-            let mut m = NinaModel::random(cfg, seed)?;
-            m.meta.source = Some(format!(
-                "preset {spec}, seeded random weights (seed {seed})"
-            ));
-            return Ok(m);
-        }
-    }
-    io::load_model(&path, config).with_context(|| format!("loading model {spec}"))
+/// Parses `--backend` before anything is read, so a typo costs nothing.
+pub fn backend(name: &str) -> Result<BackendChoice> {
+    Ok(name.parse()?)
 }
 
-pub fn executor(
-    model: &NinaModel,
-    backend: &str,
+/// `--model` as a file or a preset (`nina-mlp`, `nina-transformer`: seeded random weights), before a
+/// backend is chosen.
+pub fn loaded(spec: &str, config: Option<&Path>, seed: u64) -> Result<Loaded> {
+    load_model_spec(spec, config, seed)
+        .with_context(|| format!("loading model {spec}"))
+        .map_err(hint)
+}
+
+/// A NinA model (a baseline file is refused naming its kind).
+pub fn model(spec: &str, config: Option<&Path>, seed: u64) -> Result<NinaModel> {
+    Ok(loaded(spec, config, seed)?
+        .into_nina("this command")
+        .with_context(|| format!("loading model {spec}"))?)
+}
+
+/// The policy for `--model` on `--backend`.
+pub fn policy(
+    spec: &str,
+    config: Option<&Path>,
+    backend: BackendChoice,
     adapter: Option<&str>,
-) -> Result<Box<dyn Executor>> {
-    let choice: BackendChoice = backend.parse()?;
-    let exec = select::build(model, choice, adapter)
-        .with_context(|| format!("starting backend {choice}"))?;
-    Ok(exec)
+) -> Result<Policy> {
+    let opts = LoadOptions {
+        config: config.map(Path::to_path_buf),
+        backend,
+        adapter: adapter.map(str::to_string),
+        ..LoadOptions::default()
+    };
+    let l = loaded(spec, config, opts.seed)?;
+    Policy::from_loaded(l, backend, adapter)
+        .with_context(|| format!("starting backend {backend}"))
+        .map_err(hint)
+}
+
+/// Adds how to get what a lean build lacks.
+fn hint(e: anyhow::Error) -> anyhow::Error {
+    let text = format!("{e:#}");
+    if text.contains("without the cargo feature `burn`") || text.contains("not compiled into this build") {
+        anyhow::anyhow!("{text}; build the nina that has it with `cargo build --release -p nina-cli --features burn`")
+    } else {
+        e
+    }
 }

@@ -6,6 +6,7 @@ mod convert;
 mod infer;
 mod info;
 mod load;
+mod out;
 mod plot;
 mod sample;
 mod serve;
@@ -43,9 +44,9 @@ enum Cmd {
     Bench(bench::Args),
 }
 
-fn main() -> Result<()> {
+fn main() {
     let cli = Cli::parse();
-    match cli.cmd {
+    let result: Result<()> = match cli.cmd {
         Cmd::Info(a) => info::run(a),
         Cmd::Infer(a) => infer::run(a),
         Cmd::Convert(a) => convert::run(a),
@@ -53,5 +54,11 @@ fn main() -> Result<()> {
         Cmd::Bench(a) => bench::run(a),
         Cmd::Adapters(a) => adapters::run(a),
         Cmd::Serve(a) => serve::run(a),
+    };
+    // One line naming the problem (the context chain joined), exit code 1; usage errors are clap's
+    // (exit code 2).
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
     }
 }

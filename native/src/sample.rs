@@ -2,8 +2,9 @@
 //! holds the observation, the exact base noise and the chunks, so another implementation (the browser
 //! build, a PyTorch port) can be checked against this one on the same noise.
 
-use anyhow::{bail, Context, Result};
-use nina_runtime::policy::seeded_noise;
+use crate::outln;
+use anyhow::{Context, Result};
+use nina_runtime::policy::{InputNames, Noise, Observation, Request, Work};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -24,7 +25,8 @@ pub struct Args {
     n: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    #[arg(long, default_value_t = 1.0)]
+    /// Scale of the base noise (finite, non-negative; 0 gives the mode of the base distribution).
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
     temperature: f32,
     /// Return the raw inverse (no final clamp to [-1, 1]).
     #[arg(long)]
@@ -42,53 +44,58 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let model = crate::load::model(&a.model, a.config.as_deref(), 0)?;
-    let cfg = model.config.clone();
-    let h = match &model.encoder {
-        Some(enc) if a.obs.len() == enc.config.state_dim => enc.encode(&a.obs, &[a.task])?,
-        _ if a.obs.len() == cfg.vlm_dim => a.obs.clone(),
-        Some(enc) => bail!(
-            "--obs: expected the state ({} values) or h ({}), got {}",
-            enc.config.state_dim,
-            cfg.vlm_dim,
-            a.obs.len()
-        ),
-        None => bail!(
-            "--obs: expected h ({} values), got {}",
-            cfg.vlm_dim,
-            a.obs.len()
-        ),
+    let backend = crate::load::backend(&a.backend)?;
+    let mut policy =
+        crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
+    let density = policy.kind().has_density();
+    let req = Request {
+        obs: Observation::Either {
+            values: a.obs.as_slice().into(),
+            tasks: vec![a.task].into(),
+        },
+        n_obs: 1,
+        n_samples: a.n,
+        work: Work::Sample {
+            noise: Noise::Seed(a.seed),
+            temperature: a.temperature,
+            clamp: !a.no_clamp,
+            log_prob: density,
+        },
+        names: InputNames::CLI,
     };
-    let mut z = vec![0.0; a.n * cfg.flat_dim()];
-    seeded_noise(a.seed, &mut z, a.temperature);
-    let mut exec = crate::load::executor(&model, &a.backend, a.adapter.as_deref())?;
-    let out = exec.inverse(&h, 1, &z, a.n).context("sampling")?;
-    let mut actions = out.actions;
-    if !a.no_clamp {
-        actions.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
-    }
-    eprintln!("backend: {}", exec.info());
+    let prepared = policy.prepare(req)?;
+    let out = policy.execute(&prepared).context("sampling")?;
+    eprintln!("backend: {}", out.backend);
+    let cfg = policy.config();
     let (t, d) = (cfg.act_window_size, cfg.action_dim);
     if let Some(p) = &a.json {
         let v = serde_json::json!({
             "model": a.model_url.clone().unwrap_or_else(|| a.model.clone()),
+            "kind": policy.kind().as_str(),
             "obs": a.obs, "task": a.task, "n": a.n, "seed": a.seed, "clamp": !a.no_clamp,
-            "z": z, "expected": actions, "expected_log_prob": out.log_prob,
-            "shape": [a.n, t, d], "backend": exec.info().to_string(),
+            "temperature": a.temperature,
+            "z": &prepared.input[..], "expected": out.values, "expected_log_prob": out.log_prob,
+            "shape": [a.n, t, d], "backend": out.backend.to_string(),
         });
         std::fs::write(p, serde_json::to_string(&v)?)
-            .with_context(|| format!("writing {}", p.display()))?;
+            .with_context(|| format!("cannot write {}", p.display()))?;
         eprintln!("wrote {}", p.display());
         return Ok(());
     }
     for s in 0..a.n {
-        println!("sample {s}: log p = {:.4}", out.log_prob[s]);
+        match &out.log_prob {
+            Some(lp) => outln!("sample {s}: log p = {:.4}", lp[s]),
+            None => outln!(
+                "sample {s}: (a `{}` policy has no log-likelihood)",
+                policy.kind().as_str()
+            ),
+        }
         for k in 0..t {
-            let row: Vec<String> = actions[(s * t + k) * d..(s * t + k + 1) * d]
+            let row: Vec<String> = out.values[(s * t + k) * d..(s * t + k + 1) * d]
                 .iter()
                 .map(|v| format!("{v:+.4}"))
                 .collect();
-            println!("  t={k:<2} {}", row.join(" "));
+            outln!("  t={k:<2} {}", row.join(" "));
         }
     }
     Ok(())

@@ -13,6 +13,13 @@ pub enum NinaError {
         source: std::io::Error,
     },
 
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
     #[error("{path}: not a valid safetensors file: {reason}")]
     Malformed { path: String, reason: String },
 
@@ -58,6 +65,10 @@ pub enum NinaError {
 
     #[error("input `{name}`: {reason}")]
     Input { name: String, reason: String },
+
+    /// A NaN or infinity in a result: never returned as a success.
+    #[error("non-finite result: {reason}")]
+    NonFiniteOutput { reason: String },
 
     #[error("backend {backend}: {reason}")]
     Backend { backend: String, reason: String },

@@ -22,4 +22,4 @@ pub use config::{Backbone, FlowConfig};
 pub use error::{NinaError, Result};
 pub use exec::{BackendInfo, Executor, PathKind};
 pub use model::NinaModel;
-pub use policy::{Policy, Samples};
+pub use policy::{Limits, Policy, PolicyKind, Request, Rules, Samples};

@@ -1,18 +1,22 @@
 //! nina-web: NinA flow policies in a web page (docs/web-api.md). WebGPU runs the same fused WGSL kernels
 //! as native; without it the same hand-written CPU path runs in wasm, and `backendInfo()` says why.
-//! No burn in this build: only the runtime's loaders and fast paths.
+//! Every call goes through the runtime's policy layer (the same rules, limits and messages as the
+//! CLI, the server and Python); the binding only awaits the GPU between its two steps. No burn in
+//! this build: only the runtime's loaders and fast paths.
 
 use js_sys::{Float32Array, Promise};
-use nina_runtime::exec::cpu::CpuExec;
-use nina_runtime::exec::wgsl::{gpu::Gpu, WgslExec};
-use nina_runtime::exec::{BackendInfo, Executor, ForwardOut, InverseOut, PathKind};
-use nina_runtime::{io, NinaError, NinaModel};
+use nina_runtime::exec::select::BackendChoice;
+use nina_runtime::exec::wgsl::gpu::Gpu;
+use nina_runtime::exec::{BackendInfo, PathKind};
+use nina_runtime::policy::load::model_from_bytes;
+use nina_runtime::policy::{InputNames, Noise, Observation, Output, Request, Work};
+use nina_runtime::{NinaError, NinaModel, Policy};
 use serde::Serialize;
 use std::cell::RefCell;
 use std::rc::Rc;
 use std::sync::Arc;
 use wasm_bindgen::prelude::*;
-use wasm_bindgen_futures::future_to_promise;
+use wasm_bindgen_futures::{future_to_promise, JsFuture};
 
 #[wasm_bindgen(start)]
 pub fn start() {
@@ -40,20 +44,91 @@ fn to_js<T: Serialize + ?Sized>(v: &T) -> JsValue {
         .unwrap_or(JsValue::NULL)
 }
 
-/// Why WebGPU is not usable here, or the device.
+/// What the browser says about its WebGPU adapter (`GPUAdapter.info`, `isFallbackAdapter`): wgpu's
+/// own adapter info is mostly empty in a browser.
+#[derive(Clone, Debug, Default, Serialize)]
+struct BrowserAdapter {
+    vendor: String,
+    architecture: String,
+    device: String,
+    description: String,
+    is_fallback_adapter: bool,
+}
+
+impl BrowserAdapter {
+    /// A software rasteriser in words, when there is any sign of one.
+    fn software(&self) -> Option<String> {
+        let text = format!(
+            "{} {} {} {}",
+            self.vendor, self.architecture, self.device, self.description
+        )
+        .to_lowercase();
+        let known = ["swiftshader", "llvmpipe", "lavapipe", "software", "basic render"];
+        if self.is_fallback_adapter {
+            Some(format!(
+                "the browser reports a fallback adapter{}",
+                self.named()
+            ))
+        } else if known.iter().any(|k| text.contains(k)) {
+            Some(format!("a software rasteriser{}", self.named()))
+        } else {
+            None
+        }
+    }
+
+    fn named(&self) -> String {
+        let name = [&self.description, &self.device, &self.architecture, &self.vendor]
+            .into_iter()
+            .find(|s| !s.is_empty());
+        name.map(|n| format!(" ({n})")).unwrap_or_default()
+    }
+}
+
+fn get(o: &JsValue, k: &str) -> JsValue {
+    js_sys::Reflect::get(o, &k.into()).unwrap_or(JsValue::UNDEFINED)
+}
+
+fn get_str(o: &JsValue, k: &str) -> String {
+    get(o, k).as_string().unwrap_or_default()
+}
+
+/// Asks `navigator.gpu` for an adapter and reads what it says about itself; `Err` says why there is
+/// none.
+async fn browser_adapter() -> Result<BrowserAdapter, String> {
+    let window = web_sys::window().ok_or("no window")?;
+    let gpu = get(&window.navigator(), "gpu");
+    if gpu.is_undefined() || gpu.is_null() {
+        return Err("navigator.gpu is not available".into());
+    }
+    let request = get(&gpu, "requestAdapter")
+        .dyn_into::<js_sys::Function>()
+        .map_err(|_| "navigator.gpu.requestAdapter is not a function")?;
+    let promise = request
+        .call0(&gpu)
+        .map_err(|e| format!("requestAdapter() threw: {e:?}"))?;
+    let adapter = JsFuture::from(Promise::from(promise))
+        .await
+        .map_err(|e| format!("requestAdapter() failed: {e:?}"))?;
+    if adapter.is_null() || adapter.is_undefined() {
+        return Err("no WebGPU adapter (requestAdapter() offered none)".into());
+    }
+    let info = get(&adapter, "info");
+    let fallback = get(&info, "isFallbackAdapter").as_bool()
+        .or_else(|| get(&adapter, "isFallbackAdapter").as_bool())
+        .unwrap_or(false);
+    Ok(BrowserAdapter {
+        vendor: get_str(&info, "vendor"),
+        architecture: get_str(&info, "architecture"),
+        device: get_str(&info, "device"),
+        description: get_str(&info, "description"),
+        is_fallback_adapter: fallback,
+    })
+}
+
+/// The page's WebGPU device (opened once).
 async fn webgpu() -> Result<Arc<Gpu>, String> {
     if let Some(g) = GPU.with(|g| g.borrow().clone()) {
         return Ok(g);
-    }
-    let has_gpu = web_sys::window()
-        .map(|w| {
-            js_sys::Reflect::get(&w.navigator(), &"gpu".into())
-                .map(|v| !v.is_undefined())
-                .unwrap_or(false)
-        })
-        .unwrap_or(false);
-    if !has_gpu {
-        return Err("navigator.gpu is not available".into());
     }
     let g = Gpu::request_default().await.map_err(|e| match e {
         NinaError::Backend { reason, .. } if reason.starts_with("no adapter") => {
@@ -67,72 +142,28 @@ async fn webgpu() -> Result<Arc<Gpu>, String> {
     Ok(g)
 }
 
-enum Path {
-    Gpu(WgslExec),
-    Cpu(CpuExec),
-}
-
-struct Inner {
-    model: NinaModel,
-    path: Path,
-    info: BackendInfo,
-}
-
-impl Inner {
-    async fn inverse(&mut self, h: &[f32], z: &[f32], n: usize) -> Result<InverseOut, NinaError> {
-        match &mut self.path {
-            Path::Gpu(e) => e.inverse_async(h, 1, z, n).await,
-            Path::Cpu(e) => e.inverse(h, 1, z, n),
-        }
-    }
-
-    async fn forward(&mut self, h: &[f32], x: &[f32], n: usize) -> Result<ForwardOut, NinaError> {
-        match &mut self.path {
-            Path::Gpu(e) => e.forward_async(h, 1, x, n).await,
-            Path::Cpu(e) => e.forward(h, 1, x, n),
-        }
-    }
-
-    /// h for one observation: the embedding itself, or the raw state through the model's encoder.
-    fn embedding(&self, obs: &[f32], task: usize) -> Result<Vec<f32>, NinaError> {
-        let v = self.model.config.vlm_dim;
-        match &self.model.encoder {
-            Some(enc) if obs.len() == enc.config.state_dim => enc.encode(obs, &[task]),
-            _ if obs.len() == v => Ok(obs.to_vec()),
-            Some(enc) => Err(NinaError::Input {
-                name: "obs".into(),
-                reason: format!(
-                    "expected the state ({} values) or h ({v} values), got {}",
-                    enc.config.state_dim,
-                    obs.len()
-                ),
-            }),
-            None => Err(NinaError::Input {
-                name: "obs".into(),
-                reason: format!("expected h ({v} values), got {}", obs.len()),
-            }),
-        }
-    }
-}
-
 #[derive(Serialize)]
 struct Info<'a> {
     path: &'a str,
     adapter: Option<&'a nina_runtime::exec::AdapterInfo>,
+    /// What the browser says about its adapter (also when the CPU path was chosen over it).
+    browser_adapter: Option<&'a BrowserAdapter>,
     fallback_reason: Option<&'a str>,
     description: String,
 }
 
-fn describe(info: &BackendInfo) -> String {
+fn describe(info: &BackendInfo, browser: Option<&BrowserAdapter>) -> String {
+    let named = browser.map(|b| b.named()).unwrap_or_default();
     match (&info.adapter, info.path) {
-        (Some(a), PathKind::Wgsl) if a.name.is_empty() => {
-            "WebGPU: fused WGSL kernels on the browser's adapter (its name is not exposed)"
-                .to_string()
+        (Some(a), PathKind::Wgsl) if !a.name.is_empty() => {
+            format!("WebGPU: fused WGSL kernels on {} ({})", a.name, a.device_type)
         }
-        (Some(a), PathKind::Wgsl) => format!(
-            "WebGPU: fused WGSL kernels on {} ({})",
-            a.name, a.device_type
-        ),
+        (Some(_), PathKind::Wgsl) if !named.is_empty() => {
+            format!("WebGPU: fused WGSL kernels on the browser's adapter{named}")
+        }
+        (Some(_), PathKind::Wgsl) => {
+            "WebGPU: fused WGSL kernels on the browser's adapter (its name is not exposed)".into()
+        }
         _ => match &info.fallback_reason {
             Some(r) => format!("CPU path in wasm (WebGPU not used: {r})"),
             None => "CPU path in wasm (chosen)".to_string(),
@@ -143,63 +174,98 @@ fn describe(info: &BackendInfo) -> String {
 /// A loaded policy.
 #[wasm_bindgen]
 pub struct NinaPolicy {
-    inner: Rc<RefCell<Inner>>,
+    inner: Rc<RefCell<Policy>>,
+    browser: Option<BrowserAdapter>,
+    /// Why `auto` kept the path it kept, when it timed both.
+    auto_note: Option<String>,
     load_ms: f64,
 }
 
-fn samples_result(actions: Vec<f32>, log_prob: Vec<f32>, ms: f64) -> JsValue {
-    let o = js_sys::Object::new();
-    let _ = js_sys::Reflect::set(&o, &"actions".into(), &Float32Array::from(&actions[..]));
-    let _ = js_sys::Reflect::set(&o, &"logProb".into(), &Float32Array::from(&log_prob[..]));
-    let _ = js_sys::Reflect::set(&o, &"ms".into(), &JsValue::from_f64(ms));
-    o.into()
+fn samples_result(o: Output, ms: f64) -> JsValue {
+    let obj = js_sys::Object::new();
+    let lp = o.log_prob.unwrap_or_default();
+    let _ = js_sys::Reflect::set(&obj, &"actions".into(), &Float32Array::from(&o.values[..]));
+    let _ = js_sys::Reflect::set(&obj, &"logProb".into(), &Float32Array::from(&lp[..]));
+    let _ = js_sys::Reflect::set(&obj, &"ms".into(), &JsValue::from_f64(ms));
+    obj.into()
+}
+
+/// The page's seed is a JS number: a non-negative integer up to 2^53 - 1 (what a Number holds
+/// exactly); the same u64 as native from there on.
+fn seed_of(seed: f64) -> Result<u64, JsValue> {
+    if seed >= 0.0 && seed.fract() == 0.0 && seed <= 9_007_199_254_740_991.0 {
+        Ok(seed as u64)
+    } else {
+        Err(js_err(format!(
+            "input `seed`: must be a non-negative integer up to 2^53 - 1, got {seed}"
+        )))
+    }
+}
+
+/// Median ms of `iters` calls of one sample request (8 samples, the page's default) on `p`.
+async fn time_calls(p: &mut Policy, iters: usize) -> Result<f64, NinaError> {
+    let (v, sd) = (p.config().vlm_dim, p.encoder().map(|e| e.config.state_dim));
+    let obs = vec![0.1f32; sd.unwrap_or(v)];
+    let mut t = Vec::with_capacity(iters);
+    for i in 0..iters + 1 {
+        let req = request(&obs, 0, 8, 1.0, Noise::Seed(i as u64), true);
+        let t0 = now_ms();
+        p.run_async(req).await?;
+        if i > 0 {
+            t.push(now_ms() - t0);
+        }
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+fn request<'a>(obs: &'a [f32], task: u32, n: usize, temperature: f32, noise: Noise<'a>, clamp: bool) -> Request<'a> {
+    Request {
+        obs: Observation::Either {
+            values: obs.into(),
+            tasks: vec![task as usize].into(),
+        },
+        n_obs: 1,
+        n_samples: n,
+        work: Work::Sample {
+            noise,
+            temperature,
+            clamp,
+            log_prob: true,
+        },
+        names: InputNames::API,
+    }
 }
 
 #[wasm_bindgen]
 impl NinaPolicy {
-    /// Loads a model (our safetensors format) and binds a backend: 'auto' | 'webgpu' | 'cpu'.
+    /// Loads a model (our safetensors format) and binds a backend: 'auto' | 'webgpu' | 'cpu' (the
+    /// runtime's backend names). 'auto' never picks a software or fallback adapter, and where a
+    /// hardware adapter is there it times a few warm calls of both paths and keeps the faster.
     /// Pipelines compile (and run once) here, not on the first sample.
     pub fn load(bytes: Vec<u8>, backend: String) -> Promise {
         future_to_promise(async move {
             let t0 = now_ms();
-            let model = io::load_model_bytes("<model bytes>", bytes, None).map_err(js_err)?;
-            let cpu = |reason: Option<String>| {
-                let mut e = CpuExec::new(&model).with_threads(1);
-                if let Some(r) = &reason {
-                    e = e.with_fallback_reason(r.clone());
+            let choice: BackendChoice = backend.parse().map_err(js_err)?;
+            let model = model_from_bytes("<model bytes>", bytes).map_err(js_err)?;
+            let browser = browser_adapter().await;
+            let (policy, auto_note) = match choice {
+                BackendChoice::Path(PathKind::Cpu) => (Policy::on_cpu(model, 1, None), None),
+                BackendChoice::Path(PathKind::Wgsl) => {
+                    let p = on_gpu(model).await.map_err(|r| js_err(format!("WebGPU unavailable: {r}")))?;
+                    (p, None)
                 }
-                let info = e.info().clone();
-                (Path::Cpu(e), info)
-            };
-            let (path, info) = match backend.as_str() {
-                "cpu" => cpu(None),
-                "webgpu" | "auto" => {
-                    let gpu = webgpu().await;
-                    let exec = match gpu {
-                        Ok(g) => WgslExec::new(&model, g)
-                            .await
-                            .map_err(|e| format!("a kernel failed to compile: {e}")),
-                        Err(e) => Err(e),
-                    };
-                    match (exec, backend.as_str()) {
-                        (Ok(e), _) => {
-                            let info = e.backend_info().clone();
-                            (Path::Gpu(e), info)
-                        }
-                        (Err(reason), "auto") => cpu(Some(reason)),
-                        (Err(reason), _) => {
-                            return Err(js_err(format!("WebGPU unavailable: {reason}")))
-                        }
-                    }
-                }
-                other => {
+                BackendChoice::Auto => auto(model, &browser).await.map_err(js_err)?,
+                BackendChoice::Path(other) => {
                     return Err(js_err(format!(
-                        "unknown backend `{other}` (auto, webgpu, cpu)"
+                        "backend `{other}` is not in the browser build (auto, webgpu, cpu)"
                     )))
                 }
             };
             let policy = NinaPolicy {
-                inner: Rc::new(RefCell::new(Inner { model, path, info })),
+                inner: Rc::new(RefCell::new(policy)),
+                browser: browser.ok(),
+                auto_note,
                 load_ms: now_ms() - t0,
             };
             Ok(policy.into())
@@ -214,8 +280,8 @@ impl NinaPolicy {
         let inner = self.inner.clone();
         future_to_promise(async move {
             let (on_gpu, n) = {
-                let i = inner.borrow();
-                (matches!(i.path, Path::Gpu(_)), i.model.config.flat_dim())
+                let p = inner.borrow();
+                (p.backend().path == PathKind::Wgsl, p.config().flat_dim())
             };
             let gpu = GPU.with(|g| g.borrow().clone());
             let (true, Some(gpu)) = (on_gpu, gpu) else {
@@ -242,34 +308,32 @@ impl NinaPolicy {
 
     #[wasm_bindgen(js_name = backendInfo)]
     pub fn backend_info(&self) -> JsValue {
-        let i = self.inner.borrow();
+        let p = self.inner.borrow();
+        let info = p.backend();
+        let mut description = describe(info, self.browser.as_ref());
+        if let Some(n) = &self.auto_note {
+            description = format!("{description}; {n}");
+        }
         to_js(&Info {
-            path: i.info.path.as_str(),
-            adapter: i.info.adapter.as_ref(),
-            fallback_reason: i.info.fallback_reason.as_deref(),
-            description: describe(&i.info),
+            path: info.path.as_str(),
+            adapter: info.adapter.as_ref(),
+            browser_adapter: self.browser.as_ref(),
+            fallback_reason: info.fallback_reason.as_deref(),
+            description,
         })
     }
 
     pub fn config(&self) -> JsValue {
-        to_js(&self.inner.borrow().model.config)
+        to_js(self.inner.borrow().config())
     }
 
     #[wasm_bindgen(js_name = modelCard)]
     pub fn model_card(&self) -> JsValue {
-        to_js(&self.inner.borrow().model.meta.model_card)
+        to_js(&self.inner.borrow().info().model_card)
     }
 
     pub fn encoder(&self) -> JsValue {
-        to_js(
-            &self
-                .inner
-                .borrow()
-                .model
-                .encoder
-                .as_ref()
-                .map(|e| &e.config),
-        )
+        to_js(&self.inner.borrow().encoder().map(|e| &e.config))
     }
 
     #[wasm_bindgen(js_name = loadMs)]
@@ -282,22 +346,11 @@ impl NinaPolicy {
         let inner = self.inner.clone();
         future_to_promise(async move {
             let t0 = now_ms();
-            let mut i = inner.borrow_mut();
-            let n = (n as usize).max(1);
-            if !(seed >= 0.0 && seed.fract() == 0.0 && seed <= 9_007_199_254_740_991.0) {
-                return Err(js_err("seed must be a non-negative integer"));
-            }
-            if !(temperature.is_finite() && temperature >= 0.0) {
-                return Err(js_err(format!(
-                    "temperature must be finite and non-negative, got {temperature}"
-                )));
-            }
-            let h = i.embedding(&obs, task as usize).map_err(js_err)?;
-            let mut z = vec![0.0; n * i.model.config.flat_dim()];
-            nina_runtime::policy::seeded_noise(seed as u64, &mut z, temperature);
-            let mut out = i.inverse(&h, &z, n).await.map_err(js_err)?;
-            out.actions.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
-            Ok(samples_result(out.actions, out.log_prob, now_ms() - t0))
+            let seed = seed_of(seed)?;
+            let mut p = inner.borrow_mut();
+            let req = request(&obs, task, n as usize, temperature, Noise::Seed(seed), true);
+            let out = p.run_async(req).await.map_err(js_err)?;
+            Ok(samples_result(out, now_ms() - t0))
         })
     }
 
@@ -307,20 +360,18 @@ impl NinaPolicy {
         let inner = self.inner.clone();
         future_to_promise(async move {
             let t0 = now_ms();
-            let mut i = inner.borrow_mut();
-            let f = i.model.config.flat_dim();
+            let mut p = inner.borrow_mut();
+            let f = p.config().flat_dim();
             if z.is_empty() || z.len() % f != 0 {
                 return Err(js_err(format!(
-                    "z: expected a multiple of {f} values, got {}",
+                    "input `z`: expected a whole number of chunks of {f} values, got {}",
                     z.len()
                 )));
             }
-            let h = i.embedding(&obs, task as usize).map_err(js_err)?;
-            let mut out = i.inverse(&h, &z, z.len() / f).await.map_err(js_err)?;
-            if clamp {
-                out.actions.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
-            }
-            Ok(samples_result(out.actions, out.log_prob, now_ms() - t0))
+            let n = z.len() / f;
+            let req = request(&obs, task, n, 1.0, Noise::Given(z.as_slice().into()), clamp);
+            let out = p.run_async(req).await.map_err(js_err)?;
+            Ok(samples_result(out, now_ms() - t0))
         })
     }
 
@@ -329,20 +380,61 @@ impl NinaPolicy {
     pub fn log_prob(&self, obs: Vec<f32>, task: u32, actions: Vec<f32>) -> Promise {
         let inner = self.inner.clone();
         future_to_promise(async move {
-            let mut i = inner.borrow_mut();
-            let f = i.model.config.flat_dim();
+            let mut p = inner.borrow_mut();
+            let f = p.config().flat_dim();
             if actions.is_empty() || actions.len() % f != 0 {
                 return Err(js_err(format!(
-                    "actions: expected a multiple of {f} values, got {}",
+                    "input `actions`: expected a whole number of chunks of {f} values, got {}",
                     actions.len()
                 )));
             }
-            let h = i.embedding(&obs, task as usize).map_err(js_err)?;
-            let out = i
-                .forward(&h, &actions, actions.len() / f)
-                .await
-                .map_err(js_err)?;
-            Ok(Float32Array::from(&out.log_prob[..]).into())
+            let req = Request {
+                work: Work::LogProb {
+                    actions: actions.as_slice().into(),
+                },
+                ..request(&obs, task, actions.len() / f, 1.0, Noise::Stream, false)
+            };
+            let out = p.run_async(req).await.map_err(js_err)?;
+            Ok(Float32Array::from(&out.log_prob.unwrap_or_default()[..]).into())
         })
+    }
+}
+
+async fn on_gpu(model: NinaModel) -> Result<Policy, String> {
+    let g = webgpu().await?;
+    Policy::on_gpu(model, g)
+        .await
+        .map_err(|e| format!("a kernel failed to compile: {e}"))
+}
+
+/// `auto`: the CPU path unless a hardware WebGPU adapter is both there and faster on this model.
+async fn auto(
+    model: NinaModel,
+    browser: &Result<BrowserAdapter, String>,
+) -> Result<(Policy, Option<String>), NinaError> {
+    let adapter = match browser {
+        Err(reason) => return Ok((Policy::on_cpu(model, 1, Some(reason.clone())), None)),
+        Ok(a) => a,
+    };
+    if let Some(sw) = adapter.software() {
+        let why = format!("{sw}: not chosen automatically, the CPU path in wasm is faster than a software rasteriser (choose webgpu to use it anyway)");
+        return Ok((Policy::on_cpu(model, 1, Some(why)), None));
+    }
+    let mut gpu = match on_gpu(model.clone()).await {
+        Ok(p) => p,
+        Err(reason) => return Ok((Policy::on_cpu(model, 1, Some(reason)), None)),
+    };
+    let mut cpu = Policy::on_cpu(model, 1, None);
+    let g = time_calls(&mut gpu, 5).await?;
+    let c = time_calls(&mut cpu, 5).await?;
+    let timing = format!("auto timed 5 warm 8-sample calls of each: WebGPU {g:.3} ms, CPU {c:.3} ms");
+    if g <= c {
+        Ok((gpu, Some(format!("{timing}; kept WebGPU"))))
+    } else {
+        let cpu = {
+            let m = cpu.model().expect("a NinA model").as_ref().clone();
+            Policy::on_cpu(m, 1, Some(format!("{timing}; the CPU path was faster")))
+        };
+        Ok((cpu, None))
     }
 }

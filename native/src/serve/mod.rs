@@ -12,12 +12,8 @@ use axum::extract::State;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
-use nina_runtime::baseline::BaselineFile;
-use nina_runtime::encoder::ObsEncoder;
-use nina_runtime::exec::check_io;
-use nina_runtime::policy::gaussian_noise;
-use nina_runtime::FlowConfig;
-use protocol::{Input, Request};
+use nina_runtime::policy::{Limits, PolicyInfo, Rules};
+use protocol::Frame;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rmpv::Value;
@@ -50,67 +46,21 @@ pub struct Args {
     /// Most requests run in one executor call.
     #[arg(long, default_value_t = 64)]
     max_batch: usize,
+    /// Most chunks (observations x samples) one request may ask for.
+    #[arg(long, default_value_t = Limits::default().max_rows)]
+    max_rows: usize,
+    /// Largest result of one request, in bytes of f32 (actions plus log p); the default keeps a
+    /// reply well under the default frame limit.
+    #[arg(long, default_value_t = Limits::default().max_result_bytes)]
+    max_result_bytes: usize,
     /// Microseconds to wait for more requests after the first of a batch (0: only what is queued).
     #[arg(long, default_value_t = 0)]
     batch_window_us: u64,
 }
 
-/// What the server tells clients about the model it serves (a NinA flow or a trained baseline).
-struct Served {
-    /// `nina`, `flower` or `mse`.
-    kind: &'static str,
-    config: FlowConfig,
-    encoder: Option<ObsEncoder>,
-    params: usize,
-    format: String,
-    action_stats: Option<serde_json::Value>,
-    model_card: Option<serde_json::Value>,
-}
-
-/// Loads `--model` (a NinA model, a preset, or a baseline written by nina-train) and its executor.
-fn load(a: &Args) -> Result<(Served, Box<dyn nina_runtime::Executor>)> {
-    let path = std::path::Path::new(&a.model);
-    if path.is_file() {
-        if let Some(b) =
-            BaselineFile::open(path).with_context(|| format!("loading model {}", a.model))?
-        {
-            let exec = b
-                .executor(&a.backend, a.adapter.as_deref())
-                .with_context(|| {
-                    format!(
-                        "starting backend {} for the {} policy",
-                        a.backend,
-                        b.kind.as_str()
-                    )
-                })?;
-            let served = Served {
-                kind: b.kind.as_str(),
-                config: b.shape.clone(),
-                params: b.head_params(),
-                format: "nina/1".into(),
-                encoder: b.encoder,
-                action_stats: b.action_stats,
-                model_card: b.model_card,
-            };
-            return Ok((served, exec));
-        }
-    }
-    let model = crate::load::model(&a.model, a.config.as_deref(), 0)?;
-    let exec = crate::load::executor(&model, &a.backend, a.adapter.as_deref())?;
-    let served = Served {
-        kind: "nina",
-        params: model.param_counts().0,
-        format: model.meta.format.as_str().to_string(),
-        config: model.config.clone(),
-        action_stats: model.meta.action_stats.clone(),
-        model_card: model.meta.model_card.clone(),
-        encoder: model.encoder,
-    };
-    Ok((served, exec))
-}
-
 struct Shared {
-    model: Served,
+    rules: Arc<Rules>,
+    info: PolicyInfo,
     name: String,
     backend: String,
     adapter: Option<String>,
@@ -121,8 +71,18 @@ struct Shared {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let (model, exec) = load(&a)?;
-    let info = exec.info().clone();
+    let backend = crate::load::backend(&a.backend)?;
+    let mut policy =
+        crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
+    policy.set_limits(Limits {
+        max_rows: a.max_rows,
+        max_result_bytes: a.max_result_bytes,
+        ..Limits::default()
+    }
+    .raised_by("`nina serve --max-rows / --max-result-bytes`"));
+    let info = policy.backend().clone();
+    let rules = policy.rules().clone();
+    let about = policy.info().clone();
     let (tx, rx) = mpsc::channel(1024);
     let opt = worker::Options {
         max_batch: a.max_batch.max(1),
@@ -130,13 +90,14 @@ pub fn run(a: Args) -> Result<()> {
     };
     let worker = std::thread::Builder::new()
         .name("nina-model".into())
-        .spawn(move || worker::run(exec, rx, opt))
+        .spawn(move || worker::run(policy, rx, opt))
         .context("starting the model thread")?;
     let shared = Arc::new(Shared {
         name: a.model.clone(),
         backend: info.to_string(),
         adapter: info.adapter.as_ref().map(|x| x.to_string()),
-        model,
+        rules,
+        info: about,
         jobs: tx,
         max_frame: a.max_frame_bytes,
         started: Instant::now(),
@@ -176,7 +137,7 @@ async fn health(State(s): State<Arc<Shared>>) -> Json<serde_json::Value> {
     Json(serde_json::json!({
         "status": "ok",
         "model": s.name,
-        "kind": s.model.kind,
+        "kind": s.info.kind.as_str(),
         "backend": s.backend,
         "uptime_s": s.started.elapsed().as_secs_f64(),
         "requests": s.served.load(Ordering::Relaxed),
@@ -198,7 +159,7 @@ async fn connection(mut socket: WebSocket, s: Arc<Shared>) {
         let reply = match msg {
             Ok(Message::Binary(b)) => {
                 let t0 = Instant::now();
-                let (id, req) = protocol::parse(&b);
+                let (id, req) = protocol::parse(&b, s.rules.limits.max_obs);
                 match req {
                     Ok(r) => handle(&s, id, r, &mut rng, t0).await,
                     Err(e) => protocol::error(id, &e),
@@ -228,28 +189,6 @@ async fn connection(mut socket: WebSocket, s: Arc<Shared>) {
     }
 }
 
-/// h for the request's observations, from the embedding or through the model's encoder.
-fn embeddings(s: &Shared, input: Input, batch: usize) -> Result<Vec<f32>, String> {
-    match input {
-        Input::H(h) => Ok(h),
-        Input::Obs { states, tasks } => {
-            let enc = s
-                .model
-                .encoder
-                .as_ref()
-                .ok_or("this model has no observation encoder: send `h` instead of `obs`")?;
-            if states.len() != batch * enc.config.state_dim {
-                return Err(format!(
-                    "input `obs`: expected {batch} x {} values, got {}",
-                    enc.config.state_dim,
-                    states.len()
-                ));
-            }
-            enc.encode(&states, &tasks).map_err(|e| e.to_string())
-        }
-    }
-}
-
 async fn submit(
     s: &Shared,
     job: worker::Job,
@@ -263,100 +202,80 @@ async fn submit(
         .map_err(|_| "the model thread dropped the request".to_string())?
 }
 
-async fn handle(s: &Shared, id: Value, req: Request, rng: &mut ChaCha8Rng, t0: Instant) -> Vec<u8> {
-    let cfg = &s.model.config;
-    let chunk = [cfg.act_window_size, cfg.action_dim];
+async fn handle(s: &Shared, id: Value, frame: Frame, rng: &mut ChaCha8Rng, t0: Instant) -> Vec<u8> {
     let result: Result<Vec<u8>, String> = async {
-        match req {
-            Request::Metadata => {
-                let meta = serde_json::json!({
-                    "config": cfg,
-                    "backend": s.backend,
-                    "adapter": s.adapter,
-                    "model": {"name": s.name, "kind": s.model.kind, "params": s.model.params, "format": s.model.format},
-                    "encoder": s.model.encoder.as_ref().map(|e| &e.config),
-                    "action_stats": s.model.action_stats,
-                    "model_card": s.model.model_card,
-                    "max_frame_bytes": s.max_frame,
-                });
-                let mut m = vec![("type", Value::from("metadata")), ("id", id.clone())];
-                if let Value::Map(entries) = protocol::from_json(&meta) {
-                    for (k, v) in entries {
-                        let key: &'static str = match k.as_str() {
-                            Some("config") => "config",
-                            Some("backend") => "backend",
-                            Some("adapter") => "adapter",
-                            Some("model") => "model",
-                            Some("encoder") => "encoder",
-                            Some("action_stats") => "action_stats",
-                            Some("model_card") => "model_card",
-                            Some("max_frame_bytes") => "max_frame_bytes",
-                            _ => continue,
-                        };
-                        m.push((key, v));
-                    }
-                }
-                Ok(protocol::encode(m))
-            }
-            Request::Reset { seed } => {
+        match frame {
+            Frame::Metadata => Ok(metadata(s, &id)),
+            Frame::Reset { seed } => {
                 *rng = ChaCha8Rng::seed_from_u64(seed);
                 Ok(protocol::encode(vec![("type", Value::from("reset")), ("id", id.clone()), ("ok", Value::Boolean(true))]))
             }
-            Request::Infer { input, batch, num_samples, temperature, seed, noise, return_log_prob, clamp } => {
-                if return_log_prob && s.model.kind != "nina" {
-                    return Err(format!("field `return_log_prob`: a `{}` policy has no exact log-likelihood (only NinA flows do)", s.model.kind));
-                }
-                let h = embeddings(s, input, batch)?;
-                let rows = batch * num_samples;
-                let z = match noise {
-                    Some(z) => z,
-                    None => {
-                        if !(temperature.is_finite() && temperature >= 0.0) {
-                            return Err(format!("field `temperature`: must be finite and non-negative, got {temperature}"));
-                        }
-                        let mut z = vec![0.0; rows * cfg.flat_dim()];
-                        match seed {
-                            Some(sd) => gaussian_noise(&mut ChaCha8Rng::seed_from_u64(sd), &mut z, temperature),
-                            None => gaussian_noise(rng, &mut z, temperature),
-                        }
-                        z
-                    }
+            Frame::Work(req) => {
+                let kind = match req.work {
+                    nina_runtime::policy::Work::Sample { .. } => "infer",
+                    _ => "log_prob",
                 };
-                check_io(cfg, &h, batch, "noise", &z, num_samples).map_err(|e| e.to_string())?;
+                // Every rule and limit, before any work: the policy layer's.
+                let prepared = s.rules.prepare(req, rng).map_err(|e| e.to_string())?;
                 let (tx, rx) = oneshot::channel();
-                let job = worker::Job { h, n_obs: batch, n_samples: num_samples, work: worker::Work::Inverse { z, clamp }, enqueued: Instant::now(), reply: tx };
+                let job = worker::Job { prepared, enqueued: Instant::now(), reply: tx };
                 let done = submit(s, job, rx).await?;
-                let mut m = vec![
-                    ("type", Value::from("infer")),
-                    ("id", id.clone()),
-                    ("actions", protocol::f32s(&done.data)),
-                    ("shape", protocol::shape(&[batch, num_samples, chunk[0], chunk[1]])),
-                ];
-                if return_log_prob {
-                    m.push(("log_prob", protocol::f32s(&done.log_prob)));
+                let o = &done.out;
+                let mut m = vec![("type", Value::from(kind)), ("id", id.clone())];
+                if kind == "infer" {
+                    let cfg = &s.rules.shape;
+                    m.push(("actions", protocol::f32s(&o.values)));
+                    m.push(("shape", protocol::shape(&[o.n_obs, o.n_samples, cfg.act_window_size, cfg.action_dim])));
+                    if let Some(lp) = &o.log_prob {
+                        m.push(("log_prob", protocol::f32s(lp)));
+                    }
+                    m.push(("timing_ms", timing(t0, &done)));
+                    m.push(("batched_with", Value::from(done.batched_with as u64)));
+                } else {
+                    m.push(("log_prob", protocol::f32s(o.log_prob.as_deref().unwrap_or_default())));
+                    m.push(("shape", protocol::shape(&[o.n_obs, o.n_samples])));
+                    m.push(("timing_ms", timing(t0, &done)));
                 }
-                m.push(("timing_ms", timing(t0, &done)));
-                m.push(("batched_with", Value::from(done.batched_with as u64)));
                 Ok(protocol::encode(m))
-            }
-            Request::LogProb { input, batch, num_samples, actions } => {
-                let h = embeddings(s, input, batch)?;
-                check_io(cfg, &h, batch, "actions", &actions, num_samples).map_err(|e| e.to_string())?;
-                let (tx, rx) = oneshot::channel();
-                let job = worker::Job { h, n_obs: batch, n_samples: num_samples, work: worker::Work::Forward { x: actions }, enqueued: Instant::now(), reply: tx };
-                let done = submit(s, job, rx).await?;
-                Ok(protocol::encode(vec![
-                    ("type", Value::from("log_prob")),
-                    ("id", id.clone()),
-                    ("log_prob", protocol::f32s(&done.log_prob)),
-                    ("shape", protocol::shape(&[batch, num_samples])),
-                    ("timing_ms", timing(t0, &done)),
-                ]))
             }
         }
     }
     .await;
     result.unwrap_or_else(|e| protocol::error(id, &e))
+}
+
+fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
+    let meta = serde_json::json!({
+        "config": s.rules.shape,
+        "backend": s.backend,
+        "adapter": s.adapter,
+        "model": {"name": s.name, "kind": s.info.kind.as_str(), "params": s.info.params, "format": s.info.format},
+        "encoder": s.rules.encoder.as_ref().map(|e| &e.config),
+        "action_stats": s.info.action_stats,
+        "model_card": s.info.model_card,
+        "max_frame_bytes": s.max_frame,
+        "limits": {"max_obs": s.rules.limits.max_obs, "max_samples": s.rules.limits.max_samples,
+                   "max_rows": s.rules.limits.max_rows, "max_result_bytes": s.rules.limits.max_result_bytes},
+    });
+    let mut m = vec![("type", Value::from("metadata")), ("id", id.clone())];
+    if let Value::Map(entries) = protocol::from_json(&meta) {
+        for (k, v) in entries {
+            let key: &'static str = match k.as_str() {
+                Some("config") => "config",
+                Some("backend") => "backend",
+                Some("adapter") => "adapter",
+                Some("model") => "model",
+                Some("encoder") => "encoder",
+                Some("action_stats") => "action_stats",
+                Some("model_card") => "model_card",
+                Some("max_frame_bytes") => "max_frame_bytes",
+                Some("limits") => "limits",
+                _ => continue,
+            };
+            m.push((key, v));
+        }
+    }
+    protocol::encode(m)
 }
 
 fn timing(t0: Instant, d: &worker::Done) -> Value {

@@ -1,38 +1,16 @@
 //! The msgpack request and reply frames of `nina serve` (docs/protocol.md). Parsing never panics: every
-//! problem becomes an error message naming the field.
+//! problem becomes an error message naming the field. Parsing only reads the frame into the runtime's
+//! request form; every size, length and finiteness rule is the policy layer's (`Rules::prepare`).
 
+use nina_runtime::policy::{InputNames, Noise, Observation, Request, Work};
 use rmpv::Value;
 
-/// What an observation is given as.
+/// One parsed frame: work for the policy (already in the runtime's request form, validated there),
+/// or a connection-level request.
 #[derive(Debug, Clone)]
-pub enum Input {
-    /// Embeddings h, [batch, vlm_dim] flattened.
-    H(Vec<f32>),
-    /// Raw states [batch, state_dim] and task ids, for models with an observation encoder.
-    Obs { states: Vec<f32>, tasks: Vec<usize> },
-}
-
-#[derive(Debug, Clone)]
-pub enum Request {
-    Infer {
-        input: Input,
-        batch: usize,
-        num_samples: usize,
-        temperature: f32,
-        seed: Option<u64>,
-        noise: Option<Vec<f32>>,
-        return_log_prob: bool,
-        clamp: bool,
-    },
-    LogProb {
-        input: Input,
-        batch: usize,
-        num_samples: usize,
-        actions: Vec<f32>,
-    },
-    Reset {
-        seed: u64,
-    },
+pub enum Frame {
+    Work(Request<'static>),
+    Reset { seed: u64 },
     Metadata,
 }
 
@@ -101,8 +79,9 @@ fn kind(v: &Value) -> &'static str {
 fn uint(m: &Map, key: &str, default: usize, max: usize) -> Result<usize, String> {
     match field(m, key) {
         None | Some(Value::Nil) => Ok(default),
-        Some(Value::Integer(n)) => match n.as_u64() {
-            Some(v) if v >= 1 && v as usize <= max => Ok(v as usize),
+        Some(Value::Integer(n)) => match n.as_u64().and_then(|v| usize::try_from(v).ok()) {
+            Some(v) if v >= 1 && v <= max => Ok(v),
+            _ if max == usize::MAX => Err(format!("field `{key}`: must be a positive integer")),
             _ => Err(format!("field `{key}`: must be an integer in 1..={max}")),
         },
         Some(other) => Err(format!(
@@ -123,9 +102,9 @@ fn boolean(m: &Map, key: &str, default: bool) -> Result<bool, String> {
     }
 }
 
-fn input(m: &Map, batch: usize) -> Result<Input, String> {
+fn input(m: &Map, batch: usize) -> Result<Observation<'static>, String> {
     match (field(m, "h"), field(m, "obs")) {
-        (Some(h), None) => Ok(Input::H(floats(h, "h")?)),
+        (Some(h), None) => Ok(Observation::H(floats(h, "h")?.into())),
         (None, Some(o)) => {
             let states = floats(o, "obs")?;
             let tasks = match field(m, "task") {
@@ -157,7 +136,10 @@ fn input(m: &Map, batch: usize) -> Result<Input, String> {
                     tasks.len()
                 ));
             }
-            Ok(Input::Obs { states, tasks })
+            Ok(Observation::State {
+                states: states.into(),
+                tasks: tasks.into(),
+            })
         }
         (Some(_), Some(_)) => Err("give either `h` or `obs`, not both".into()),
         (None, None) => {
@@ -166,12 +148,8 @@ fn input(m: &Map, batch: usize) -> Result<Input, String> {
     }
 }
 
-/// Upper bounds that keep one request from asking for unbounded work.
-pub const MAX_BATCH: usize = 4096;
-pub const MAX_SAMPLES: usize = 4096;
-
 /// Parses one frame into (id, request).
-pub fn parse(bytes: &[u8]) -> (Value, Result<Request, String>) {
+pub fn parse(bytes: &[u8], max_obs: usize) -> (Value, Result<Frame, String>) {
     let value = match rmpv::decode::read_value(&mut &bytes[..]) {
         Ok(v) => v,
         Err(e) => return (Value::Nil, Err(format!("malformed msgpack: {e}"))),
@@ -186,13 +164,13 @@ pub fn parse(bytes: &[u8]) -> (Value, Result<Request, String>) {
         );
     };
     let id = field(&m, "id").cloned().unwrap_or(Value::Nil);
-    let req = (|| -> Result<Request, String> {
+    let req = (|| -> Result<Frame, String> {
         let ty = field(&m, "type")
             .and_then(Value::as_str)
             .ok_or("missing field `type` (a string)")?;
         match ty {
             "infer" => {
-                let batch = uint(&m, "batch", 1, MAX_BATCH)?;
+                let batch = uint(&m, "batch", 1, max_obs)?;
                 let temperature = match field(&m, "temperature") {
                     None | Some(Value::Nil) => 1.0,
                     Some(v) => v.as_f64().ok_or("field `temperature`: expected a number")? as f32,
@@ -204,38 +182,45 @@ pub fn parse(bytes: &[u8]) -> (Value, Result<Request, String>) {
                             .ok_or("field `seed`: expected a non-negative integer")?,
                     ),
                 };
-                Ok(Request::Infer {
-                    input: input(&m, batch)?,
-                    batch,
-                    num_samples: uint(&m, "num_samples", 1, MAX_SAMPLES)?,
-                    temperature,
-                    seed,
-                    noise: field(&m, "noise")
-                        .filter(|v| !v.is_nil())
-                        .map(|v| floats(v, "noise"))
-                        .transpose()?,
-                    return_log_prob: boolean(&m, "return_log_prob", false)?,
-                    clamp: boolean(&m, "clamp", true)?,
-                })
+                let noise = match field(&m, "noise").filter(|v| !v.is_nil()) {
+                    Some(v) => Noise::Given(floats(v, "noise")?.into()),
+                    None => seed.map_or(Noise::Stream, Noise::Seed),
+                };
+                Ok(Frame::Work(Request {
+                    obs: input(&m, batch)?,
+                    n_obs: batch,
+                    n_samples: uint(&m, "num_samples", 1, usize::MAX)?,
+                    work: Work::Sample {
+                        noise,
+                        temperature,
+                        clamp: boolean(&m, "clamp", true)?,
+                        log_prob: boolean(&m, "return_log_prob", false)?,
+                    },
+                    names: InputNames::SERVER,
+                }))
             }
             "log_prob" => {
-                let batch = uint(&m, "batch", 1, MAX_BATCH)?;
-                Ok(Request::LogProb {
-                    input: input(&m, batch)?,
-                    batch,
-                    num_samples: uint(&m, "num_samples", 1, MAX_SAMPLES)?,
-                    actions: floats(
-                        field(&m, "actions").ok_or("missing field `actions`")?,
-                        "actions",
-                    )?,
-                })
+                let batch = uint(&m, "batch", 1, max_obs)?;
+                Ok(Frame::Work(Request {
+                    obs: input(&m, batch)?,
+                    n_obs: batch,
+                    n_samples: uint(&m, "num_samples", 1, usize::MAX)?,
+                    work: Work::LogProb {
+                        actions: floats(
+                            field(&m, "actions").ok_or("missing field `actions`")?,
+                            "actions",
+                        )?
+                        .into(),
+                    },
+                    names: InputNames::SERVER,
+                }))
             }
-            "reset" => Ok(Request::Reset {
+            "reset" => Ok(Frame::Reset {
                 seed: field(&m, "seed")
                     .and_then(Value::as_u64)
                     .ok_or("field `seed`: expected a non-negative integer")?,
             }),
-            "metadata" => Ok(Request::Metadata),
+            "metadata" => Ok(Frame::Metadata),
             other => Err(format!(
                 "unknown request type `{other}` (infer, log_prob, reset, metadata)"
             )),

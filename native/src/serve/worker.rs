@@ -1,31 +1,20 @@
-//! The model thread: one executor, fed by a queue. Requests that arrive together (from any clients)
-//! are run as one batch: jobs with the same samples-per-observation become one executor call with
-//! their observations stacked; each job gets its own rows back.
+//! The model thread: one policy, fed by a queue of requests the connections have already prepared
+//! (validated, encoded, noise drawn: `Rules::prepare`). Requests that arrive together, from any
+//! clients, run as one batch through `Policy::execute_batch`; each gets its own finished result.
 
-use nina_runtime::Executor;
+use nina_runtime::policy::{Output, Prepared};
+use nina_runtime::Policy;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
 
-pub enum Work {
-    /// Sampling: z is [n_obs * n_samples, T, D] (noise already drawn by the connection).
-    Inverse { z: Vec<f32>, clamp: bool },
-    /// Density of the given chunks.
-    Forward { x: Vec<f32> },
-}
-
 pub struct Job {
-    pub h: Vec<f32>,
-    pub n_obs: usize,
-    pub n_samples: usize,
-    pub work: Work,
+    pub prepared: Prepared<'static>,
     pub enqueued: Instant,
     pub reply: oneshot::Sender<Result<Done, String>>,
 }
 
 pub struct Done {
-    /// Actions (inverse) or latents (forward), [n_obs * n_samples, T, D].
-    pub data: Vec<f32>,
-    pub log_prob: Vec<f32>,
+    pub out: Output,
     pub compute_ms: f64,
     pub queue_ms: f64,
     /// Jobs in the executor call that served this one.
@@ -39,7 +28,7 @@ pub struct Options {
 }
 
 /// Runs until every sender is dropped.
-pub fn run(mut exec: Box<dyn Executor>, mut rx: mpsc::Receiver<Job>, opt: Options) {
+pub fn run(mut policy: Policy, mut rx: mpsc::Receiver<Job>, opt: Options) {
     while let Some(first) = rx.blocking_recv() {
         let mut jobs = vec![first];
         let deadline = Instant::now() + opt.window;
@@ -52,66 +41,24 @@ pub fn run(mut exec: Box<dyn Executor>, mut rx: mpsc::Receiver<Job>, opt: Option
                 Err(_) => break,
             }
         }
-        // Group compatible jobs: same direction and samples per observation.
-        while !jobs.is_empty() {
-            let fwd = matches!(jobs[0].work, Work::Forward { .. });
-            let n = jobs[0].n_samples;
-            let (group, rest): (Vec<Job>, Vec<Job>) = jobs
-                .into_iter()
-                .partition(|j| j.n_samples == n && matches!(j.work, Work::Forward { .. }) == fwd);
-            jobs = rest;
-            serve(exec.as_mut(), group, n, fwd);
-        }
-    }
-}
-
-fn serve(exec: &mut dyn Executor, group: Vec<Job>, n_samples: usize, forward: bool) {
-    let started = Instant::now();
-    let n_obs: usize = group.iter().map(|j| j.n_obs).sum();
-    let mut h = Vec::new();
-    let mut input = Vec::new();
-    for j in &group {
-        h.extend_from_slice(&j.h);
-        match &j.work {
-            Work::Inverse { z, .. } => input.extend_from_slice(z),
-            Work::Forward { x } => input.extend_from_slice(x),
-        }
-    }
-    let result = if forward {
-        exec.forward(&h, n_obs, &input, n_samples)
-            .map(|o| (o.latent, o.log_prob))
-    } else {
-        exec.inverse(&h, n_obs, &input, n_samples)
-            .map(|o| (o.actions, o.log_prob))
-    };
-    let compute_ms = started.elapsed().as_secs_f64() * 1e3;
-    let count = group.len();
-    match result {
-        Ok((data, lp)) => {
-            let per_row = data.len() / (n_obs * n_samples).max(1);
-            let mut row = 0;
-            for j in group {
-                let rows = j.n_obs * n_samples;
-                let mut d = data[row * per_row..(row + rows) * per_row].to_vec();
-                if let Work::Inverse { clamp: true, .. } = j.work {
-                    d.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
-                }
-                let done = Done {
-                    data: d,
-                    log_prob: lp[row..row + rows].to_vec(),
+        let started = Instant::now();
+        let (prepared, replies): (Vec<_>, Vec<_>) = jobs
+            .into_iter()
+            .map(|j| (j.prepared, (j.reply, j.enqueued)))
+            .unzip();
+        let results = policy.execute_batch(&prepared);
+        let compute_ms = started.elapsed().as_secs_f64() * 1e3;
+        for ((result, batched_with), (reply, enqueued)) in results.into_iter().zip(replies) {
+            let done = result
+                .map(|out| Done {
+                    out,
                     compute_ms,
-                    queue_ms: (started - j.enqueued).as_secs_f64() * 1e3,
-                    batched_with: count,
-                };
-                // A client that went away mid-request just does not get its reply.
-                let _ = j.reply.send(Ok(done));
-                row += rows;
-            }
-        }
-        Err(e) => {
-            for j in group {
-                let _ = j.reply.send(Err(e.to_string()));
-            }
+                    queue_ms: (started - enqueued).as_secs_f64() * 1e3,
+                    batched_with,
+                })
+                .map_err(|e| e.to_string());
+            // A client that went away mid-request just does not get its reply.
+            let _ = reply.send(done);
         }
     }
 }

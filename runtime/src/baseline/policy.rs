@@ -12,7 +12,9 @@ use super::{FlowerConfig, FlowerRunner, FlowerWeights};
 use crate::config::FlowConfig;
 use crate::encoder::{EncoderConfig, ObsEncoder};
 use crate::error::{NinaError, Result};
+use crate::exec::select::BackendChoice;
 use crate::exec::{check_io, BackendInfo, Executor, ForwardOut, InverseOut, PathKind};
+use crate::policy::PolicyKind;
 use crate::io::names::meta;
 use crate::io::TensorFile;
 use crate::model::Linear;
@@ -21,7 +23,7 @@ use burn::prelude::Backend;
 use std::path::Path;
 
 /// Metadata key naming the policy kind (absent or `nina` for NinA models).
-pub const KIND: &str = "nina.kind";
+pub const KIND: &str = meta::KIND;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BaselineKind {
@@ -31,9 +33,13 @@ pub enum BaselineKind {
 
 impl BaselineKind {
     pub fn as_str(self) -> &'static str {
+        self.policy_kind().as_str()
+    }
+
+    pub fn policy_kind(self) -> PolicyKind {
         match self {
-            BaselineKind::Flower => "flower",
-            BaselineKind::Mse => "mse",
+            BaselineKind::Flower => PolicyKind::Flower,
+            BaselineKind::Mse => PolicyKind::Mse,
         }
     }
 }
@@ -56,17 +62,11 @@ pub struct BaselineFile {
 
 /// The policy kind stored in an open file: `None` for NinA models.
 pub fn kind(f: &TensorFile) -> Result<Option<BaselineKind>> {
-    match f.metadata().get(KIND).map(String::as_str) {
-        None | Some("nina") => Ok(None),
-        Some("flower") => Ok(Some(BaselineKind::Flower)),
-        Some("mse") => Ok(Some(BaselineKind::Mse)),
-        Some(other) => Err(NinaError::Model {
-            file: f.label().to_string(),
-            reason: format!(
-                "unknown policy kind `{other}` in `{KIND}` (expected nina, flower or mse)"
-            ),
-        }),
-    }
+    Ok(match crate::io::policy_kind(f)? {
+        PolicyKind::Nina => None,
+        PolicyKind::Flower => Some(BaselineKind::Flower),
+        PolicyKind::Mse => Some(BaselineKind::Mse),
+    })
 }
 
 fn json_field<T: serde::de::DeserializeOwned>(f: &TensorFile, key: &str) -> Result<Option<T>> {
@@ -168,17 +168,27 @@ impl BaselineFile {
         self.encoder.as_ref().map_or(0, ObsEncoder::n_params)
     }
 
-    /// The executor for `backend` (`auto`, `cpu`, `burn-ndarray`, `burn-wgpu`). The MSE head is a few
-    /// matrix-vector products and always runs in plain Rust on the CPU; FLOWER runs op by op through
-    /// burn, on burn-wgpu for `burn-wgpu` (or `auto` with a hardware adapter), else burn-ndarray.
+    /// The executor for `backend` (`auto`, `cpu`, `burn-ndarray`, `burn-wgpu`), parsed by the one
+    /// backend-name parser ([`BackendChoice`]).
     pub fn executor(&self, backend: &str, adapter: Option<&str>) -> Result<Box<dyn Executor>> {
-        let bad_backend = |why: &str| NinaError::backend(backend, why.to_string());
+        self.executor_for(backend.parse()?, adapter)
+    }
+
+    /// The MSE head is a few matrix-vector products and always runs in plain Rust on the CPU; FLOWER
+    /// runs op by op through burn, on burn-wgpu for `burn-wgpu` (or `auto` with a hardware adapter),
+    /// else burn-ndarray.
+    pub fn executor_for(
+        &self,
+        choice: BackendChoice,
+        adapter: Option<&str>,
+    ) -> Result<Box<dyn Executor>> {
+        let bad_backend = |why: &str| NinaError::backend(choice.to_string(), why.to_string());
         match &self.weights {
             Weights::Mse(l) => {
                 let mut info = BackendInfo::cpu();
-                match backend {
-                    "cpu" => {}
-                    "auto" => {
+                match choice {
+                    BackendChoice::Path(PathKind::Cpu) => {}
+                    BackendChoice::Auto => {
                         info.fallback_reason = Some(
                             "the MSE head runs on the CPU path only (three small Linear layers)"
                                 .into(),
@@ -208,23 +218,23 @@ impl BaselineFile {
                         },
                     }))
                 };
-                match backend {
-                    "burn-ndarray" | "ndarray" => ndarray(None),
-                    "cpu" => ndarray(Some(
+                match choice {
+                    BackendChoice::Path(PathKind::BurnNdarray) => ndarray(None),
+                    BackendChoice::Path(PathKind::Cpu) => ndarray(Some(
                         "FLOWER has no hand-written CPU path; it runs op by op on burn-ndarray"
                             .into(),
                     )),
                     #[cfg(feature = "wgpu")]
-                    "burn-wgpu" => self.flower_wgpu(w, adapter, true),
+                    BackendChoice::Path(PathKind::BurnWgpu) => self.flower_wgpu(w, adapter, true),
                     #[cfg(feature = "wgpu")]
-                    "auto" => match self.flower_wgpu(w, adapter, false) {
+                    BackendChoice::Auto => match self.flower_wgpu(w, adapter, false) {
                         Ok(e) => Ok(e),
                         Err(e) => {
                             ndarray(Some(format!("no hardware GPU adapter for burn-wgpu: {e}")))
                         }
                     },
                     #[cfg(not(feature = "wgpu"))]
-                    "auto" => ndarray(Some("this build has no wgpu".into())),
+                    BackendChoice::Auto => ndarray(Some("this build has no wgpu".into())),
                     _ => {
                         let _ = adapter;
                         Err(bad_backend(

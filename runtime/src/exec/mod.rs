@@ -140,7 +140,7 @@ pub struct ForwardOut {
 
 /// One way to run a NinA head. Rows are observation-major: the samples of observation `o` are rows
 /// `o * n_samples .. (o + 1) * n_samples`. Inputs are validated by [`check_io`].
-pub trait Executor: Send {
+pub trait Executor: MaybeSend {
     fn info(&self) -> &BackendInfo;
     fn config(&self) -> &FlowConfig;
     /// x = flow^-1(z | h) for `n_obs` observations and `n_samples` noise rows each.
@@ -163,7 +163,42 @@ pub trait Executor: Send {
     fn stats(&self) -> ExecStats {
         ExecStats::default()
     }
+    /// `inverse` where the device is awaited instead of blocked on (the browser cannot block); the
+    /// CPU paths compute at once.
+    fn inverse_async<'a>(
+        &'a mut self,
+        h: &'a [f32],
+        n_obs: usize,
+        z: &'a [f32],
+        n_samples: usize,
+    ) -> LocalFuture<'a, Result<InverseOut>> {
+        Box::pin(std::future::ready(self.inverse(h, n_obs, z, n_samples)))
+    }
+    /// `forward`, awaited.
+    fn forward_async<'a>(
+        &'a mut self,
+        h: &'a [f32],
+        n_obs: usize,
+        x: &'a [f32],
+        n_samples: usize,
+    ) -> LocalFuture<'a, Result<ForwardOut>> {
+        Box::pin(std::future::ready(self.forward(h, n_obs, x, n_samples)))
+    }
 }
+
+/// `Send` on native (the server's model thread owns its executor); nothing in the browser, whose
+/// WebGPU handles live on the page's one thread.
+#[cfg(not(target_arch = "wasm32"))]
+pub trait MaybeSend: Send {}
+#[cfg(not(target_arch = "wasm32"))]
+impl<T: Send> MaybeSend for T {}
+#[cfg(target_arch = "wasm32")]
+pub trait MaybeSend {}
+#[cfg(target_arch = "wasm32")]
+impl<T> MaybeSend for T {}
+
+/// A boxed future that need not be `Send` (wasm's WebGPU futures are not).
+pub type LocalFuture<'a, T> = std::pin::Pin<Box<dyn std::future::Future<Output = T> + 'a>>;
 
 /// Shape and finiteness checks shared by every executor and the policy.
 pub fn check_io(
@@ -181,25 +216,25 @@ pub fn check_io(
         ));
     }
     let v = cfg.vlm_dim;
-    if h.len() != n_obs * v {
+    if n_obs.checked_mul(v) != Some(h.len()) {
         return Err(NinaError::input(
             "h",
             format!(
                 "expected {n_obs} x {v} = {} values, got {}",
-                n_obs * v,
+                n_obs.saturating_mul(v),
                 h.len()
             ),
         ));
     }
     crate::error::check_finite("h", h, &[n_obs, v])?;
     let (t, d) = (cfg.act_window_size, cfg.action_dim);
-    let rows = n_obs * n_samples;
-    if x.len() != rows * t * d {
+    let rows = n_obs.saturating_mul(n_samples);
+    if rows.checked_mul(t * d) != Some(x.len()) {
         return Err(NinaError::input(
             x_name,
             format!(
                 "expected {rows} x {t} x {d} = {} values ({n_obs} observations x {n_samples} samples), got {}",
-                rows * t * d,
+                rows.saturating_mul(t * d),
                 x.len()
             ),
         ));

@@ -1,4 +1,5 @@
-//! Choosing an execution path by name (`--backend` on every `nina` command).
+//! Choosing an execution path by name: the one backend-name parser (`--backend` on every `nina`
+//! command, the server, the browser's `load(bytes, backend)` and the Python `backend=`).
 
 use super::cpu::CpuExec;
 use super::{Executor, PathKind};
@@ -21,7 +22,8 @@ impl FromStr for BackendChoice {
         Ok(match s {
             "auto" => BackendChoice::Auto,
             "cpu" => BackendChoice::Path(PathKind::Cpu),
-            "wgpu" | "wgsl" => BackendChoice::Path(PathKind::Wgsl),
+            // `webgpu` is the browser's word for the same fused kernels.
+            "wgpu" | "wgsl" | "webgpu" => BackendChoice::Path(PathKind::Wgsl),
             "burn-ndarray" | "ndarray" => BackendChoice::Path(PathKind::BurnNdarray),
             "burn-wgpu" => BackendChoice::Path(PathKind::BurnWgpu),
             other => {

@@ -14,10 +14,32 @@ use std::collections::HashMap;
 use std::path::Path;
 pub use tensors::{OutTensor, TensorFile};
 
+/// The policy kind stored in an open file (`nina.kind`); an unknown kind is an error naming it.
+pub fn policy_kind(f: &TensorFile) -> Result<crate::policy::PolicyKind> {
+    use crate::policy::PolicyKind;
+    match f.metadata().get(meta::KIND).map(String::as_str) {
+        None | Some("nina") => Ok(PolicyKind::Nina),
+        Some("flower") => Ok(PolicyKind::Flower),
+        Some("mse") => Ok(PolicyKind::Mse),
+        Some(other) => Err(NinaError::Model {
+            file: f.label().to_string(),
+            reason: format!(
+                "unknown policy kind `{other}` in `{}` (expected nina, flower or mse)",
+                meta::KIND
+            ),
+        }),
+    }
+}
+
 /// Loads a model from a file. The config comes from, in order: `config` (an explicit config.json),
 /// the file's own `nina.config` metadata, or a `config.json` beside the file.
 pub fn load_model(path: &Path, config: Option<&Path>) -> Result<NinaModel> {
     let f = TensorFile::open(path)?;
+    model_from_path(path, &f, config)
+}
+
+/// `load_model` for a file already opened from `path`.
+pub fn model_from_path(path: &Path, f: &TensorFile, config: Option<&Path>) -> Result<NinaModel> {
     let explicit = match config {
         Some(p) => Some(read_config(p)?),
         None => None,
@@ -25,7 +47,7 @@ pub fn load_model(path: &Path, config: Option<&Path>) -> Result<NinaModel> {
     if explicit.is_none() && !f.metadata().contains_key(meta::CONFIG) {
         let beside = path.with_file_name("config.json");
         if beside.exists() {
-            return model_from_file(&f, Some(read_config(&beside)?));
+            return model_from_file(f, Some(read_config(&beside)?));
         }
         return Err(NinaError::Model {
             file: f.label().to_string(),
@@ -35,7 +57,7 @@ pub fn load_model(path: &Path, config: Option<&Path>) -> Result<NinaModel> {
             ),
         });
     }
-    model_from_file(&f, explicit)
+    model_from_file(f, explicit)
 }
 
 /// Loads a model from bytes (the browser's path); the config must be embedded unless given.

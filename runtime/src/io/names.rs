@@ -47,5 +47,7 @@ pub mod meta {
     pub const ENCODER: &str = "nina.encoder";
     pub const MODEL_CARD: &str = "nina.model_card";
     pub const SOURCE: &str = "nina.source";
+    /// The policy kind: absent or `nina` for NinA flows, `flower` or `mse` for nina-train's baselines.
+    pub const KIND: &str = "nina.kind";
     pub const FORMAT_VERSION: &str = "1";
 }

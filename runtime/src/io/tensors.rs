@@ -282,7 +282,7 @@ pub fn serialize(
 
 /// Writes bytes to a file, naming the path on failure.
 pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    std::fs::write(path, bytes).map_err(|source| NinaError::Io {
+    std::fs::write(path, bytes).map_err(|source| NinaError::Write {
         path: path.to_path_buf(),
         source,
     })

@@ -415,7 +415,53 @@ impl CpuExec {
     }
 }
 
-fn default_threads() -> usize {
+impl CpuExec {
+    /// Runs one row step by step (portable kernels, one thread) and says where a value first stopped
+    /// being finite: the conditioning, or flow step k of K. For error messages about a non-finite
+    /// result; `None` when the row stays finite here.
+    pub fn trace_nonfinite(&self, h: &[f32], row: &[f32], inverse: bool) -> Option<String> {
+        let plan = &self.plan;
+        let (f, n) = (plan.cfg.flat_dim(), plan.ctx_len);
+        let (mut c, mut ctx) = (Vec::new(), Vec::new());
+        plan.context::<false>(h, &mut c, &mut ctx, None);
+        if ctx[..plan.nctx].iter().any(|v| !v.is_finite()) {
+            return Some("the conditioning (cond_proj(h) and each step's context term)".into());
+        }
+        let mut x = row.to_vec();
+        let mut ld = vec![0.0f64; 1];
+        let mut sc = Scratch::default();
+        let k_all = match &plan.steps {
+            Steps::Mlp(s) => s.len(),
+            Steps::Trans(s) => s.len(),
+        };
+        let order: Vec<usize> = if inverse {
+            (0..k_all).rev().collect()
+        } else {
+            (0..k_all).collect()
+        };
+        for k in order {
+            let cx = &ctx[k * n..(k + 1) * n];
+            match (&plan.steps, inverse) {
+                (Steps::Mlp(s), true) => s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc),
+                (Steps::Mlp(s), false) => s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc),
+                (Steps::Trans(s), true) => {
+                    s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None)
+                }
+                (Steps::Trans(s), false) => {
+                    s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None)
+                }
+            }
+            if x[..f].iter().any(|v| !v.is_finite()) || !ld[0].is_finite() {
+                return Some(format!("flow step {k} of {k_all} (0-based; sampling runs them from {} down to 0)", k_all - 1));
+            }
+        }
+        None
+    }
+}
+
+/// Worker threads the CPU path uses by default: the available cores (`NINA_CPU_THREADS` overrides;
+/// 1 on wasm32).
+pub fn default_threads() -> usize {
     #[cfg(target_arch = "wasm32")]
     {
         1

@@ -540,6 +540,51 @@ async fn read(gpu: &Gpu, buf: &wgpu::Buffer, bytes: u64) -> Result<Vec<f32>> {
     Ok(out)
 }
 
+/// In the browser the device cannot be blocked on: the policy layer awaits `inverse_async` and
+/// `forward_async`; the blocking calls refuse.
+#[cfg(target_arch = "wasm32")]
+impl super::Executor for WgslExec {
+    fn info(&self) -> &BackendInfo {
+        &self.info
+    }
+
+    fn config(&self) -> &FlowConfig {
+        &self.cfg
+    }
+
+    fn inverse(&mut self, _: &[f32], _: usize, _: &[f32], _: usize) -> Result<InverseOut> {
+        Err(NinaError::backend("wgsl", "the browser cannot block on the GPU: await the async call"))
+    }
+
+    fn forward(&mut self, _: &[f32], _: usize, _: &[f32], _: usize) -> Result<ForwardOut> {
+        Err(NinaError::backend("wgsl", "the browser cannot block on the GPU: await the async call"))
+    }
+
+    fn stats(&self) -> ExecStats {
+        self.stats
+    }
+
+    fn inverse_async<'a>(
+        &'a mut self,
+        h: &'a [f32],
+        n_obs: usize,
+        z: &'a [f32],
+        n_samples: usize,
+    ) -> super::LocalFuture<'a, Result<InverseOut>> {
+        Box::pin(WgslExec::inverse_async(self, h, n_obs, z, n_samples))
+    }
+
+    fn forward_async<'a>(
+        &'a mut self,
+        h: &'a [f32],
+        n_obs: usize,
+        x: &'a [f32],
+        n_samples: usize,
+    ) -> super::LocalFuture<'a, Result<ForwardOut>> {
+        Box::pin(WgslExec::forward_async(self, h, n_obs, x, n_samples))
+    }
+}
+
 #[cfg(not(target_arch = "wasm32"))]
 impl super::Executor for WgslExec {
     fn info(&self) -> &BackendInfo {
@@ -572,5 +617,25 @@ impl super::Executor for WgslExec {
 
     fn stats(&self) -> ExecStats {
         self.stats
+    }
+
+    fn inverse_async<'a>(
+        &'a mut self,
+        h: &'a [f32],
+        n_obs: usize,
+        z: &'a [f32],
+        n_samples: usize,
+    ) -> super::LocalFuture<'a, Result<InverseOut>> {
+        Box::pin(WgslExec::inverse_async(self, h, n_obs, z, n_samples))
+    }
+
+    fn forward_async<'a>(
+        &'a mut self,
+        h: &'a [f32],
+        n_obs: usize,
+        x: &'a [f32],
+        n_samples: usize,
+    ) -> super::LocalFuture<'a, Result<ForwardOut>> {
+        Box::pin(WgslExec::forward_async(self, h, n_obs, x, n_samples))
     }
 }
