@@ -64,6 +64,22 @@ pub struct FlowConfig {
     pub cond_dim: usize,
 }
 
+/// Upper bounds on every size field, far above any real model (the paper's NinA-Transformer: K 18,
+/// h 256, N 3, 16 heads, T 10, D 7, vlm 1024, cond 256); docs/formats.md lists them.
+pub const BOUNDS: &[(&str, usize)] = &[
+    ("n_layers", 1024),
+    ("affine_dim", 16384),
+    ("block_depth", 64),
+    ("n_heads", 1024),
+    ("act_window_size", 4096),
+    ("action_dim", 4096),
+    ("vlm_dim", 65536),
+    ("cond_dim", 65536),
+];
+
+/// Bound on F = T x D (the PLU matrices are F x F).
+pub const MAX_FLAT_DIM: usize = 4096;
+
 /// The raw JSON form: the reference's `config.json` (extra keys such as `batch`, `seed`, `params` are
 /// ignored) or our own `nina.config` metadata.
 #[derive(Deserialize)]
@@ -147,8 +163,28 @@ impl FlowConfig {
         serde_json::to_string(self).expect("FlowConfig serialises")
     }
 
-    /// Rejects shapes the reference cannot express (odd halves, heads that do not divide the width).
+    /// Rejects shapes the reference cannot express (odd halves, heads that do not divide the width)
+    /// and sizes past [`BOUNDS`] (a file's metadata is checked before any of it sizes an
+    /// allocation or a loop).
     pub fn validate(&self) -> Result<()> {
+        for (field, max) in BOUNDS {
+            let v = self.field(field);
+            if v > *max {
+                return Err(NinaError::config(
+                    *field,
+                    format!("{v} is past the bound of {max} (docs/formats.md: every real model is far inside it)"),
+                ));
+            }
+        }
+        if self.flat_dim() > MAX_FLAT_DIM {
+            return Err(NinaError::config(
+                "action_dim",
+                format!(
+                    "act_window_size x action_dim = {} is past the bound of {MAX_FLAT_DIM} (the PLU layers are F x F)",
+                    self.flat_dim()
+                ),
+            ));
+        }
         let positive = [
             ("n_layers", self.n_layers),
             ("affine_dim", self.affine_dim),
@@ -203,7 +239,21 @@ impl FlowConfig {
 
     /// F = T * D, the length of the flattened chunk (and of the PLU layers).
     pub fn flat_dim(&self) -> usize {
-        self.act_window_size * self.action_dim
+        self.act_window_size.saturating_mul(self.action_dim)
+    }
+
+    fn field(&self, name: &str) -> usize {
+        match name {
+            "n_layers" => self.n_layers,
+            "affine_dim" => self.affine_dim,
+            "block_depth" => self.block_depth,
+            "n_heads" => self.n_heads,
+            "act_window_size" => self.act_window_size,
+            "action_dim" => self.action_dim,
+            "vlm_dim" => self.vlm_dim,
+            "cond_dim" => self.cond_dim,
+            _ => 0,
+        }
     }
 
     /// Length of the stored permutations: F for the MLP, T (tokens) for the Transformer.
@@ -305,5 +355,30 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("even"), "{e}");
+    }
+
+    #[test]
+    fn absurd_sizes_are_refused_before_use() {
+        for (field, v) in [
+            ("n_layers", "1000000000000"),
+            ("n_layers", "4611686018427387904"),
+            ("block_depth", "1000000000000"),
+            ("affine_dim", "1000000000000"),
+            ("vlm_dim", "18446744073709551615"),
+        ] {
+            let mut j: serde_json::Value = serde_json::from_str(
+                r#"{"backbone":"trans","n_layers":2,"affine_dim":32,"n_heads":4,"block_depth":1}"#,
+            )
+            .unwrap();
+            j[field] = serde_json::from_str(v).unwrap();
+            let e = FlowConfig::from_json(&j.to_string()).unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("bound"), "{field}={v}: {e}");
+        }
+        let e = FlowConfig::from_json(
+            r#"{"backbone":"mlp","n_layers":2,"affine_dim":8,"act_window_size":4096,"action_dim":4096}"#,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("F x F"), "{e}");
     }
 }

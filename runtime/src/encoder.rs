@@ -44,6 +44,26 @@ impl EncoderConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
+        let bounds = [
+            ("encoder.state_dim", self.state_dim, 65536),
+            ("encoder.num_tasks", self.num_tasks, 1 << 20),
+            ("encoder.task_dim", self.task_dim, 65536),
+            ("encoder.hidden", self.hidden.len(), 64),
+        ];
+        for (field, v, max) in bounds {
+            if v > max {
+                return Err(NinaError::config(
+                    field,
+                    format!("{v} is past the bound of {max} (docs/formats.md)"),
+                ));
+            }
+        }
+        if let Some(w) = self.hidden.iter().find(|&&w| w == 0 || w > 65536) {
+            return Err(NinaError::config(
+                "encoder.hidden",
+                format!("a hidden width of {w} is outside 1..=65536 (docs/formats.md)"),
+            ));
+        }
         if self.state_dim == 0 {
             return Err(NinaError::config("encoder.state_dim", "must be positive"));
         }

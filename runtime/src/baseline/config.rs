@@ -80,6 +80,31 @@ impl FlowerConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
+        // Bounds far above the paper's presets (width 1024, 18 blocks, 16 heads, 4 steps, RoPE 100),
+        // checked before any of them sizes a table, a loop or an allocation (docs/formats.md).
+        let bounds = [
+            ("dit_dim", self.dit_dim, 16384),
+            ("n_layers", self.n_layers, 256),
+            ("n_heads", self.n_heads, 1024),
+            ("act_window_size", self.act_window_size, 4096),
+            ("action_dim", self.action_dim, 4096),
+            ("vlm_dim", self.vlm_dim, 65536),
+            ("mlp_hidden", self.mlp_hidden, 262144),
+            ("rope_max_len", self.rope_max_len, 8192),
+            ("num_sampling_steps", self.num_sampling_steps, 1000),
+            ("context_len", self.context_len, 65536),
+        ];
+        for (field, v, max) in bounds {
+            if v > max {
+                return Err(NinaError::config(
+                    field,
+                    format!("{v} is past the bound of {max} (docs/formats.md: FLOWER's presets are far inside it)"),
+                ));
+            }
+        }
+        if !(self.rope_theta.is_finite() && self.rope_theta > 0.0) {
+            return Err(NinaError::config("rope_theta", format!("must be positive and finite, got {}", self.rope_theta)));
+        }
         if self.dit_dim == 0 || self.n_heads == 0 || self.dit_dim % self.n_heads != 0 {
             return Err(NinaError::config(
                 "n_heads",

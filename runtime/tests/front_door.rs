@@ -1,0 +1,91 @@
+//! The policy layer is the only way in: no front end (the CLI and server in native/, the browser
+//! binding in web/, the Python package in python/) calls an executor, draws noise, checks inputs or
+//! clamps actions itself. Those rules live once, in runtime/src/policy; a front end that reaches past
+//! it fails here, naming the file and line.
+
+use std::path::{Path, PathBuf};
+
+/// What only the policy layer may use: executors and their calls, the noise generator, the raw input
+/// checks, the clamp, executor construction, the encoder called directly.
+const FORBIDDEN: &[(&str, &str)] = &[
+    ("Executor", "the executor trait"),
+    ("CpuExec", "the CPU executor"),
+    ("WgslExec", "the fused-kernel executor"),
+    ("BurnExec", "the burn executor"),
+    ("select::build", "executor construction"),
+    (".inverse(", "an executor call"),
+    (".forward(", "an executor call"),
+    ("inverse_async", "an executor call"),
+    ("forward_async", "an executor call"),
+    ("gaussian_noise", "the noise rule"),
+    ("seeded_noise", "the noise rule"),
+    ("check_io", "the input checks"),
+    ("check_finite", "the input checks"),
+    ("clamp(-1.0, 1.0)", "the final clamp"),
+    (".encode(", "the observation encoder (the policy's encoder rule runs it)"),
+];
+
+fn front_ends() -> Vec<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    ["native/src", "web/src", "python/src"]
+        .iter()
+        .map(|d| root.join(d))
+        .filter(|d| d.is_dir())
+        .collect()
+}
+
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            rust_files(&p, out);
+        } else if p.extension().is_some_and(|x| x == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+#[test]
+fn front_ends_go_through_the_policy_layer() {
+    let dirs = front_ends();
+    assert!(
+        dirs.len() >= 2,
+        "expected at least native/src and web/src, found {dirs:?}"
+    );
+    let mut files = Vec::new();
+    for d in &dirs {
+        rust_files(d, &mut files);
+    }
+    assert!(files.len() >= 10, "too few front-end files: {files:?}");
+    let mut found = Vec::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            for (pat, what) in FORBIDDEN {
+                if code.contains(pat) {
+                    found.push(format!(
+                        "{}:{}: `{pat}` ({what}): {}",
+                        f.display(),
+                        i + 1,
+                        line.trim()
+                    ));
+                }
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "front ends must go through nina_runtime::policy:\n{}",
+        found.join("\n")
+    );
+}
+
+/// The guard itself finds what it looks for (so a renamed directory cannot make it pass vacuously).
+#[test]
+fn the_guard_sees_a_violation() {
+    let line = "    let out = exec.inverse(&h, 1, &z, n)?;";
+    assert!(FORBIDDEN
+        .iter()
+        .any(|(p, _)| line.split("//").next().unwrap().contains(p)));
+}
