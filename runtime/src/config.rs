@@ -371,7 +371,9 @@ mod tests {
             )
             .unwrap();
             j[field] = serde_json::from_str(v).unwrap();
-            let e = FlowConfig::from_json(&j.to_string()).unwrap_err().to_string();
+            let e = FlowConfig::from_json(&j.to_string())
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(field) && e.contains("bound"), "{field}={v}: {e}");
         }
         let e = FlowConfig::from_json(

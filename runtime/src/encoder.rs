@@ -5,7 +5,9 @@
 //! described by the `nina.encoder` metadata (below).
 
 use crate::error::{NinaError, Result};
+use crate::io::names;
 use crate::io::tensors::{OutTensor, TensorFile};
+use crate::model::walk::{join, Counter, Init, Initializer, Loader, Saver, Walker};
 use crate::model::Linear;
 use serde::{Deserialize, Serialize};
 
@@ -29,7 +31,7 @@ pub struct ObsEncoder {
     pub layers: Vec<Linear>,
 }
 
-pub const PREFIX: &str = "encoder";
+pub const PREFIX: &str = names::ENCODER;
 
 impl EncoderConfig {
     /// Widths of each Linear layer as (in, out), ending at `out_dim`.
@@ -87,69 +89,71 @@ impl EncoderConfig {
 }
 
 impl ObsEncoder {
+    /// The encoder's shape, its values to be filled by a walk.
+    pub fn new(config: EncoderConfig, out_dim: usize) -> Result<Self> {
+        config.validate()?;
+        let layers = config
+            .layer_dims(out_dim)
+            .iter()
+            .map(|&(inp, out)| Linear::new(out, inp, true))
+            .collect();
+        Ok(ObsEncoder {
+            task_embedding: (config.num_tasks > 0).then(Vec::new),
+            config,
+            layers,
+        })
+    }
+
+    /// This encoder's shape without its values (for counting).
+    pub fn skeleton(&self) -> Self {
+        let out = self.layers.last().map_or(0, |l| l.out_dim);
+        ObsEncoder::new(self.config.clone(), out).unwrap_or_else(|_| self.clone())
+    }
+
+    /// `encoder.task_embedding.weight` (N(0, 1), as `nn.Embedding`), then `encoder.net.{2i}`.
+    pub fn walk(&mut self, w: &mut dyn Walker) -> Result<()> {
+        let c = &self.config;
+        if let Some(e) = &mut self.task_embedding {
+            w.floats(
+                &join(PREFIX, names::TASK_EMBEDDING),
+                &[c.num_tasks, c.task_dim],
+                Init::Normal,
+                e,
+            )?;
+        }
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            l.walk(w, &names::mlp_layer(PREFIX, 2 * i))?;
+        }
+        Ok(())
+    }
+
     /// PyTorch-style initialisation: N(0, 1) task embeddings, fan-in uniform Linear layers.
     pub fn random(config: EncoderConfig, out_dim: usize, seed: u64) -> Result<Self> {
         use rand::SeedableRng;
-        use rand_distr::{Distribution, StandardNormal};
-        config.validate()?;
+        let mut e = Self::new(config, out_dim)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let task_embedding = (config.num_tasks > 0).then(|| {
-            (0..config.num_tasks * config.task_dim)
-                .map(|_| StandardNormal.sample(&mut rng))
-                .collect()
-        });
-        let layers = config
-            .layer_dims(out_dim)
-            .iter()
-            .map(|&(inp, out)| Linear::random(&mut rng, out, inp, true))
-            .collect();
-        Ok(ObsEncoder {
-            config,
-            task_embedding,
-            layers,
-        })
+        e.walk(&mut Initializer { rng: &mut rng })?;
+        Ok(e)
     }
 
     pub fn load(f: &TensorFile, config: EncoderConfig, out_dim: usize) -> Result<Self> {
-        config.validate()?;
-        let task_embedding = if config.num_tasks > 0 {
-            Some(f.f32(
-                &format!("{PREFIX}.task_embedding.weight"),
-                &[config.num_tasks, config.task_dim],
-            )?)
-        } else {
-            None
-        };
-        let layers = config
-            .layer_dims(out_dim)
-            .iter()
-            .enumerate()
-            .map(|(i, &(inp, out))| {
-                Linear::load(f, &format!("{PREFIX}.net.{}", 2 * i), out, inp, true)
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(ObsEncoder {
-            config,
-            task_embedding,
-            layers,
-        })
+        let mut e = Self::new(config, out_dim)?;
+        e.walk(&mut Loader { file: f })?;
+        Ok(e)
     }
 
     pub fn push(&self, out: &mut Vec<(String, OutTensor)>) {
-        if let Some(e) = &self.task_embedding {
-            out.push((
-                format!("{PREFIX}.task_embedding.weight"),
-                OutTensor::f32(&[self.config.num_tasks, self.config.task_dim], e),
-            ));
-        }
-        for (i, l) in self.layers.iter().enumerate() {
-            l.push(&format!("{PREFIX}.net.{}", 2 * i), out);
-        }
+        let mut saver = Saver::default();
+        self.clone()
+            .walk(&mut saver)
+            .expect("recording tensors cannot fail");
+        out.extend(saver.out);
     }
 
     pub fn n_params(&self) -> usize {
-        self.task_embedding.as_ref().map_or(0, Vec::len)
-            + self.layers.iter().map(Linear::n_params).sum::<usize>()
+        let mut c = Counter::default();
+        let _ = self.skeleton().walk(&mut c);
+        c.all
     }
 
     /// The network input for one observation: normalised state, then the task embedding.

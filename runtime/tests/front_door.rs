@@ -22,7 +22,10 @@ const FORBIDDEN: &[(&str, &str)] = &[
     ("check_io", "the input checks"),
     ("check_finite", "the input checks"),
     ("clamp(-1.0, 1.0)", "the final clamp"),
-    (".encode(", "the observation encoder (the policy's encoder rule runs it)"),
+    (
+        ".encode(",
+        "the observation encoder (the policy's encoder rule runs it)",
+    ),
 ];
 
 fn front_ends() -> Vec<PathBuf> {

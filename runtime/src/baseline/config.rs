@@ -103,7 +103,10 @@ impl FlowerConfig {
             }
         }
         if !(self.rope_theta.is_finite() && self.rope_theta > 0.0) {
-            return Err(NinaError::config("rope_theta", format!("must be positive and finite, got {}", self.rope_theta)));
+            return Err(NinaError::config(
+                "rope_theta",
+                format!("must be positive and finite, got {}", self.rope_theta),
+            ));
         }
         if self.dit_dim == 0 || self.n_heads == 0 || self.dit_dim % self.n_heads != 0 {
             return Err(NinaError::config(

@@ -117,24 +117,6 @@ impl ContextPack {
         };
         (cfg.vlm_dim, cfg.cond_dim, per_step * cfg.n_layers)
     }
-
-    /// The context of one observation into `out` [NCTX]; `c_buf` is scratch of C values.
-    pub fn apply(&self, h: &[f32], c_buf: &mut Vec<f32>, out: &mut [f32]) {
-        let (v, c, n) = (self.v, self.c, self.nctx);
-        c_buf.clear();
-        c_buf.extend_from_slice(&self.wp[v * c..v * c + c]);
-        for (i, &hi) in h.iter().enumerate().take(v) {
-            for (cv, wv) in c_buf.iter_mut().zip(&self.wp[i * c..(i + 1) * c]) {
-                *cv += hi * wv;
-            }
-        }
-        out[..n].copy_from_slice(&self.m[c * n..c * n + n]);
-        for (i, &ci) in c_buf.iter().enumerate() {
-            for (ov, mv) in out[..n].iter_mut().zip(&self.m[i * n..(i + 1) * n]) {
-                *ov += ci * mv;
-            }
-        }
-    }
 }
 
 /// Offsets (in f32) of one NinA-MLP coupling block for `mlp_flow.wgsl`; every matrix is [in][out].

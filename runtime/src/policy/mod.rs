@@ -18,10 +18,10 @@ pub mod request;
 pub mod rules;
 
 pub use limits::Limits;
+pub use load::{LoadOptions, PolicyInfo};
 /// The noise rule's generator, for the training crate's evaluation and for tests that reproduce a
 /// request's noise; front ends draw noise through `Rules::prepare`.
 pub use noise::{gaussian_noise, seeded_noise};
-pub use load::{LoadOptions, PolicyInfo};
 pub use request::{InputNames, Noise, Observation, Request, Work};
 pub use rules::{Direction, Output, PolicyKind, Prepared, Raw, Returns, Rules};
 
@@ -386,7 +386,10 @@ impl Policy {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         Ok(self
             .rules
-            .prepare(req.with_noise(Noise::Seed(0)).with_log_prob(false), &mut rng)?
+            .prepare(
+                req.with_noise(Noise::Seed(0)).with_log_prob(false),
+                &mut rng,
+            )?
             .h
             .into_owned())
     }

@@ -181,7 +181,13 @@ impl Rules {
         let rows = self
             .limits
             .check(req.n_obs, req.n_samples, f, n.batch, n.samples)?;
-        let needs_density = !matches!(req.work, Work::Sample { log_prob: false, .. });
+        let needs_density = !matches!(
+            req.work,
+            Work::Sample {
+                log_prob: false,
+                ..
+            }
+        );
         if needs_density && !self.kind.has_density() {
             let name = match req.work {
                 Work::Sample { .. } => n.log_prob,
@@ -196,10 +202,24 @@ impl Rules {
             ));
         }
         // Check the given chunks before any encoder work.
-        let chunk_what = |s: &str| format!("{} observations x {} samples x {} x {}{s}", req.n_obs, req.n_samples, self.shape.act_window_size, self.shape.action_dim);
+        let chunk_what = |s: &str| {
+            format!(
+                "{} observations x {} samples x {} x {}{s}",
+                req.n_obs, req.n_samples, self.shape.act_window_size, self.shape.action_dim
+            )
+        };
         let chunks = |name: &str, x: &[f32]| -> Result<()> {
             expect_len(name, x.len(), rows, &chunk_what(""), f)?;
-            crate::error::check_finite(name, x, &[req.n_obs, req.n_samples, self.shape.act_window_size, self.shape.action_dim])
+            crate::error::check_finite(
+                name,
+                x,
+                &[
+                    req.n_obs,
+                    req.n_samples,
+                    self.shape.act_window_size,
+                    self.shape.action_dim,
+                ],
+            )
         };
         match &req.work {
             Work::Sample {
@@ -229,7 +249,12 @@ impl Rules {
                         use rand::SeedableRng;
                         let mut rng = ChaCha8Rng::seed_from_u64(s);
                         (
-                            Cow::Owned(noise::draw(&mut rng, rows * f, temperature, n.temperature)?),
+                            Cow::Owned(noise::draw(
+                                &mut rng,
+                                rows * f,
+                                temperature,
+                                n.temperature,
+                            )?),
                             false,
                         )
                     }
@@ -238,14 +263,31 @@ impl Rules {
                         false,
                     ),
                 };
-                (Direction::Inverse, z, Returns::Actions, clamp, log_prob, given)
+                (
+                    Direction::Inverse,
+                    z,
+                    Returns::Actions,
+                    clamp,
+                    log_prob,
+                    given,
+                )
             }
-            Work::LogProb { actions } => {
-                (Direction::Forward, actions, Returns::LogProb, false, true, false)
-            }
-            Work::Latent { actions } => {
-                (Direction::Forward, actions, Returns::Latent, false, true, false)
-            }
+            Work::LogProb { actions } => (
+                Direction::Forward,
+                actions,
+                Returns::LogProb,
+                false,
+                true,
+                false,
+            ),
+            Work::Latent { actions } => (
+                Direction::Forward,
+                actions,
+                Returns::Latent,
+                false,
+                true,
+                false,
+            ),
         };
         Ok(Prepared {
             h,
@@ -289,9 +331,10 @@ impl Rules {
                 self.encode(enc, &states, &tasks, n_obs, n).map(Cow::Owned)
             }
             Observation::Either { values, tasks } => {
-                let fits_state = self.encoder.as_ref().is_some_and(|e| {
-                    len_of(n_obs, e.config.state_dim) == Some(values.len())
-                });
+                let fits_state = self
+                    .encoder
+                    .as_ref()
+                    .is_some_and(|e| len_of(n_obs, e.config.state_dim) == Some(values.len()));
                 if let (true, Some(enc)) = (fits_state, &self.encoder) {
                     return self.encode(enc, &values, &tasks, n_obs, n).map(Cow::Owned);
                 }
@@ -299,7 +342,11 @@ impl Rules {
                     crate::error::check_finite(n.h, &values, &[n_obs, v])?;
                     return Ok(values);
                 }
-                let per = if n_obs == 1 { String::new() } else { format!(" per observation, {n_obs} observations") };
+                let per = if n_obs == 1 {
+                    String::new()
+                } else {
+                    format!(" per observation, {n_obs} observations")
+                };
                 Err(NinaError::input(
                     n.obs,
                     match &self.encoder {
@@ -339,7 +386,11 @@ impl Rules {
             let known = if enc.config.num_tasks == 0 {
                 "the model is single-task: use 0".to_string()
             } else {
-                format!("the model knows {} tasks: 0..{}", enc.config.num_tasks, enc.config.num_tasks - 1)
+                format!(
+                    "the model knows {} tasks: 0..{}",
+                    enc.config.num_tasks,
+                    enc.config.num_tasks - 1
+                )
             };
             return Err(NinaError::input(
                 n.task,
@@ -397,15 +448,26 @@ impl Rules {
 
     /// The error for a non-finite output; `step` names the flow step where it first appeared when
     /// the caller could trace it.
-    pub fn nonfinite_error(&self, p: &Prepared<'_>, nf: &NonFinite, step: Option<String>) -> NinaError {
+    pub fn nonfinite_error(
+        &self,
+        p: &Prepared<'_>,
+        nf: &NonFinite,
+        step: Option<String>,
+    ) -> NinaError {
         let at = nf
             .at
             .map(|(t, d)| format!(" at t={t}, d={d}"))
             .unwrap_or_default();
         let why = if p.given_noise {
-            format!("the given noise `{}` is so large that the flow overflows f32", p.names.noise)
+            format!(
+                "the given noise `{}` is so large that the flow overflows f32",
+                p.names.noise
+            )
         } else if p.direction == Direction::Forward {
-            format!("the chunks `{}` drive the model's layers past the range of f32", p.names.actions)
+            format!(
+                "the chunks `{}` drive the model's layers past the range of f32",
+                p.names.actions
+            )
         } else {
             "the model's weights overflow f32 on this input".to_string()
         };

@@ -452,7 +452,10 @@ impl CpuExec {
                 }
             }
             if x[..f].iter().any(|v| !v.is_finite()) || !ld[0].is_finite() {
-                return Some(format!("flow step {k} of {k_all} (0-based; sampling runs them from {} down to 0)", k_all - 1));
+                return Some(format!(
+                    "flow step {k} of {k_all} (0-based; sampling runs them from {} down to 0)",
+                    k_all - 1
+                ));
             }
         }
         None

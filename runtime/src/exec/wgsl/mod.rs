@@ -553,11 +553,17 @@ impl super::Executor for WgslExec {
     }
 
     fn inverse(&mut self, _: &[f32], _: usize, _: &[f32], _: usize) -> Result<InverseOut> {
-        Err(NinaError::backend("wgsl", "the browser cannot block on the GPU: await the async call"))
+        Err(NinaError::backend(
+            "wgsl",
+            "the browser cannot block on the GPU: await the async call",
+        ))
     }
 
     fn forward(&mut self, _: &[f32], _: usize, _: &[f32], _: usize) -> Result<ForwardOut> {
-        Err(NinaError::backend("wgsl", "the browser cannot block on the GPU: await the async call"))
+        Err(NinaError::backend(
+            "wgsl",
+            "the browser cannot block on the GPU: await the async call",
+        ))
     }
 
     fn stats(&self) -> ExecStats {

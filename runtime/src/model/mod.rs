@@ -1,0 +1,151 @@
+//! `NinaModel`: the weights of one NinA head as plain f32 arrays, laid out exactly as the reference
+//! stores them (PyTorch `[out, in]` Linear weights, row-major). Every execution path (burn modules,
+//! the CPU fast path, the WGSL kernels) is built from this one struct, and every file format reads
+//! into and writes out of it through the one walk of `walk.rs`.
+//!
+//! - `layers.rs`: Linear, LayerNorm, MultiheadAttention;
+//! - `flow.rs`: the couplings (MLP and Transformer conditioners), PLU, the flow step;
+//! - `walk.rs`: the traversal and its four uses (load, random init, save, count).
+
+pub mod flow;
+pub mod layers;
+pub mod walk;
+
+pub use flow::{Coupling, FlowStep, MlpCoupling, MlpNet, Plu, SubBlock, TransCoupling, TransHead};
+pub use layers::{LayerNorm, Linear, Mha, LN_EPS};
+
+use crate::config::FlowConfig;
+use crate::encoder::ObsEncoder;
+use crate::error::Result;
+use crate::io::names;
+use crate::io::tensors::{OutTensor, TensorFile};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use walk::{Counter, Initializer, Loader, Saver, Walker};
+
+/// Where a loaded model came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModelFormat {
+    /// Our own self-describing file (config in `__metadata__`).
+    Nina,
+    /// A reference state_dict with the config given separately.
+    Reference,
+    /// Constructed in memory (seeded random weights or training).
+    InMemory,
+}
+
+impl ModelFormat {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ModelFormat::Nina => "nina/1",
+            ModelFormat::Reference => "reference state_dict + config.json",
+            ModelFormat::InMemory => "in memory",
+        }
+    }
+}
+
+/// Everything in a model file besides the flow weights.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelMeta {
+    pub format: ModelFormat,
+    pub action_stats: Option<serde_json::Value>,
+    pub model_card: Option<serde_json::Value>,
+    pub source: Option<String>,
+    /// Tensors in the file that no part of the model reads (e.g. `vlm.*` of a full checkpoint).
+    pub unused_tensors: Vec<String>,
+    pub tensor_count: usize,
+}
+
+impl Default for ModelMeta {
+    fn default() -> Self {
+        ModelMeta {
+            format: ModelFormat::InMemory,
+            action_stats: None,
+            model_card: None,
+            source: None,
+            unused_tensors: Vec::new(),
+            tensor_count: 0,
+        }
+    }
+}
+
+/// A complete NinA head: `cond_proj` and the RealNVP steps (and, for our own trained models, the
+/// observation encoder in front of them).
+#[derive(Clone, Debug, PartialEq)]
+pub struct NinaModel {
+    pub config: FlowConfig,
+    pub cond_proj: Linear,
+    pub steps: Vec<FlowStep>,
+    pub encoder: Option<ObsEncoder>,
+    pub meta: ModelMeta,
+}
+
+impl NinaModel {
+    /// The model's shape from its config, every value still to be filled by a walk. The config is
+    /// validated (its sizes bounded) first.
+    pub fn skeleton(config: FlowConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(NinaModel {
+            cond_proj: Linear::new(config.cond_dim, config.vlm_dim, true),
+            steps: (0..config.n_layers)
+                .map(|_| FlowStep::new(&config))
+                .collect(),
+            config,
+            encoder: None,
+            meta: ModelMeta::default(),
+        })
+    }
+
+    /// The one walk: `cond_proj`, every flow step in order, then the encoder.
+    pub fn walk(&mut self, w: &mut dyn Walker) -> Result<()> {
+        self.cond_proj.walk(w, names::COND_PROJ)?;
+        for (k, st) in self.steps.iter_mut().enumerate() {
+            st.walk(w, &self.config, k)?;
+        }
+        if let Some(e) = &mut self.encoder {
+            e.walk(w)?;
+        }
+        Ok(())
+    }
+
+    /// Reads the head from a file holding the reference's state_dict names, given its config.
+    pub fn from_tensors(f: &TensorFile, config: FlowConfig) -> Result<Self> {
+        let mut m = Self::skeleton(config)?;
+        m.walk(&mut Loader { file: f })?;
+        m.meta = ModelMeta {
+            format: ModelFormat::Reference,
+            tensor_count: f.names().len(),
+            ..ModelMeta::default()
+        };
+        Ok(m)
+    }
+
+    /// Seeded random weights with the reference's initialisation (PyTorch defaults, orthogonal PLU,
+    /// random permutations): for benchmarks at the paper's sizes and as the training start point.
+    pub fn random(config: FlowConfig, seed: u64) -> Result<Self> {
+        let mut m = Self::skeleton(config)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        m.walk(&mut Initializer { rng: &mut rng })?;
+        Ok(m)
+    }
+
+    /// Every tensor under the reference's names (the encoder's under `encoder.*`).
+    pub fn tensors(&self) -> Vec<(String, OutTensor)> {
+        let mut saver = Saver::default();
+        self.clone()
+            .walk(&mut saver)
+            .expect("recording tensors cannot fail");
+        saver.out
+    }
+
+    /// Parameter counts: (all float parameters incl. the frozen P/P_inv, trainable ones), from the
+    /// shapes alone.
+    pub fn param_counts(&self) -> (usize, usize) {
+        let mut c = Counter::default();
+        if let Ok(mut shape) = Self::skeleton(self.config.clone()) {
+            shape.encoder = self.encoder.as_ref().map(|e| e.skeleton());
+            let _ = shape.walk(&mut c);
+        }
+        (c.all, c.all - c.frozen)
+    }
+}
