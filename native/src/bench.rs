@@ -14,10 +14,10 @@ use nina_runtime::exec::select::BackendChoice;
 use nina_runtime::exec::PathKind;
 use nina_runtime::policy::{Noise, Policy, Request};
 use nina_runtime::{FlowConfig, NinaModel};
-use std::sync::Arc;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 #[derive(clap::Args)]
@@ -393,8 +393,18 @@ fn lean_filter(a: &mut Args) {
     if cfg!(feature = "burn") {
         return;
     }
-    let burn_paths: Vec<String> = a.paths.iter().filter(|p| p.starts_with("burn") || p.as_str() == "ndarray").cloned().collect();
-    let flower: Vec<String> = a.models.iter().filter(|m| m.starts_with("flower")).cloned().collect();
+    let burn_paths: Vec<String> = a
+        .paths
+        .iter()
+        .filter(|p| p.starts_with("burn") || p.as_str() == "ndarray")
+        .cloned()
+        .collect();
+    let flower: Vec<String> = a
+        .models
+        .iter()
+        .filter(|m| m.starts_with("flower"))
+        .cloned()
+        .collect();
     if !burn_paths.is_empty() || !flower.is_empty() {
         eprintln!(
             "note: this nina was built without burn, so the op-by-op rows ({}) and the diffusion rows ({}) are not run, and each path is checked against the CPU path; `cargo build --release -p nina-cli --features burn` builds the nina that runs them",
@@ -438,8 +448,7 @@ pub fn run(mut a: Args) -> Result<()> {
             bar.set_message(format!(
                 "{mname} batch {batch}: reference output ({REFERENCE})"
             ));
-            let mut reference =
-                subject.runner(REFERENCE, None, obs.clone(), z.clone(), batch)?;
+            let mut reference = subject.runner(REFERENCE, None, obs.clone(), z.clone(), batch)?;
             let x_ref = reference.call()?;
             drop(reference);
             let scale = x_ref.iter().fold(1.0f32, |m, v| m.max(v.abs())) as f64;

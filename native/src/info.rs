@@ -172,7 +172,7 @@ fn card_summary(card: Option<&Value>) {
             }
             outln!("data        {line}");
             if let Some(l) = s(d, "license") {
-                outln!("licence     {l}");
+                outln!("licence     {}", clip(&l, 120));
             }
         }
         _ => {}
@@ -221,6 +221,15 @@ fn card_summary(card: Option<&Value>) {
         }
     }
     outln!("            (`nina info --json` prints the whole card: losses, per-task metrics)");
+}
+
+/// The first `n` characters, with an ellipsis when cut.
+fn clip(s: &str, n: usize) -> String {
+    if s.chars().count() <= n {
+        s.to_string()
+    } else {
+        format!("{}...", s.chars().take(n - 3).collect::<String>())
+    }
 }
 
 fn trim(x: f64) -> String {

@@ -41,7 +41,11 @@ pub fn policy(
         adapter: adapter.map(str::to_string),
         ..LoadOptions::default()
     };
-    let l = loaded(spec, config, opts.seed)?;
+    start(loaded(spec, config, opts.seed)?, backend, adapter)
+}
+
+/// A loaded model on `--backend`.
+pub fn start(l: Loaded, backend: BackendChoice, adapter: Option<&str>) -> Result<Policy> {
     Policy::from_loaded(l, backend, adapter)
         .with_context(|| format!("starting backend {backend}"))
         .map_err(hint)
@@ -50,7 +54,9 @@ pub fn policy(
 /// Adds how to get what a lean build lacks.
 fn hint(e: anyhow::Error) -> anyhow::Error {
     let text = format!("{e:#}");
-    if text.contains("without the cargo feature `burn`") || text.contains("not compiled into this build") {
+    if text.contains("without the cargo feature `burn`")
+        || text.contains("not compiled into this build")
+    {
         anyhow::anyhow!("{text}; build the nina that has it with `cargo build --release -p nina-cli --features burn`")
     } else {
         e

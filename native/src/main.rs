@@ -45,6 +45,8 @@ enum Cmd {
 }
 
 fn main() {
+    // Before any thread exists: silence Mesa's device-select layer on headless machines.
+    nina_runtime::exec::wgsl::gpu::quiet_headless_vulkan();
     let cli = Cli::parse();
     let result: Result<()> = match cli.cmd {
         Cmd::Info(a) => info::run(a),

@@ -4,7 +4,9 @@
 
 use crate::outln;
 use anyhow::{Context, Result};
-use nina_runtime::policy::{InputNames, Noise, Observation, Request, Work};
+use nina_runtime::policy::{InputNames, Limits, Noise, Observation, Request, Work};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -45,9 +47,10 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let backend = crate::load::backend(&a.backend)?;
-    let mut policy =
-        crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
-    let density = policy.kind().has_density();
+    let loaded = crate::load::loaded(&a.model, a.config.as_deref(), 0)?;
+    // The request is validated (and its noise drawn) before any device is started.
+    let rules = loaded.rules(Limits::default());
+    let density = rules.kind.has_density();
     let req = Request {
         obs: Observation::Either {
             values: a.obs.as_slice().into(),
@@ -63,7 +66,8 @@ pub fn run(a: Args) -> Result<()> {
         },
         names: InputNames::CLI,
     };
-    let prepared = policy.prepare(req)?;
+    let prepared = rules.prepare(req, &mut ChaCha8Rng::seed_from_u64(0))?;
+    let mut policy = crate::load::start(loaded, backend, a.adapter.as_deref())?;
     let out = policy.execute(&prepared).context("sampling")?;
     eprintln!("backend: {}", out.backend);
     let cfg = policy.config();

@@ -214,3 +214,227 @@ fn adapters_lists_the_cpu_path() {
         );
     }
 }
+
+fn models() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models")
+}
+
+/// The CLI never panics on input: every refusal is exit code 1 (usage errors: clap's 2) and one
+/// line on stderr naming the input as the user typed it.
+#[test]
+fn hostile_command_lines_get_one_line_naming_the_input() {
+    let lasa = models().join("lasa-mlp.safetensors");
+    let lasa = lasa.to_str().unwrap();
+    let mt10 = models().join("mt10-mlp.safetensors");
+    let mt10 = mt10.to_str().unwrap();
+    let mut huge_obs = vec!["0".to_string(); 39];
+    huge_obs[0] = "3e38".into();
+    let huge_obs = huge_obs.join(",");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec![
+                "sample",
+                "--model",
+                lasa,
+                "--obs",
+                "0.5,-0.3",
+                "--task",
+                "13",
+                "--n",
+                "4611686018427387904",
+            ],
+            "input `--n`",
+        ),
+        (
+            vec![
+                "sample",
+                "--model",
+                lasa,
+                "--obs",
+                "0.5,-0.3",
+                "--task",
+                "13",
+                "--temperature=-1",
+            ],
+            "input `--temperature`: must be finite and non-negative, got -1",
+        ),
+        (
+            vec![
+                "sample",
+                "--model",
+                lasa,
+                "--obs",
+                "0.5,-0.3",
+                "--task",
+                "13",
+                "--temperature",
+                "3e38",
+            ],
+            "input `--temperature`: 3e38 makes the base noise overflow",
+        ),
+        (
+            vec!["sample", "--model", mt10, "--obs", &huge_obs, "--task", "1"],
+            "input `--obs`: the observation encoder's output",
+        ),
+        (
+            vec!["sample", "--model", lasa, "--obs", "0.5", "--task", "13"],
+            "input `--obs`: expected the state (2 values) or h (64 values), got 1",
+        ),
+        (
+            vec![
+                "sample", "--model", lasa, "--obs", "0.5,-0.3", "--task", "30",
+            ],
+            "input `--task`: task id 30",
+        ),
+        (
+            vec![
+                "sample",
+                "--model",
+                lasa,
+                "--obs",
+                "0.5,-0.3",
+                "--backend",
+                "tpu",
+            ],
+            "unknown backend `tpu`",
+        ),
+    ];
+    for (args, want) in cases {
+        let out = Command::new(env!("CARGO_BIN_EXE_nina"))
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| !l.starts_with("backend:")).collect();
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert_eq!(lines.len(), 1, "{args:?}: one line, got {err}");
+        assert!(
+            lines[0].starts_with("error: ") && lines[0].contains(want),
+            "{args:?}: {err}"
+        );
+        assert!(out.stdout.is_empty(), "{args:?}: nothing on stdout");
+    }
+}
+
+/// A file whose `nina.kind` is unknown is refused by every command that opens a model, as `info`
+/// refuses it; a write that fails says "cannot write".
+#[test]
+fn unknown_kinds_and_failed_writes_are_named() {
+    let tmp = std::env::temp_dir().join(format!("nina-kind-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let bytes = std::fs::read(models().join("lasa-mlp.safetensors")).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut md = meta.metadata().clone().unwrap_or_default();
+    md.insert("nina.kind".into(), "lstm".into());
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let tensors: Vec<_> = st.iter().map(|(n, t)| (n.to_string(), t)).collect();
+    let odd = tmp.join("odd.safetensors");
+    std::fs::write(&odd, safetensors::serialize(tensors, Some(md)).unwrap()).unwrap();
+    let odd = odd.to_str().unwrap();
+    let fixture = fixtures().join("mlp-small");
+    let vectors = fixture.join("vectors.safetensors");
+    for args in [
+        vec!["info", odd],
+        vec!["sample", "--model", odd, "--obs", "0.5,-0.3"],
+        vec![
+            "infer",
+            "--model",
+            odd,
+            "--input",
+            vectors.to_str().unwrap(),
+            "--output",
+            "/tmp/x.safetensors",
+        ],
+    ] {
+        let (ok, _, err) = nina(&args);
+        assert!(
+            !ok && err.contains("unknown policy kind `lstm`"),
+            "{args:?}: {err}"
+        );
+    }
+    let (ok, _, err) = nina(&[
+        "infer",
+        "--model",
+        fixture.join("model.safetensors").to_str().unwrap(),
+        "--input",
+        vectors.to_str().unwrap(),
+        "--output",
+        "/nonexistent/dir/out.safetensors",
+        "--backend",
+        "cpu",
+    ]);
+    assert!(
+        !ok && err.contains("cannot write /nonexistent/dir/out.safetensors"),
+        "{err}"
+    );
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
+}
+
+/// `nina info MODEL | head -1` ended in a panic on the broken pipe; a closed pipe now ends quietly.
+/// The pipe's read end is closed before nina starts, so its first write already fails.
+#[test]
+fn a_closed_pipe_ends_quietly() {
+    for args in [
+        vec![
+            "info".to_string(),
+            models().join("lasa-mlp.safetensors").display().to_string(),
+        ],
+        vec![
+            "info".to_string(),
+            "nina-transformer".to_string(),
+            "--json".to_string(),
+        ],
+        vec![
+            "sample".into(),
+            "--model".into(),
+            models().join("lasa-mlp.safetensors").display().to_string(),
+            "--obs".into(),
+            "0.5,-0.3".into(),
+            "--n".into(),
+            "3".into(),
+            "--backend".into(),
+            "cpu".into(),
+        ],
+    ] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let out = Command::new(env!("CARGO_BIN_EXE_nina"))
+            .args(&args)
+            .stdout(writer)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{args:?}: {:?}: {err}", out.status);
+        assert!(
+            !err.contains("panicked") && !err.contains("error"),
+            "{args:?}: {err}"
+        );
+    }
+}
+
+/// `nina info` leads with a short summary of the card; `--json` has all of it.
+#[test]
+fn info_summarises_the_card() {
+    let (ok, out, err) = nina(&[
+        "info",
+        models().join("lasa-mlp.safetensors").to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.lines().count() < 25, "{out}");
+    assert!(out.lines().all(|l| l.chars().count() <= 160), "{out}");
+    for want in [
+        "card        lasa-mlp (nina-mlp)",
+        "6000 steps",
+        "nll_per_dim -2.08",
+    ] {
+        assert!(out.contains(want), "{want}: {out}");
+    }
+    let (ok, out, _) = nina(&[
+        "info",
+        models().join("lasa-mlp.safetensors").to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["model_card"]["losses"].as_array().unwrap().len() > 10);
+}

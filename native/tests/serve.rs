@@ -503,3 +503,74 @@ async fn serves_a_trained_baseline_and_refuses_likelihoods() {
         .to_string();
     assert!(msg.contains("no exact log-likelihood"), "{reply}");
 }
+
+/// The requests that stalled or aborted the server, each now an error reply in well under a second,
+/// with the server still answering: a 30-byte frame asking for 4096 x 4096 chunks, a result bigger
+/// than the reply limit, explicit noise that overflows the flow.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_for_absurd_work_are_refused_fast() {
+    let mt10 = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/mt10-mlp.safetensors");
+    let srv = start_model(&mt10, &["--max-rows", "100000000"]);
+    let mut ws = connect(&srv.url).await;
+    let tiny = frame(vec![
+        ("type", Value::from("infer")),
+        ("h", Value::Array(vec![Value::F32(0.5)])),
+        ("batch", Value::from(4096u64)),
+        ("num_samples", Value::from(4096u64)),
+    ]);
+    if let Message::Binary(b) = &tiny {
+        assert!(b.len() <= 64, "the hostile frame is {} bytes", b.len());
+    }
+    let t0 = std::time::Instant::now();
+    let r = call(&mut ws, tiny).await;
+    let e = get(&r, "error").as_str().unwrap_or_default().to_string();
+    assert!(
+        e.contains("input `h`") || e.contains("max result bytes"),
+        "{r}"
+    );
+    let obs: Vec<f32> = (0..512 * 39)
+        .map(|i| ((i % 13) as f32 - 6.0) / 10.0)
+        .collect();
+    let big = frame(vec![
+        ("type", Value::from("infer")),
+        ("obs", h_value(&obs)),
+        ("batch", Value::from(512u64)),
+        ("num_samples", Value::from(4096u64)),
+    ]);
+    let r = call(&mut ws, big).await;
+    let e = get(&r, "error").as_str().unwrap_or_default().to_string();
+    assert!(
+        e.contains("max result bytes") && e.contains("--max-result-bytes"),
+        "{r}"
+    );
+    let noise = vec![3e38f32; 40];
+    let r = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("infer")),
+            ("obs", h_value(&obs[..39])),
+            ("task", Value::from(2u64)),
+            ("noise", h_value(&noise)),
+        ]),
+    )
+    .await;
+    let e = get(&r, "error").as_str().unwrap_or_default().to_string();
+    assert!(e.contains("non-finite") && e.contains("noise"), "{r}");
+    assert!(
+        t0.elapsed() < Duration::from_secs(3),
+        "the refusals took {:?}",
+        t0.elapsed()
+    );
+    // Still serving, on this connection and a new one.
+    let ok = frame(vec![
+        ("type", Value::from("infer")),
+        ("obs", h_value(&obs[..39])),
+        ("task", Value::from(2u64)),
+        ("seed", Value::from(5u64)),
+    ]);
+    let r = call(&mut ws, ok.clone()).await;
+    assert_eq!(get(&r, "type").as_str(), Some("infer"), "{r}");
+    let mut ws2 = connect(&srv.url).await;
+    let r2 = call(&mut ws2, ok).await;
+    assert_eq!(floats(get(&r, "actions")), floats(get(&r2, "actions")));
+}

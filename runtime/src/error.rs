@@ -6,18 +6,18 @@ use std::path::PathBuf;
 /// The error type of every fallible call in the runtime.
 #[derive(Debug, thiserror::Error)]
 pub enum NinaError {
-    #[error("cannot read {path}: {source}")]
+    // The OS's reason is in the message (the server and Python show only the message), so it is
+    // not also a `source` (which `{:#}` would print twice).
+    #[error("cannot read {path}: {cause}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 
-    #[error("cannot write {path}: {source}")]
+    #[error("cannot write {path}: {cause}")]
     Write {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 
     #[error("{path}: not a valid safetensors file: {reason}")]

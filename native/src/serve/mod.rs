@@ -74,12 +74,14 @@ pub fn run(a: Args) -> Result<()> {
     let backend = crate::load::backend(&a.backend)?;
     let mut policy =
         crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
-    policy.set_limits(Limits {
-        max_rows: a.max_rows,
-        max_result_bytes: a.max_result_bytes,
-        ..Limits::default()
-    }
-    .raised_by("`nina serve --max-rows / --max-result-bytes`"));
+    policy.set_limits(
+        Limits {
+            max_rows: a.max_rows,
+            max_result_bytes: a.max_result_bytes,
+            ..Limits::default()
+        }
+        .raised_by("`nina serve --max-rows / --max-result-bytes`"),
+    );
     let info = policy.backend().clone();
     let rules = policy.rules().clone();
     let about = policy.info().clone();
@@ -208,7 +210,11 @@ async fn handle(s: &Shared, id: Value, frame: Frame, rng: &mut ChaCha8Rng, t0: I
             Frame::Metadata => Ok(metadata(s, &id)),
             Frame::Reset { seed } => {
                 *rng = ChaCha8Rng::seed_from_u64(seed);
-                Ok(protocol::encode(vec![("type", Value::from("reset")), ("id", id.clone()), ("ok", Value::Boolean(true))]))
+                Ok(protocol::encode(vec![
+                    ("type", Value::from("reset")),
+                    ("id", id.clone()),
+                    ("ok", Value::Boolean(true)),
+                ]))
             }
             Frame::Work(req) => {
                 let kind = match req.work {
@@ -218,21 +224,36 @@ async fn handle(s: &Shared, id: Value, frame: Frame, rng: &mut ChaCha8Rng, t0: I
                 // Every rule and limit, before any work: the policy layer's.
                 let prepared = s.rules.prepare(req, rng).map_err(|e| e.to_string())?;
                 let (tx, rx) = oneshot::channel();
-                let job = worker::Job { prepared, enqueued: Instant::now(), reply: tx };
+                let job = worker::Job {
+                    prepared,
+                    enqueued: Instant::now(),
+                    reply: tx,
+                };
                 let done = submit(s, job, rx).await?;
                 let o = &done.out;
                 let mut m = vec![("type", Value::from(kind)), ("id", id.clone())];
                 if kind == "infer" {
                     let cfg = &s.rules.shape;
                     m.push(("actions", protocol::f32s(&o.values)));
-                    m.push(("shape", protocol::shape(&[o.n_obs, o.n_samples, cfg.act_window_size, cfg.action_dim])));
+                    m.push((
+                        "shape",
+                        protocol::shape(&[
+                            o.n_obs,
+                            o.n_samples,
+                            cfg.act_window_size,
+                            cfg.action_dim,
+                        ]),
+                    ));
                     if let Some(lp) = &o.log_prob {
                         m.push(("log_prob", protocol::f32s(lp)));
                     }
                     m.push(("timing_ms", timing(t0, &done)));
                     m.push(("batched_with", Value::from(done.batched_with as u64)));
                 } else {
-                    m.push(("log_prob", protocol::f32s(o.log_prob.as_deref().unwrap_or_default())));
+                    m.push((
+                        "log_prob",
+                        protocol::f32s(o.log_prob.as_deref().unwrap_or_default()),
+                    ));
                     m.push(("shape", protocol::shape(&[o.n_obs, o.n_samples])));
                     m.push(("timing_ms", timing(t0, &done)));
                 }

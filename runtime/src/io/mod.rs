@@ -71,9 +71,9 @@ pub fn load_model_bytes(
 }
 
 pub fn read_config(path: &Path) -> Result<FlowConfig> {
-    let text = std::fs::read_to_string(path).map_err(|source| NinaError::Io {
+    let text = std::fs::read_to_string(path).map_err(|cause| NinaError::Io {
         path: path.to_path_buf(),
-        source,
+        cause,
     })?;
     FlowConfig::from_json(&text).map_err(|e| match e {
         NinaError::Config { field, reason } => NinaError::Config {

@@ -34,9 +34,9 @@ fn malformed(label: &str, e: impl std::fmt::Display) -> NinaError {
 
 impl TensorFile {
     pub fn open(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| NinaError::Io {
+        let bytes = std::fs::read(path).map_err(|cause| NinaError::Io {
             path: path.to_path_buf(),
-            source,
+            cause,
         })?;
         Self::from_bytes(path.display().to_string(), bytes)
     }
@@ -282,8 +282,8 @@ pub fn serialize(
 
 /// Writes bytes to a file, naming the path on failure.
 pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    std::fs::write(path, bytes).map_err(|source| NinaError::Write {
+    std::fs::write(path, bytes).map_err(|cause| NinaError::Write {
         path: path.to_path_buf(),
-        source,
+        cause,
     })
 }

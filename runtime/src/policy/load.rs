@@ -90,6 +90,22 @@ impl Loaded {
         }
     }
 
+    /// The rules a policy of this model applies (so a front end can validate a request before it
+    /// starts a device).
+    pub fn rules(&self, limits: Limits) -> super::Rules {
+        let mut r = match self {
+            Loaded::Nina(m) => {
+                super::Rules::new(m.config.clone(), m.encoder.clone(), PolicyKind::Nina)
+            }
+            #[cfg(feature = "burn")]
+            Loaded::Baseline(b) => {
+                super::Rules::new(b.shape.clone(), b.encoder.clone(), b.kind.policy_kind())
+            }
+        };
+        r.limits = limits;
+        r
+    }
+
     /// The NinA model; a baseline is refused naming its kind and `what` needs a flow.
     pub fn into_nina(self, what: &str) -> Result<NinaModel> {
         let _ = what;

@@ -13,7 +13,7 @@ pub fn check_temperature(t: f32, name: &str) -> Result<()> {
     } else {
         Err(NinaError::input(
             name,
-            format!("must be finite and non-negative, got {t}"),
+            format!("must be finite and non-negative, got {t:?}"),
         ))
     }
 }
@@ -45,7 +45,7 @@ pub(crate) fn draw(
     if let Some(v) = z.iter().find(|v| !v.is_finite()) {
         return Err(NinaError::input(
             name,
-            format!("{temperature} makes the base noise overflow f32 (a draw became {v}); use a temperature near 1"),
+            format!("{temperature:?} makes the base noise overflow f32 (a draw became {v}); use a temperature near 1"),
         ));
     }
     Ok(z)

@@ -210,3 +210,18 @@ mod native {
 
 #[cfg(not(target_arch = "wasm32"))]
 pub use native::{enumerate, shared};
+
+/// Mesa's device-select Vulkan layer (an implicit layer installed with mesa-vulkan-drivers) prints
+/// `error: XDG_RUNTIME_DIR is invalid or not set in the environment.` twice for every wgpu instance on
+/// a machine without a desktop session, though nothing is wrong: a newcomer reads it as a failure. The
+/// layer only reorders GPUs, which nina ranks itself, so when XDG_RUNTIME_DIR is not a valid path
+/// (exactly when it would print) and the user has not set NODEVICE_SELECT, this turns the layer off.
+/// Front ends call it first thing, before any other thread exists (it sets an environment variable).
+#[cfg(not(target_arch = "wasm32"))]
+pub fn quiet_headless_vulkan() {
+    let dir_ok =
+        std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| std::path::Path::new(&d).is_absolute());
+    if !dir_ok && std::env::var_os("NODEVICE_SELECT").is_none() {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
