@@ -96,6 +96,13 @@ pub struct Record {
     pub max_abs_diff: f64,
     /// "ok", "mismatch" (outputs disagree with the reference), or why it did not run.
     pub status: String,
+    /// Every timed call, ms, in the order run (the figures above are taken from these).
+    #[serde(default)]
+    pub samples_ms: Vec<f64>,
+    /// What this record's outputs were checked against (`burn-ndarray`, `cpu`, or `wasm32 cpu` in the
+    /// browser benchmark page).
+    #[serde(default)]
+    pub reference: String,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -112,6 +119,12 @@ pub struct BenchFile {
     pub adapters: Vec<nina_runtime::exec::AdapterInfo>,
     pub versions: serde_json::Value,
     pub date: String,
+    /// The source revision that produced the file (git describe, or the page's build), when known.
+    #[serde(default)]
+    pub revision: String,
+    /// Where it ran when not a native `nina bench` (the browser benchmark page: its user agent).
+    #[serde(default)]
+    pub runner: String,
     pub results: Vec<Record>,
 }
 
@@ -159,13 +172,13 @@ pub fn noise(n: usize, seed: u64) -> Vec<f32> {
 }
 
 /// Times `f` after warm-up: `runs` runs, or until `budget` (at least 10 runs; 3 when one call takes
-/// more than a quarter of the budget). Returns the sorted times in ms.
+/// more than a quarter of the budget). Returns the times in ms sorted, and in the order run.
 pub fn time_runs(
     mut f: impl FnMut() -> Result<()>,
     runs: usize,
     budget: Duration,
     first_ms: f64,
-) -> Result<Vec<f64>> {
+) -> Result<(Vec<f64>, Vec<f64>)> {
     let slow = first_ms > budget.as_secs_f64() * 250.0;
     for _ in 0..if slow { 1 } else { 3 } {
         f()?;
@@ -186,8 +199,9 @@ pub fn time_runs(
             break;
         }
     }
+    let raw = t.clone();
     t.sort_by(f64::total_cmp);
-    Ok(t)
+    Ok((t, raw))
 }
 
 /// What a model is benchmarked as.
@@ -472,6 +486,8 @@ pub fn run(mut a: Args) -> Result<()> {
                     submissions: 0,
                     max_abs_diff: 0.0,
                     status: "ok".into(),
+                    samples_ms: Vec::new(),
+                    reference: REFERENCE.as_str().into(),
                 };
                 if let Err(e) = measure(
                     &mut rec,
@@ -521,6 +537,8 @@ pub fn run(mut a: Args) -> Result<()> {
         adapters: adapters_list(),
         versions: versions(),
         date: now(),
+        revision: env!("NINA_REVISION").to_string(),
+        runner: format!("nina bench ({})", std::env::consts::OS),
         results,
     };
     output(&file, &a)
@@ -617,7 +635,8 @@ fn measure(
         .zip(x_ref)
         .map(|(a, b)| (a - b).abs() as f64)
         .fold(0.0, f64::max);
-    let times = time_runs(|| r.call().map(|_| ()), runs, budget, rec.first_call_ms)?;
+    let (times, raw) = time_runs(|| r.call().map(|_| ()), runs, budget, rec.first_call_ms)?;
+    rec.samples_ms = raw;
     rec.runs = times.len();
     rec.median_ms = percentile(&times, 0.5);
     rec.p10_ms = percentile(&times, 0.1);
