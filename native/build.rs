@@ -2,7 +2,7 @@
 //! code produced them; "unknown" outside a git checkout.
 fn main() {
     let rev = std::process::Command::new("git")
-        .args(["describe", "--always", "--dirty", "--abbrev=12"])
+        .args(["describe", "--always", "--abbrev=12"])
         .output()
         .ok()
         .filter(|o| o.status.success())
@@ -11,5 +11,5 @@ fn main() {
         .unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=NINA_REVISION={rev}");
     println!("cargo:rerun-if-changed=../.git/HEAD");
-    println!("cargo:rerun-if-changed=../.git/index");
+    println!("cargo:rerun-if-changed=../.git/refs/heads");
 }
