@@ -10,7 +10,9 @@
         c.reset(seed=0)
 
 Every message is one binary WebSocket frame holding a msgpack map. Float inputs are sent as `bin`
-(little-endian f32); a 1-D `h`/`obs` is one observation, a 2-D one is a batch (`batch` = rows). An error
+(little-endian f32), and replies decode in either form (protocol 2's f32 `bin`, protocol 1's arrays);
+a 1-D `h`/`obs` is one observation, a 2-D one is a batch (`batch` = rows). A server with a token needs
+`NinaClient(url, token=...)` or NINA_TOKEN in the environment. An error
 reply raises `NinaError` (the connection stays usable). The reply of the last request is kept in
 `client.last_reply` (e.g. `timing_ms`, `batched_with`).
 
@@ -20,9 +22,11 @@ import collections
 import inspect
 import itertools
 import json
+import os
 import subprocess
 import threading
 import time
+import urllib.error
 import urllib.parse
 import urllib.request
 
@@ -78,17 +82,24 @@ def _floats(v):
 
 
 class NinaClient:
-    def __init__(self, url="ws://127.0.0.1:8000/ws", timeout=30.0, max_size=64 << 20, open_timeout=10.0):
-        """Connect to `url` (ws://HOST:PORT/ws; a URL without a path gets /ws)."""
+    def __init__(self, url="ws://127.0.0.1:8000/ws", timeout=30.0, max_size=64 << 20, open_timeout=10.0,
+                 token=None):
+        """Connect to `url` (ws://HOST:PORT/ws; a URL without a path gets /ws). `token`: the server's
+        shared secret (`nina serve --token` / NINA_TOKEN), sent as `Authorization: Bearer`; defaults to
+        the NINA_TOKEN environment variable."""
         parts = urllib.parse.urlsplit(url)
         if parts.path in ("", "/"):
             parts = parts._replace(path="/ws")
         self.url = urllib.parse.urlunsplit(parts)
         self.timeout = timeout
+        self.token = token if token is not None else os.environ.get("NINA_TOKEN") or None
         self._ids = itertools.count(1)
         self.last_reply = None
         kwargs = dict(max_size=max_size, compression=None, open_timeout=open_timeout, ping_interval=None)
         params = inspect.signature(connect).parameters
+        if self.token:
+            headers = {"Authorization": f"Bearer {self.token}"}
+            kwargs["additional_headers" if "additional_headers" in params else "extra_headers"] = headers
         if "proxy" in params:  # websockets >= 15 honours *_PROXY variables by default; a local server needs none
             kwargs["proxy"] = None
         if "legacy" in params:  # websockets >= 17: return the connection itself, not a context manager
@@ -193,8 +204,19 @@ class NinaClient:
         parts = urllib.parse.urlsplit(self.url)
         scheme = "https" if parts.scheme == "wss" else "http"
         url = urllib.parse.urlunsplit((scheme, parts.netloc, "/health", "", ""))
-        with urllib.request.build_opener(urllib.request.ProxyHandler({})).open(url, timeout=timeout) as r:
-            return json.loads(r.read().decode())
+        req = urllib.request.Request(url)
+        if self.token:
+            req.add_header("Authorization", f"Bearer {self.token}")
+        opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        try:
+            with opener.open(req, timeout=timeout) as r:
+                return json.loads(r.read().decode())
+        except urllib.error.HTTPError as e:  # 503: stuck or gone; the body says which
+            body = e.read().decode(errors="replace")
+            try:
+                return json.loads(body)
+            except ValueError:
+                raise NinaError(f"/health answered {e.code}: {body}") from None
 
     def ping_ms(self):
         """Round-trip time of a metadata request in milliseconds."""

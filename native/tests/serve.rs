@@ -88,12 +88,20 @@ fn get<'a>(v: &'a Value, k: &str) -> &'a Value {
     }
 }
 
+/// A reply's floats: protocol 2's little-endian f32 `bin`, or protocol 1's msgpack array.
 fn floats(v: &Value) -> Vec<f32> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap() as f32)
-        .collect()
+    match v {
+        Value::Binary(b) => b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        _ => v
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect(),
+    }
 }
 
 fn h_for(i: u64) -> Vec<f32> {

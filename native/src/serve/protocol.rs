@@ -14,6 +14,15 @@ pub enum Frame {
     Metadata,
 }
 
+/// How a reply carries float arrays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Floats {
+    /// `bin` of little-endian f32 with `shape` beside it (protocol 2, the default): 4 bytes a value.
+    Bin,
+    /// msgpack arrays of f32 (protocol 1, what clients before protocol 2 decode): 5 bytes a value.
+    Arrays,
+}
+
 pub type Map = Vec<(Value, Value)>;
 
 fn field<'a>(m: &'a Map, key: &str) -> Option<&'a Value> {
@@ -149,21 +158,49 @@ fn input(m: &Map, batch: usize) -> Result<Observation<'static>, String> {
 }
 
 /// Parses one frame into (id, request).
-pub fn parse(bytes: &[u8], max_obs: usize) -> (Value, Result<Frame, String>) {
+/// One parsed frame: the id to echo, the reply form it asked for (`protocol`: 1 arrays, 2 bin; else
+/// the server's default), and the request or what is wrong with it.
+pub struct Parsed {
+    pub id: Value,
+    pub floats: Floats,
+    pub frame: Result<Frame, String>,
+}
+
+pub fn parse(bytes: &[u8], max_obs: usize, default: Floats) -> Parsed {
+    let bad = |e: String| Parsed {
+        id: Value::Nil,
+        floats: default,
+        frame: Err(e),
+    };
     let value = match rmpv::decode::read_value(&mut &bytes[..]) {
         Ok(v) => v,
-        Err(e) => return (Value::Nil, Err(format!("malformed msgpack: {e}"))),
+        Err(e) => return bad(format!("malformed msgpack: {e}")),
     };
     let Value::Map(m) = value else {
-        return (
-            Value::Nil,
-            Err(format!(
-                "a request must be a msgpack map, got {}",
-                kind(&value)
-            )),
-        );
+        return bad(format!(
+            "a request must be a msgpack map, got {}",
+            kind(&value)
+        ));
     };
     let id = field(&m, "id").cloned().unwrap_or(Value::Nil);
+    let form = match field(&m, "protocol") {
+        None | Some(Value::Nil) => Ok(default),
+        Some(v) => match v.as_u64() {
+            Some(1) => Ok(Floats::Arrays),
+            Some(2) => Ok(Floats::Bin),
+            _ => Err(format!("field `protocol`: {v} is not a protocol this server speaks (1: float arrays, 2: f32 bytes)")),
+        },
+    };
+    let form = match form {
+        Ok(f) => f,
+        Err(e) => {
+            return Parsed {
+                id,
+                floats: default,
+                frame: Err(e),
+            }
+        }
+    };
     let req = (|| -> Result<Frame, String> {
         let ty = field(&m, "type")
             .and_then(Value::as_str)
@@ -226,11 +263,27 @@ pub fn parse(bytes: &[u8], max_obs: usize) -> (Value, Result<Frame, String>) {
             )),
         }
     })();
-    (id, req)
+    Parsed {
+        id,
+        floats: form,
+        frame: req,
+    }
 }
 
-pub fn f32s(v: &[f32]) -> Value {
-    Value::Array(v.iter().map(|&x| Value::F32(x)).collect())
+/// A float array in the reply form asked for.
+pub fn f32s(v: &[f32], form: Floats) -> Value {
+    match form {
+        Floats::Bin => Value::Binary(bytemuck_le(v)),
+        Floats::Arrays => Value::Array(v.iter().map(|&x| Value::F32(x)).collect()),
+    }
+}
+
+fn bytemuck_le(v: &[f32]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(v.len() * 4);
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    out
 }
 
 pub fn shape(dims: &[usize]) -> Value {

@@ -4,8 +4,73 @@
 
 use nina_runtime::policy::{Output, Prepared};
 use nina_runtime::Policy;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
+
+/// What the model thread is doing, for `/health` and the watchdog.
+pub struct State {
+    started: Instant,
+    busy_since: Mutex<Option<Instant>>,
+    last_success: Mutex<Option<Instant>>,
+    pub calls: AtomicU64,
+    alive: AtomicBool,
+}
+
+impl State {
+    pub fn new() -> Arc<Self> {
+        Arc::new(State {
+            started: Instant::now(),
+            busy_since: Mutex::new(None),
+            last_success: Mutex::new(None),
+            calls: AtomicU64::new(0),
+            alive: AtomicBool::new(true),
+        })
+    }
+
+    /// How long the current executor call has run, if one is running.
+    pub fn busy_for(&self) -> Option<Duration> {
+        self.busy_since
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .map(|t| t.elapsed())
+    }
+
+    /// Seconds since the last successful call (None: none yet).
+    pub fn since_success(&self) -> Option<Duration> {
+        self.last_success
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .map(|t| t.elapsed())
+    }
+
+    pub fn alive(&self) -> bool {
+        self.alive.load(Ordering::Relaxed)
+    }
+
+    pub fn uptime(&self) -> Duration {
+        self.started.elapsed()
+    }
+
+    fn set_busy(&self, on: bool) {
+        *self.busy_since.lock().unwrap_or_else(|p| p.into_inner()) = on.then(Instant::now);
+    }
+
+    fn succeeded(&self) {
+        *self.last_success.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
+    }
+}
+
+/// Marks the model thread gone however it ends (a panic included).
+struct Alive(Arc<State>);
+
+impl Drop for Alive {
+    fn drop(&mut self) {
+        self.0.alive.store(false, Ordering::Relaxed);
+        self.0.set_busy(false);
+    }
+}
 
 pub struct Job {
     pub prepared: Prepared<'static>,
@@ -28,7 +93,8 @@ pub struct Options {
 }
 
 /// Runs until every sender is dropped.
-pub fn run(mut policy: Policy, mut rx: mpsc::Receiver<Job>, opt: Options) {
+pub fn run(mut policy: Policy, mut rx: mpsc::Receiver<Job>, opt: Options, state: Arc<State>) {
+    let _alive = Alive(state.clone());
     while let Some(first) = rx.blocking_recv() {
         let mut jobs = vec![first];
         let deadline = Instant::now() + opt.window;
@@ -46,7 +112,13 @@ pub fn run(mut policy: Policy, mut rx: mpsc::Receiver<Job>, opt: Options) {
             .into_iter()
             .map(|j| (j.prepared, (j.reply, j.enqueued)))
             .unzip();
+        state.set_busy(true);
         let results = policy.execute_batch(&prepared);
+        state.set_busy(false);
+        state.calls.fetch_add(1, Ordering::Relaxed);
+        if results.iter().any(|(r, _)| r.is_ok()) {
+            state.succeeded();
+        }
         let compute_ms = started.elapsed().as_secs_f64() * 1e3;
         for ((result, batched_with), (reply, enqueued)) in results.into_iter().zip(replies) {
             let done = result
