@@ -582,3 +582,444 @@ async fn requests_for_absurd_work_are_refused_fast() {
     let r2 = call(&mut ws2, ok).await;
     assert_eq!(floats(get(&r, "actions")), floats(get(&r2, "actions")));
 }
+
+/// An HTTP request by hand (the WebSocket handshake, or /health) with the given extra headers;
+/// returns the status line and the body.
+async fn http_get(url: &str, path: &str, headers: &[(&str, &str)]) -> (u16, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let addr = url
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let mut req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n");
+    for (k, v) in headers {
+        req += &format!("{k}: {v}\r\n");
+    }
+    req += "\r\n";
+    s.write_all(req.as_bytes()).await.unwrap();
+    let mut buf = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(10), s.read_to_end(&mut buf)).await;
+    let text = String::from_utf8_lossy(&buf).into_owned();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text.split("\r\n\r\n").nth(1).unwrap_or("").to_string();
+    (code, body)
+}
+
+const WS_HEADERS: [(&str, &str); 4] = [
+    ("Upgrade", "websocket"),
+    ("Connection", "Upgrade"),
+    ("Sec-WebSocket-Version", "13"),
+    ("Sec-WebSocket-Key", "dGhlIHNhbXBsZSBub25jZQ=="),
+];
+
+fn ws_headers<'a>(more: &[(&'a str, &'a str)]) -> Vec<(&'a str, &'a str)> {
+    WS_HEADERS
+        .iter()
+        .copied()
+        .chain(more.iter().copied())
+        .collect()
+}
+
+/// A page on another origin cannot drive the server (browsers apply no same-origin rule to
+/// WebSockets); an allowed origin can. With a token, a request without it (or with a wrong one) is
+/// refused, and the Bearer header or `?token=` lets it in.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn origins_and_tokens_are_checked_in_the_handshake() {
+    let srv = start(&["--allow-origin", "http://localhost:8780"]);
+    let (code, body) = http_get(
+        &srv.url,
+        "/ws",
+        &ws_headers(&[("Origin", "http://evil.example")]),
+    )
+    .await;
+    assert_eq!(code, 403, "{body}");
+    assert!(
+        body.contains("origin `http://evil.example` is not allowed"),
+        "{body}"
+    );
+    let (code, _) = http_get(
+        &srv.url,
+        "/ws",
+        &ws_headers(&[("Origin", "http://localhost:8780")]),
+    )
+    .await;
+    assert_eq!(code, 101);
+    let (code, _) = http_get(&srv.url, "/ws", &ws_headers(&[])).await;
+    assert_eq!(
+        code, 101,
+        "a client without an Origin (a robot, Python) is not affected"
+    );
+    let (code, _) = http_get(&srv.url, "/health", &[("Origin", "http://evil.example")]).await;
+    assert_eq!(code, 403);
+    drop(srv);
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
+        .args([
+            "serve",
+            "--model",
+            model_path().to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--port",
+            "0",
+        ])
+        .env("NINA_TOKEN", "s3cret-token")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let addr = line
+        .split("ws://")
+        .nth(1)
+        .and_then(|s| s.split('/').next())
+        .unwrap()
+        .to_string();
+    let srv = Server {
+        child,
+        url: format!("ws://{addr}/ws"),
+        _stdout: out,
+    };
+    let (code, body) = http_get(&srv.url, "/ws", &ws_headers(&[])).await;
+    assert_eq!(code, 401, "{body}");
+    assert!(body.contains("needs a token"), "{body}");
+    let (code, body) = http_get(
+        &srv.url,
+        "/ws",
+        &ws_headers(&[("Authorization", "Bearer nope")]),
+    )
+    .await;
+    assert_eq!(code, 401, "{body}");
+    assert!(body.contains("wrong token"), "{body}");
+    let (code, _) = http_get(
+        &srv.url,
+        "/ws",
+        &ws_headers(&[("Authorization", "Bearer s3cret-token")]),
+    )
+    .await;
+    assert_eq!(code, 101);
+    let (code, _) = http_get(&srv.url, "/ws?token=s3cret-token", &ws_headers(&[])).await;
+    assert_eq!(code, 101);
+    let (code, _) = http_get(&srv.url, "/health", &[]).await;
+    assert_eq!(code, 401);
+    let (code, body) = http_get(
+        &srv.url,
+        "/health",
+        &[("Authorization", "Bearer s3cret-token")],
+    )
+    .await;
+    assert_eq!(code, 200, "{body}");
+    // The token is not on the command line (process lists), and a real client gets through.
+    let cmdline =
+        std::fs::read_to_string(format!("/proc/{}/cmdline", srv.child.id())).unwrap_or_default();
+    assert!(!cmdline.contains("s3cret"), "{cmdline}");
+    let req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        srv.url.as_str(),
+    )
+    .map(|mut r| {
+        r.headers_mut()
+            .insert("authorization", "Bearer s3cret-token".parse().unwrap());
+        r
+    })
+    .unwrap();
+    let mut ws = tokio_tungstenite::connect_async(req).await.unwrap().0;
+    let r = call(&mut ws, infer(1, &h_for(1), Some(3))).await;
+    assert_eq!(get(&r, "type").as_str(), Some("infer"), "{r}");
+}
+
+/// Idle sockets past the connection limit are turned away (a 503 naming the limit) while /health
+/// still answers; a socket that never sends its handshake is dropped after the handshake timeout; an
+/// idle WebSocket is closed after the idle timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_peers_cannot_hold_the_server() {
+    use tokio::io::AsyncReadExt;
+    let srv = start(&[
+        "--max-connections",
+        "4",
+        "--handshake-timeout",
+        "1",
+        "--idle-timeout",
+        "1",
+    ]);
+    let addr = srv
+        .url
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let mut idle = Vec::new();
+    for _ in 0..4 {
+        idle.push(tokio::net::TcpStream::connect(&addr).await.unwrap());
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (code, body) = http_get(&srv.url, "/ws", &ws_headers(&[])).await;
+    assert_eq!(code, 503, "{body}");
+    assert!(
+        body.contains("limit of 4") && body.contains("--max-connections"),
+        "{body}"
+    );
+    let (code, body) = http_get(&srv.url, "/health", &[]).await;
+    assert_eq!(code, 200, "/health answers past the limit: {body}");
+    let h: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(h["connections"]["open"], 4, "{h}");
+    assert!(h["connections"]["refused"].as_u64().unwrap() >= 2, "{h}");
+    // The idle sockets are closed by the server after the handshake timeout.
+    let t0 = std::time::Instant::now();
+    for s in &mut idle {
+        let mut b = [0u8; 16];
+        let n = tokio::time::timeout(Duration::from_secs(5), s.read(&mut b)).await;
+        assert!(
+            matches!(n, Ok(Ok(0)) | Ok(Err(_))),
+            "the idle socket was not closed: {n:?}"
+        );
+    }
+    assert!(t0.elapsed() < Duration::from_secs(4), "{:?}", t0.elapsed());
+    // Slots are free again; an idle WebSocket is closed with 1000 after the idle timeout.
+    let mut ws = connect(&srv.url).await;
+    let r = call(&mut ws, infer(1, &h_for(1), Some(3))).await;
+    assert_eq!(get(&r, "type").as_str(), Some("infer"), "{r}");
+    let end = tokio::time::timeout(Duration::from_secs(5), ws.next())
+        .await
+        .expect("closed in time");
+    match end {
+        Some(Ok(Message::Close(Some(f)))) => {
+            assert_eq!(u16::from(f.code), 1000);
+            assert!(f.reason.contains("idle"), "{}", f.reason);
+        }
+        other => panic!("expected an idle close, got {other:?}"),
+    }
+}
+
+/// Many connections each holding a half-sent frame cannot add up past the pending-bytes budget: the
+/// connection that would is closed with 1013, and the server keeps answering.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn half_sent_frames_share_one_budget() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let srv = start(&[
+        "--max-frame-bytes",
+        "1048576",
+        "--max-pending-bytes",
+        "2097152",
+    ]);
+    let addr = srv
+        .url
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let mut socks = Vec::new();
+    let mut closed_with = Vec::new();
+    for i in 0..6 {
+        let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+        let hs = format!(
+            "GET /ws HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n"
+        );
+        s.write_all(hs.as_bytes()).await.unwrap();
+        let mut buf = [0u8; 1024];
+        let n = s.read(&mut buf).await.unwrap();
+        assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 101"));
+        // A masked binary frame announcing 1 MiB - 16 bytes, of which all but 16 are sent.
+        let len: u64 = (1 << 20) - 16;
+        let mut hdr = vec![0x82u8, 0x80 | 127];
+        hdr.extend_from_slice(&len.to_be_bytes());
+        hdr.extend_from_slice(&[1, 2, 3, 4]);
+        s.write_all(&hdr).await.unwrap();
+        let body = vec![0x5au8; len as usize - 16];
+        let _ = s.write_all(&body).await;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        // Did the server close this one?
+        let mut b = [0u8; 256];
+        if let Ok(Ok(n)) = tokio::time::timeout(Duration::from_millis(300), s.read(&mut b)).await {
+            if n >= 4 && b[0] == 0x88 {
+                closed_with.push((i, u16::from_be_bytes([b[2], b[3]])));
+            }
+        }
+        socks.push(s);
+    }
+    assert!(
+        !closed_with.is_empty(),
+        "no connection was stopped by the budget"
+    );
+    assert!(
+        closed_with.iter().all(|(_, c)| *c == 1013),
+        "{closed_with:?}"
+    );
+    let (code, body) = http_get(&srv.url, "/health", &[]).await;
+    assert_eq!(code, 200, "{body}");
+    let h: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(
+        h["connections"]["pending_frame_bytes"].as_u64().unwrap() <= 2 * 1048576,
+        "{h}"
+    );
+    let mut ws = connect(&srv.url).await;
+    let r = call(&mut ws, infer(1, &h_for(1), Some(3))).await;
+    assert_eq!(get(&r, "type").as_str(), Some("infer"), "{r}");
+}
+
+/// A protocol violation (an unmasked client frame) closes with 1002; an oversized frame with 1009.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn protocol_violations_close_with_1002() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let srv = start(&["--max-frame-bytes", "65536"]);
+    let addr = srv
+        .url
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let hs = format!(
+        "GET /ws HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n"
+    );
+    s.write_all(hs.as_bytes()).await.unwrap();
+    let mut buf = [0u8; 1024];
+    let _ = s.read(&mut buf).await.unwrap();
+    s.write_all(&[0x82, 0x03, 1, 2, 3]).await.unwrap(); // unmasked: forbidden from a client
+    let mut b = [0u8; 256];
+    let n = tokio::time::timeout(Duration::from_secs(5), s.read(&mut b))
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(n >= 4 && b[0] == 0x88, "{:?}", &b[..n]);
+    assert_eq!(u16::from_be_bytes([b[2], b[3]]), 1002);
+    let mut ws = connect(&srv.url).await;
+    ws.send(Message::Binary(vec![0u8; 70000].into()))
+        .await
+        .unwrap();
+    match tokio::time::timeout(Duration::from_secs(5), ws.next())
+        .await
+        .unwrap()
+    {
+        Some(Ok(Message::Close(Some(f)))) => assert_eq!(u16::from(f.code), 1009),
+        other => panic!("expected 1009, got {other:?}"),
+    }
+}
+
+/// A request that runs past the compute limit gets an error reply, `/health` answers 503 while the
+/// call runs on, and 200 again once it is done.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_watchdog_answers_and_health_turns_503() {
+    let srv = start(&["--max-compute-ms", "50", "--max-result-bytes", "100000000"]);
+    let mut ws = connect(&srv.url).await;
+    let h: Vec<f32> = (0..64).flat_map(|i| h_for(i)).collect();
+    let slow = frame(vec![
+        ("type", Value::from("infer")),
+        ("h", h_value(&h)),
+        ("batch", Value::from(64u64)),
+        ("num_samples", Value::from(256u64)),
+        ("seed", Value::from(1u64)),
+    ]);
+    ws.send(slow).await.unwrap();
+    // The noise is drawn, then the call starts; /health keeps answering and turns 503 once the
+    // call has run past the limit.
+    let t0 = std::time::Instant::now();
+    let (code, body) = loop {
+        let (code, body) = http_get(&srv.url, "/health", &[]).await;
+        assert!(code == 200 || code == 503, "{code}: {body}");
+        if code == 503 || t0.elapsed() > Duration::from_secs(60) {
+            break (code, body);
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(code, 503, "{body}");
+    let hv: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(hv["status"], "stuck", "{hv}");
+    assert!(
+        hv["model_thread"]["busy_for_s"].as_f64().unwrap() > 0.05,
+        "{hv}"
+    );
+    let r = match tokio::time::timeout(Duration::from_secs(60), ws.next())
+        .await
+        .unwrap()
+    {
+        Some(Ok(Message::Binary(b))) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
+        other => panic!("{other:?}"),
+    };
+    let e = get(&r, "error").as_str().unwrap_or_default().to_string();
+    assert!(
+        e.contains("compute limit of 50 ms") && e.contains("--max-compute-ms"),
+        "{r}"
+    );
+    // While it is stuck, new work is refused at once.
+    let r = call(&mut ws, infer(2, &h_for(2), Some(3))).await;
+    let e = get(&r, "error").as_str().unwrap_or_default().to_string();
+    assert!(
+        e.contains("busy") || get(&r, "type").as_str() == Some("infer"),
+        "{r}"
+    );
+    // Once the long call ends, health is back and requests are served.
+    let t0 = std::time::Instant::now();
+    loop {
+        let (code, _) = http_get(&srv.url, "/health", &[]).await;
+        if code == 200 {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "never recovered");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let r = call(&mut ws, infer(3, &h_for(3), Some(3))).await;
+    assert_eq!(get(&r, "type").as_str(), Some("infer"), "{r}");
+}
+
+/// Replies carry floats as f32 `bin` by default (4 bytes a value, with the shape); `protocol: 1`
+/// gives the old msgpack arrays; both hold the same values. Pipelined requests come back in order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compact_replies_and_pipelined_requests() {
+    let srv = start(&[]);
+    let mut ws = connect(&srv.url).await;
+    let one = |proto: Option<u64>| {
+        let mut p = vec![
+            ("type", Value::from("infer")),
+            ("h", h_value(&h_for(4))),
+            ("num_samples", Value::from(8u64)),
+            ("seed", Value::from(9u64)),
+            ("return_log_prob", Value::Boolean(true)),
+        ];
+        if let Some(v) = proto {
+            p.push(("protocol", Value::from(v)));
+        }
+        frame(p)
+    };
+    let bin = call(&mut ws, one(None)).await;
+    let arr = call(&mut ws, one(Some(1))).await;
+    assert!(
+        matches!(get(&bin, "actions"), Value::Binary(b) if b.len() == 8 * 70 * 4),
+        "{bin}"
+    );
+    assert!(get(&arr, "actions").is_array());
+    assert_eq!(floats(get(&bin, "actions")), floats(get(&arr, "actions")));
+    assert_eq!(floats(get(&bin, "log_prob")), floats(get(&arr, "log_prob")));
+    let r = call(&mut ws, one(Some(7))).await;
+    assert!(
+        get(&r, "error")
+            .as_str()
+            .unwrap()
+            .contains("field `protocol`"),
+        "{r}"
+    );
+    // 20 requests sent before reading any reply: 20 replies, in order.
+    for i in 0..20u64 {
+        ws.send(infer(100 + i, &h_for(i), Some(i))).await.unwrap();
+    }
+    for i in 0..20u64 {
+        let r = match tokio::time::timeout(Duration::from_secs(30), ws.next())
+            .await
+            .unwrap()
+        {
+            Some(Ok(Message::Binary(b))) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(get(&r, "id").as_u64(), Some(100 + i), "{r}");
+    }
+}

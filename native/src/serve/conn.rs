@@ -61,6 +61,24 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
                         let p = protocol::parse(&b, s.rules.limits.max_obs, s.opts.floats);
                         drop(b);
                         let reply = match p.frame {
+                            Ok(Frame::Work(req)) if large(&s, &req) => {
+                                // Drawing noise for a large request is CPU work: off the async
+                                // threads, still in arrival order (this loop waits for it).
+                                let (s2, id, floats) = (s.clone(), p.id, p.floats);
+                                let mut r = rng.clone();
+                                let done = tokio::task::spawn_blocking(move || {
+                                    let reply = handle(&s2, id, floats, Frame::Work(req), &mut r, t0);
+                                    (reply, r)
+                                })
+                                .await;
+                                match done {
+                                    Ok((reply, r)) => {
+                                        rng = r;
+                                        reply
+                                    }
+                                    Err(_) => ready(protocol::error(Value::Nil, "preparing the request failed")),
+                                }
+                            }
                             Ok(f) => handle(&s, p.id, p.floats, f, &mut rng, t0),
                             Err(e) => ready(protocol::error(p.id, &e)),
                         };
@@ -96,13 +114,31 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
     }
 }
 
+/// Values a request makes the server draw or send: past this much, its CPU work runs on a blocking
+/// thread so the async threads keep answering everyone else.
+const LARGE: usize = 1 << 16;
+
+fn large(s: &Shared, req: &nina_runtime::policy::Request<'_>) -> bool {
+    req.n_obs
+        .saturating_mul(req.n_samples)
+        .saturating_mul(s.rules.flat_dim())
+        > LARGE
+}
+
 fn ready(bytes: Vec<u8>) -> Reply {
     Box::pin(std::future::ready(bytes))
 }
 
 /// Prepares one request now (in arrival order, so the connection's noise stream is drawn in order)
 /// and returns the future of its reply.
-fn handle(s: &Arc<Shared>, id: Value, floats: Floats, frame: Frame, rng: &mut ChaCha8Rng, t0: Instant) -> Reply {
+fn handle(
+    s: &Arc<Shared>,
+    id: Value,
+    floats: Floats,
+    frame: Frame,
+    rng: &mut ChaCha8Rng,
+    t0: Instant,
+) -> Reply {
     match frame {
         Frame::Metadata => ready(super::metadata(s, &id)),
         Frame::Reset { seed } => {
@@ -140,6 +176,15 @@ fn handle(s: &Arc<Shared>, id: Value, floats: Floats, frame: Frame, rng: &mut Ch
                     reply: tx,
                 };
                 match submit(&s, job, rx).await {
+                    Ok(done) if done.out.values.len() > LARGE => {
+                        let s2 = s.clone();
+                        let id2 = id.clone();
+                        tokio::task::spawn_blocking(move || {
+                            reply(&s2, id2, floats, infer, t0, &done)
+                        })
+                        .await
+                        .unwrap_or_else(|_| protocol::error(id, "encoding the reply failed"))
+                    }
                     Ok(done) => reply(&s, id, floats, infer, t0, &done),
                     Err(e) => protocol::error(id, &e),
                 }
@@ -164,14 +209,24 @@ async fn submit(
             "the request did not finish within the compute limit of {} ms (--max-compute-ms){}",
             limit.as_millis(),
             match s.state.busy_for() {
-                Some(b) => format!("; the model thread has been on its current call for {:.1} s", b.as_secs_f64()),
+                Some(b) => format!(
+                    "; the model thread has been on its current call for {:.1} s",
+                    b.as_secs_f64()
+                ),
                 None => String::new(),
             }
         )),
     }
 }
 
-fn reply(s: &Shared, id: Value, floats: Floats, infer: bool, t0: Instant, done: &worker::Done) -> Vec<u8> {
+fn reply(
+    s: &Shared,
+    id: Value,
+    floats: Floats,
+    infer: bool,
+    t0: Instant,
+    done: &worker::Done,
+) -> Vec<u8> {
     let o = &done.out;
     let cfg = &s.rules.shape;
     let kind = if infer { "infer" } else { "log_prob" };
@@ -198,7 +253,10 @@ fn reply(s: &Shared, id: Value, floats: Floats, infer: bool, t0: Instant, done: 
 
 fn timing(t0: Instant, d: &worker::Done) -> Value {
     Value::Map(vec![
-        (Value::from("server"), Value::F64(t0.elapsed().as_secs_f64() * 1e3)),
+        (
+            Value::from("server"),
+            Value::F64(t0.elapsed().as_secs_f64() * 1e3),
+        ),
         (Value::from("compute"), Value::F64(d.compute_ms)),
         (Value::from("queue"), Value::F64(d.queue_ms)),
     ])

@@ -75,7 +75,7 @@ pub struct Args {
     max_in_flight: usize,
     /// Bytes all connections together may hold in partially received frames; a read past it closes
     /// that connection (code 1013).
-    #[arg(long, default_value_t = 256 << 20)]
+    #[arg(long, default_value_t = 64 << 20)]
     max_pending_bytes: usize,
     /// Milliseconds a request may wait for its executor call; past it the request gets an error
     /// reply and, while the call runs on, /health answers 503.
@@ -118,7 +118,11 @@ impl Access {
     fn check(&self, headers: &HeaderMap, query: &HashMap<String, String>) -> Result<(), Response> {
         if let Some(origin) = headers.get("origin") {
             let o = origin.to_str().unwrap_or("").trim_end_matches('/');
-            if !self.origins.iter().any(|a| a.trim_end_matches('/').eq_ignore_ascii_case(o)) {
+            if !self
+                .origins
+                .iter()
+                .any(|a| a.trim_end_matches('/').eq_ignore_ascii_case(o))
+            {
                 let msg = format!(
                     "origin `{o}` is not allowed: a web page may connect only from an origin given with --allow-origin"
                 );
@@ -136,7 +140,11 @@ impl Access {
                 g.len() == want.len() && bool::from(g.as_bytes().ct_eq(want.as_bytes()))
             });
             if !ok {
-                let msg = if given.is_some() { "wrong token" } else { "this server needs a token: send `Authorization: Bearer TOKEN` (or `?token=TOKEN`)" };
+                let msg = if given.is_some() {
+                    "wrong token"
+                } else {
+                    "this server needs a token: send `Authorization: Bearer TOKEN` (or `?token=TOKEN`)"
+                };
                 return Err((StatusCode::UNAUTHORIZED, msg).into_response());
             }
         }
@@ -190,7 +198,10 @@ pub fn run(a: Args) -> Result<()> {
         .spawn(move || worker::run(policy, rx, opt, worker_state))
         .context("starting the model thread")?;
     let secs = |v: f64, flag: &str| -> Result<Duration> {
-        anyhow::ensure!(v.is_finite() && v > 0.0, "{flag}: must be a positive number of seconds, got {v}");
+        anyhow::ensure!(
+            v.is_finite() && v > 0.0,
+            "{flag}: must be a positive number of seconds, got {v}"
+        );
         Ok(Duration::from_secs_f64(v))
     };
     let budget = net::Budget::new(a.max_pending_bytes.max(a.max_frame_bytes));
@@ -211,7 +222,11 @@ pub fn run(a: Args) -> Result<()> {
             idle: secs(a.idle_timeout, "--idle-timeout")?,
             max_in_flight: a.max_in_flight.max(1),
             max_compute: Duration::from_millis(a.max_compute_ms.max(1)),
-            floats: if a.reply_floats == "arrays" { Floats::Arrays } else { Floats::Bin },
+            floats: if a.reply_floats == "arrays" {
+                Floats::Arrays
+            } else {
+                Floats::Bin
+            },
         },
         access: Access {
             origins: a.allow_origins.clone(),
@@ -252,7 +267,18 @@ pub fn run(a: Args) -> Result<()> {
             handshake,
             budget,
         };
-        net::serve(listener, app, limits, shared.counters.clone(), slots, async {
+        // Past the connection limit: /health still answers, anything else is a 503 naming the limit.
+        let limit = shared.max_connections;
+        let overflow_app = Router::new()
+            .route("/health", get(health))
+            .fallback(move || async move {
+                (
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    format!("too many connections: the server holds its limit of {limit} (--max-connections); retry later"),
+                )
+            })
+            .with_state(shared.clone());
+        net::serve(listener, app, overflow_app, limits, shared.counters.clone(), slots, async {
             let _ = tokio::signal::ctrl_c().await;
         })
         .await;

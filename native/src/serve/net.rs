@@ -1,7 +1,9 @@
 //! The server's own accept loop under axum, so that hostile or idle peers cannot exhaust it:
 //!
-//! - a connection limit counted at TCP accept (idle sockets included); past it a connection gets an
-//!   immediate `503` naming the limit and is closed, so its file descriptor is freed at once;
+//! - a connection limit counted at TCP accept (idle sockets included); past it a connection is served
+//!   by an overflow path that answers `/health` (so monitoring sees the server even when idle peers
+//!   fill every slot) and a `503` naming the limit for anything else, with a one-second handshake;
+//!   past a second, smaller allowance a connection gets a bare `503` and is closed at once;
 //! - a handshake timeout: a peer that does not finish its HTTP request in time is dropped;
 //! - a global budget for bytes held in partially received frames, shared by every connection: a
 //!   read that would take the total past it fails that connection (it is closed with 1008), so many
@@ -125,6 +127,9 @@ pub struct Limits {
     pub budget: Arc<Budget>,
 }
 
+/// Connections served past the limit at once (each only for /health or a 503, one second at most).
+pub const OVERFLOW: usize = 64;
+
 /// Counters for `/health`.
 #[derive(Default)]
 pub struct Counters {
@@ -135,12 +140,14 @@ pub struct Counters {
 pub async fn serve(
     listener: TcpListener,
     app: Router,
+    overflow_app: Router,
     limits: Limits,
     counters: Arc<Counters>,
     slots: Arc<Semaphore>,
     shutdown: impl std::future::Future<Output = ()>,
 ) {
     tokio::pin!(shutdown);
+    let overflow = Arc::new(Semaphore::new(OVERFLOW));
     loop {
         let (stream, _) = tokio::select! {
             _ = &mut shutdown => return,
@@ -154,7 +161,24 @@ pub async fn serve(
         let Ok(slot) = slots.clone().try_acquire_owned() else {
             counters.refused_connections.fetch_add(1, Ordering::Relaxed);
             let n = limits.max_connections;
-            tokio::spawn(refuse(stream, n));
+            match overflow.clone().try_acquire_owned() {
+                Ok(permit) => {
+                    let svc = TowerToHyperService::new(overflow_app.clone());
+                    let handshake = limits.handshake.min(Duration::from_secs(1));
+                    tokio::spawn(async move {
+                        let _permit = permit;
+                        let conn = http1::Builder::new()
+                            .timer(TokioTimer::new())
+                            .header_read_timeout(handshake)
+                            .keep_alive(false)
+                            .serve_connection(TokioIo::new(stream), svc);
+                        let _ = tokio::time::timeout(Duration::from_secs(2), conn).await;
+                    });
+                }
+                Err(_) => {
+                    tokio::spawn(refuse(stream, n));
+                }
+            }
             continue;
         };
         let share = Share {
