@@ -121,11 +121,15 @@ class NinaPolicy:
         if seed is not None:
             self.policy.reset(int(seed))
 
-    def _inputs(self, batch):
-        if self.observation_key not in batch:
+    def _observation(self, batch):
+        try:
+            return batch[self.observation_key]
+        except KeyError:
             raise KeyError(f"the batch has no `{self.observation_key}` (keys: {sorted(batch)}); "
-                           f"set observation_key")
-        obs, device = _to_numpy(batch[self.observation_key])
+                           f"set observation_key") from None
+
+    def _inputs(self, batch):
+        obs, device = _to_numpy(self._observation(batch))
         kw = {}
         if self._has_encoder:
             kw["obs"] = obs
@@ -164,7 +168,7 @@ class NinaPolicy:
             for t in range(self.n_action_steps):
                 self._queue.append(steps[:, t])
         else:
-            x = batch[self.observation_key]
+            x = self._observation(batch)
             shape = tuple(x.shape) if hasattr(x, "shape") else np.shape(x)
             single = len(shape) == 1
             device = x.device if _is_torch(x) else None

@@ -105,3 +105,22 @@ def small():
     """mlp-small (no encoder; T=10, D=7, vlm_dim 1024) on the CPU path, with its vectors."""
     model, cfg, v = fixture("mlp-small")
     return nina.load(model, backend="cpu"), v
+
+
+def write_safetensors(path, tensors, metadata=None):
+    """Writes {name: numpy array} (f32, f64, i64) as a safetensors file."""
+    names = {np.dtype("<f4"): "F32", np.dtype("<f8"): "F64", np.dtype("<i8"): "I64"}
+    header, blobs, off = {}, [], 0
+    for k, a in tensors.items():
+        a = np.ascontiguousarray(a)
+        a = a.astype(a.dtype.newbyteorder("<"))
+        b = a.tobytes()
+        header[k] = {"dtype": names[a.dtype], "shape": list(a.shape), "data_offsets": [off, off + len(b)]}
+        blobs.append(b)
+        off += len(b)
+    if metadata:
+        header["__metadata__"] = metadata
+    h = json.dumps(header).encode()
+    h += b" " * (-len(h) % 8)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(h)) + h + b"".join(blobs))
