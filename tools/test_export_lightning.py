@@ -6,7 +6,9 @@ an int64 buffer), the NinA head's state_dict taken from the reference fixtures i
 (written by the reference PyTorch modules, so names, shapes, dtypes and layer order are the real ones),
 an EMA list that differs from the raw weights, and hyper_parameters as FLOWERVLANF saves them. Then runs
 the exporter as a command and checks tensor names, values, dtypes and metadata, plus the failure modes.
-Needs: torch, safetensors.
+When the nina Python package is installed (`pip install ./python`), every exported file is also loaded with
+`nina.load` and run end to end; the raw export must reproduce the fixture's reference outputs.
+Needs: torch, safetensors (and numpy).
 """
 import argparse
 import json
@@ -20,6 +22,11 @@ from collections import OrderedDict
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
+
+try:
+    import nina  # the Python package (python/); optional here
+except ImportError:
+    nina = None
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXPORTER = os.path.join(ROOT, "tools", "export_lightning.py")
@@ -98,6 +105,33 @@ def check_output(path, head, expected_values, cfg, source_has):
     for s in source_has:
         assert s in meta["nina.source"], (s, meta["nina.source"])
     return meta
+
+
+def check_with_nina(path, case, reference):
+    """Loads an exported file with the nina package and runs it: with `reference` (the raw weights) the
+    fixture's reference outputs must come out at the project's tolerances (samples and latents 1e-4
+    relative to max(1, |x|), log p 1e-3); EMA exports must load with the fixture's config and give finite
+    results of the right shapes. Returns the worst errors, or None."""
+    import numpy as np
+    from safetensors.numpy import load_file as load_np
+    p = nina.load(path, backend="cpu")
+    with open(os.path.join(FIXTURES, case, "config.json")) as f:
+        cfg = json.load(f)
+    assert {k: p.config[k] for k in CONFIG_KEYS} == {k: cfg[k] for k in CONFIG_KEYS}, (p.config, cfg)
+    v = load_np(os.path.join(FIXTURES, case, "vectors.safetensors"))
+    h, z, x = v["h"], v["z"], v["actions"]
+    got = {"sample": p.sample_with_noise(h, z, clamp=False), "latent": p.latent(h, x), "log_prob": p.log_prob(h, x)}
+    for k, a in got.items():
+        assert a.shape == v[k].shape and a.dtype == np.float32 and np.all(np.isfinite(a)), (k, a.shape, a.dtype)
+    if not reference:
+        return None
+    worst = {}
+    for k, tol in (("sample", 1e-4), ("latent", 1e-4), ("log_prob", 1e-3)):
+        want = v[k].astype(np.float64)
+        err = np.abs(got[k] - want) / np.maximum(1.0, np.abs(want))
+        worst[k] = float(err.max())
+        assert worst[k] <= tol, f"{path}: {k} differs from the reference by {worst[k]:.2e} (> {tol:.0e})"
+    return worst
 
 
 def main():
@@ -218,6 +252,20 @@ def main():
     run([ck_obj, "--out", out, "--allow-pickle"])
     check_output(out, head, ema_obj, cfg, ["EMA"])
     passed.append("non-tensor pickles need --allow-pickle")
+
+    # ---- 11. end to end through the nina Python package, when it is installed ----
+    if nina is not None:
+        w = check_with_nina(out_raw, "mlp-small", reference=True)
+        print("nina.load of the raw export: worst errors", ", ".join(f"{k} {e:.1e}" for k, e in w.items()))
+        check_with_nina(out_t, "trans-small", reference=False)
+        out_ema = os.path.join(tmp, "mlp-ema-again.safetensors")      # (`out` was overwritten by the cases above)
+        run([ck, "--out", out_ema])
+        check_with_nina(out_ema, "mlp-small", reference=False)
+        if os.path.isdir(os.path.join(FIXTURES, "trans-t4d3")):
+            check_with_nina(out_s, "trans-t4d3", reference=False)
+        passed.append("exported files run through nina.load (the raw export matches the reference outputs)")
+    else:
+        print("skip: the nina Python package is not installed (pip install ./python): no end-to-end check")
 
     for s in passed:
         print("ok  ", s)

@@ -16,6 +16,14 @@ If the model's metadata carries `action_stats`, actions are mapped from [-1, 1] 
 clipped to [-1, 1] before they reach the env.
 
     python tools/metaworld/eval_client.py --url ws://127.0.0.1:8000/ws --episodes 50 --out mt10_eval.json
+
+--in-process MODEL runs the same evaluation with the model loaded in this process through the Python package
+(python/, `pip install ./python`; docs/python.md) instead of a server: the same requests (a `reset` with the
+episode's seed, then `infer` with the policy's own noise stream), so the same seeds give the same chunks as
+`nina serve` with the same model and backend (--backend, default cpu), and the same report; its latencies are
+the in-process call, and `server_latency` is the same call timed around the policy alone.
+
+    python tools/metaworld/eval_client.py --in-process models/mt10-mlp.safetensors --episodes 50
 """
 import argparse
 import json
@@ -29,7 +37,46 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.append(os.path.dirname(HERE))  # tools/ (for nina_client); appended so it never shadows packages
 import mw_common  # noqa: E402
-from nina_client import NinaClient  # noqa: E402
+
+
+class InProcessClient:
+    """What evaluate() asks of a NinaClient (metadata, reset, infer, last_reply, url, close), answered by a
+    nina.Policy in this process. The policy's noise stream plays the connection's: `reset(seed)` restarts
+    it and `infer` without a seed draws from it, as `nina serve` does per connection."""
+
+    def __init__(self, model, backend="cpu"):
+        import nina  # the Python package (python/); only this mode needs it
+        self.policy = nina.load(model, backend=backend)
+        self.model = model
+        self.url = f"in-process:{model}"
+        self.last_reply = None
+
+    def metadata(self):
+        p = self.policy
+        info = p.info
+        return {"config": p.config, "backend": p.backend, "adapter": p.adapter,
+                "model": {"name": os.path.basename(self.model), "kind": p.kind, "params": info["params"],
+                          "format": info["format"]},
+                "encoder": p.encoder, "action_stats": p.action_stats, "model_card": p.card}
+
+    def reset(self, seed):
+        self.policy.reset(int(seed))
+        return True
+
+    def infer(self, h=None, obs=None, task=None, num_samples=1, temperature=1.0, seed=None, return_log_prob=False):
+        """As NinaClient.infer: actions [B, n, T, D] (a 1-D observation is a batch of one), and log p [B, n]."""
+        x = np.asarray(h if h is not None else obs, dtype=np.float32)
+        kw = {"h": x} if h is not None else {"obs": x, "task": 0 if task is None else task}
+        t0 = time.perf_counter()
+        actions, lp = self.policy.sample(n=int(num_samples), seed=seed, temperature=float(temperature), **kw)
+        ms = (time.perf_counter() - t0) * 1e3
+        if x.ndim == 1:
+            actions, lp = actions[None], (None if lp is None else lp[None])
+        self.last_reply = {"type": "infer", "shape": list(actions.shape), "timing_ms": {"server": ms}}
+        return (actions, lp) if return_log_prob else actions
+
+    def close(self):
+        self.policy = None
 
 
 def pct(xs, q):
@@ -177,6 +224,9 @@ def print_table(report):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", default="ws://127.0.0.1:8000/ws")
+    ap.add_argument("--in-process", metavar="MODEL", default=None,
+                    help="load MODEL in this process through the nina Python package instead of connecting to --url")
+    ap.add_argument("--backend", default="cpu", help="execution path for --in-process (auto, cpu, wgpu)")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task (seeds seed_base + k)")
     ap.add_argument("--tasks", default=",".join(mw_common.MT10_TASKS), help="comma-separated MT10 task names")
     ap.add_argument("--out", default="mt10_eval.json")
@@ -192,7 +242,11 @@ def main():
 
     mw_common.quiet_warnings()
     task_ids = mw_common.mt10_task_ids([t for t in args.tasks.split(",") if t])
-    client = NinaClient(args.url)
+    if args.in_process:
+        client = InProcessClient(args.in_process, args.backend)
+    else:
+        from nina_client import NinaClient
+        client = NinaClient(args.url)
     report = evaluate(client, task_ids, args.episodes, args.seed_base, args.exec_steps, args.max_steps,
                       args.temperature, args.num_samples, args.select)
     client.close()
