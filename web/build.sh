@@ -13,4 +13,8 @@ cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web
 rm -rf web/www/pkg
 wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg \
   "${CARGO_TARGET_DIR:-target}/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
+# The page's revision (the benchmark page records it in its JSON, as `nina bench` records its own).
+REV=$(git describe --always --abbrev=12 --dirty 2>/dev/null || echo unknown)
+printf '{"revision": "%s", "wasm_bindgen": "%s", "built": "%s"}\n' "$REV" "$WBV" "$(date -u +%Y-%m-%dT%H:%M:%SZ)" \
+  > web/www/pkg/build-info.json
 echo "web/www/pkg: $(du -b web/www/pkg/nina_web_bg.wasm | cut -f1) bytes wasm, $(gzip -9c web/www/pkg/nina_web_bg.wasm | wc -c) gzipped"

@@ -7,12 +7,12 @@
 use js_sys::{Float32Array, Promise};
 use nina_runtime::exec::select::BackendChoice;
 use nina_runtime::exec::wgsl::gpu::Gpu;
-use nina_runtime::exec::{BackendInfo, PathKind};
+use nina_runtime::exec::{BackendInfo, ExecStats, PathKind};
 use nina_runtime::policy::load::model_from_bytes;
 use nina_runtime::policy::{InputNames, Noise, Observation, Output, Request, Work};
-use nina_runtime::{NinaError, NinaModel, Policy};
+use nina_runtime::{FlowConfig, NinaError, NinaModel, Policy};
 use serde::Serialize;
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell, RefMut};
 use std::rc::Rc;
 use std::sync::Arc;
 use wasm_bindgen::prelude::*;
@@ -53,6 +53,8 @@ struct BrowserAdapter {
     device: String,
     description: String,
     is_fallback_adapter: bool,
+    /// Any sign of a software rasteriser, in words (`None`: none seen).
+    software: Option<String>,
 }
 
 impl BrowserAdapter {
@@ -63,7 +65,13 @@ impl BrowserAdapter {
             self.vendor, self.architecture, self.device, self.description
         )
         .to_lowercase();
-        let known = ["swiftshader", "llvmpipe", "lavapipe", "software", "basic render"];
+        let known = [
+            "swiftshader",
+            "llvmpipe",
+            "lavapipe",
+            "software",
+            "basic render",
+        ];
         if self.is_fallback_adapter {
             Some(format!(
                 "the browser reports a fallback adapter{}",
@@ -77,9 +85,14 @@ impl BrowserAdapter {
     }
 
     fn named(&self) -> String {
-        let name = [&self.description, &self.device, &self.architecture, &self.vendor]
-            .into_iter()
-            .find(|s| !s.is_empty());
+        let name = [
+            &self.description,
+            &self.device,
+            &self.architecture,
+            &self.vendor,
+        ]
+        .into_iter()
+        .find(|s| !s.is_empty());
         name.map(|n| format!(" ({n})")).unwrap_or_default()
     }
 }
@@ -113,16 +126,54 @@ async fn browser_adapter() -> Result<BrowserAdapter, String> {
         return Err("no WebGPU adapter (requestAdapter() offered none)".into());
     }
     let info = get(&adapter, "info");
-    let fallback = get(&info, "isFallbackAdapter").as_bool()
+    let fallback = get(&info, "isFallbackAdapter")
+        .as_bool()
         .or_else(|| get(&adapter, "isFallbackAdapter").as_bool())
         .unwrap_or(false);
-    Ok(BrowserAdapter {
+    let mut a = BrowserAdapter {
         vendor: get_str(&info, "vendor"),
         architecture: get_str(&info, "architecture"),
         device: get_str(&info, "device"),
         description: get_str(&info, "description"),
         is_fallback_adapter: fallback,
+        software: None,
+    };
+    a.software = a.software();
+    Ok(a)
+}
+
+/// `webgpuAdapter()`'s answer: the adapter the browser offers, or why there is none.
+#[derive(Serialize)]
+struct AdapterReport<'a> {
+    available: bool,
+    reason: Option<&'a str>,
+    #[serde(flatten)]
+    adapter: Option<&'a BrowserAdapter>,
+}
+
+/// What the browser says about its WebGPU adapter, without opening a device: `{ available: true,
+/// vendor, architecture, device, description, is_fallback_adapter, software }` (`software`: a sign
+/// of a software rasteriser in words, or null), or `{ available: false, reason }`. The same reading
+/// `auto` decides on.
+#[wasm_bindgen(js_name = webgpuAdapter)]
+pub fn webgpu_adapter() -> Promise {
+    future_to_promise(async move {
+        let b = browser_adapter().await;
+        Ok(to_js(&AdapterReport {
+            available: b.is_ok(),
+            reason: b.as_ref().err().map(String::as_str),
+            adapter: b.as_ref().ok(),
+        }))
     })
+}
+
+/// The package's own version and build profile: `{ nina, profile }`.
+#[wasm_bindgen(js_name = buildInfo)]
+pub fn build_info() -> JsValue {
+    to_js(&serde_json::json!({
+        "nina": env!("CARGO_PKG_VERSION"),
+        "profile": if cfg!(debug_assertions) { "debug" } else { "wasm-release" },
+    }))
 }
 
 /// The page's WebGPU device (opened once).
@@ -156,7 +207,10 @@ fn describe(info: &BackendInfo, browser: Option<&BrowserAdapter>) -> String {
     let named = browser.map(|b| b.named()).unwrap_or_default();
     match (&info.adapter, info.path) {
         (Some(a), PathKind::Wgsl) if !a.name.is_empty() => {
-            format!("WebGPU: fused WGSL kernels on {} ({})", a.name, a.device_type)
+            format!(
+                "WebGPU: fused WGSL kernels on {} ({})",
+                a.name, a.device_type
+            )
         }
         (Some(_), PathKind::Wgsl) if !named.is_empty() => {
             format!("WebGPU: fused WGSL kernels on the browser's adapter{named}")
@@ -179,6 +233,133 @@ pub struct NinaPolicy {
     /// Why `auto` kept the path it kept, when it timed both.
     auto_note: Option<String>,
     load_ms: f64,
+    setup_ms: f64,
+    /// What does not change after binding, read without touching the policy (so a getter never
+    /// meets a call in flight).
+    fixed: Fixed,
+    /// Device work of the last finished call.
+    stats: Rc<Cell<ExecStats>>,
+}
+
+struct Fixed {
+    backend: BackendInfo,
+    config: FlowConfig,
+    card: Option<serde_json::Value>,
+    encoder: Option<nina_runtime::encoder::EncoderConfig>,
+    params: usize,
+    source: Option<String>,
+}
+
+impl Fixed {
+    fn of(p: &Policy) -> Fixed {
+        Fixed {
+            backend: p.backend().clone(),
+            config: p.config().clone(),
+            card: p.info().model_card.clone(),
+            encoder: p.encoder().map(|e| e.config.clone()),
+            params: p.info().params,
+            source: p.info().source.clone(),
+        }
+    }
+}
+
+/// One call at a time per policy: a second call while one is awaited is refused, not a panic.
+fn lock(inner: &Rc<RefCell<Policy>>) -> Result<RefMut<'_, Policy>, JsValue> {
+    inner.try_borrow_mut().map_err(|_| {
+        js_err("this policy is busy with another call: await it before the next (one call at a time per policy)")
+    })
+}
+
+fn choice_of(backend: &str) -> Result<BackendChoice, JsValue> {
+    let choice: BackendChoice = backend.parse().map_err(|_| {
+        js_err(format!(
+            "unknown backend `{backend}` (the browser build has auto, webgpu, cpu)"
+        ))
+    })?;
+    match choice {
+        BackendChoice::Auto | BackendChoice::Path(PathKind::Cpu | PathKind::Wgsl) => Ok(choice),
+        BackendChoice::Path(other) => Err(js_err(format!(
+            "backend `{other}` is not in the browser build (auto, webgpu, cpu)"
+        ))),
+    }
+}
+
+/// Binds a model to the path `choice` names; `t0` is when the whole load began (for `loadMs`).
+async fn bind(model: NinaModel, choice: BackendChoice, t0: f64) -> Result<NinaPolicy, JsValue> {
+    let browser = browser_adapter().await;
+    let t1 = now_ms();
+    let (policy, auto_note) = match choice {
+        BackendChoice::Path(PathKind::Wgsl) => {
+            let p = on_gpu(model)
+                .await
+                .map_err(|r| js_err(format!("WebGPU unavailable: {r}")))?;
+            (p, None)
+        }
+        BackendChoice::Auto => auto(model, &browser).await.map_err(js_err)?,
+        _ => (Policy::on_cpu(model, 1, None), None),
+    };
+    let setup_ms = now_ms() - t1;
+    Ok(NinaPolicy {
+        fixed: Fixed::of(&policy),
+        stats: Rc::new(Cell::new(ExecStats::default())),
+        inner: Rc::new(RefCell::new(policy)),
+        browser: browser.ok(),
+        auto_note,
+        load_ms: now_ms() - t0,
+        setup_ms,
+    })
+}
+
+/// The most floats a probe moves each way (64 MiB).
+const MAX_PROBE_FLOATS: u32 = 1 << 24;
+
+/// A bare submit-and-readback round trip on the page's WebGPU device (shaders/probe.wgsl): upload
+/// `floats` values, one trivial dispatch (y = x + 1), read y back.
+#[wasm_bindgen]
+pub struct NinaProbe {
+    probe: Rc<nina_runtime::exec::wgsl::Probe>,
+    x: Rc<Vec<f32>>,
+    setup_ms: f64,
+}
+
+#[wasm_bindgen]
+impl NinaProbe {
+    /// One round trip: resolves to `{ ms, maxAbsDiff }`, `maxAbsDiff` = max |y - (x + 1)| (0 when the
+    /// kernel and the readback are right).
+    pub fn run(&self) -> Promise {
+        let (probe, x) = (self.probe.clone(), self.x.clone());
+        future_to_promise(async move {
+            let t0 = now_ms();
+            let y = probe.run(&x).await.map_err(js_err)?;
+            let ms = now_ms() - t0;
+            if y.len() != x.len() {
+                return Err(js_err(format!(
+                    "the probe read back {} values, expected {}",
+                    y.len(),
+                    x.len()
+                )));
+            }
+            let diff = x
+                .iter()
+                .zip(&y)
+                .map(|(a, b)| (a + 1.0 - b).abs() as f64)
+                .fold(0.0, f64::max);
+            let obj = js_sys::Object::new();
+            let _ = js_sys::Reflect::set(&obj, &"ms".into(), &JsValue::from_f64(ms));
+            let _ = js_sys::Reflect::set(&obj, &"maxAbsDiff".into(), &JsValue::from_f64(diff));
+            Ok(obj.into())
+        })
+    }
+
+    /// Milliseconds spent compiling the probe's pipeline and creating its buffers.
+    #[wasm_bindgen(js_name = setupMs)]
+    pub fn setup_ms(&self) -> f64 {
+        self.setup_ms
+    }
+
+    pub fn floats(&self) -> u32 {
+        self.x.len() as u32
+    }
 }
 
 fn samples_result(o: Output, ms: f64) -> JsValue {
@@ -219,7 +400,14 @@ async fn time_calls(p: &mut Policy, iters: usize) -> Result<f64, NinaError> {
     Ok(t[t.len() / 2])
 }
 
-fn request<'a>(obs: &'a [f32], task: u32, n: usize, temperature: f32, noise: Noise<'a>, clamp: bool) -> Request<'a> {
+fn request<'a>(
+    obs: &'a [f32],
+    task: u32,
+    n: usize,
+    temperature: f32,
+    noise: Noise<'a>,
+    clamp: bool,
+) -> Request<'a> {
     Request {
         obs: Observation::Either {
             values: obs.into(),
@@ -246,29 +434,47 @@ impl NinaPolicy {
     pub fn load(bytes: Vec<u8>, backend: String) -> Promise {
         future_to_promise(async move {
             let t0 = now_ms();
-            let choice: BackendChoice = backend.parse().map_err(js_err)?;
+            let choice = choice_of(&backend)?;
             let model = model_from_bytes("<model bytes>", bytes).map_err(js_err)?;
-            let browser = browser_adapter().await;
-            let (policy, auto_note) = match choice {
-                BackendChoice::Path(PathKind::Cpu) => (Policy::on_cpu(model, 1, None), None),
-                BackendChoice::Path(PathKind::Wgsl) => {
-                    let p = on_gpu(model).await.map_err(|r| js_err(format!("WebGPU unavailable: {r}")))?;
-                    (p, None)
-                }
-                BackendChoice::Auto => auto(model, &browser).await.map_err(js_err)?,
-                BackendChoice::Path(other) => {
-                    return Err(js_err(format!(
-                        "backend `{other}` is not in the browser build (auto, webgpu, cpu)"
-                    )))
-                }
-            };
-            let policy = NinaPolicy {
-                inner: Rc::new(RefCell::new(policy)),
-                browser: browser.ok(),
-                auto_note,
-                load_ms: now_ms() - t0,
-            };
-            Ok(policy.into())
+            bind(model, choice, t0).await.map(Into::into)
+        })
+    }
+
+    /// A preset at the paper's size with seeded random weights (the runtime's `NinaModel::random`,
+    /// as `nina bench` and `nina sample --model nina-mlp` make it): `name` is 'nina-mlp' or
+    /// 'nina-transformer', `seed` a non-negative integer up to 2^53 - 1, `backend` as in `load`.
+    /// The observation is h (vlm_dim = 1024 values); presets have no encoder.
+    pub fn preset(name: String, seed: f64, backend: String) -> Promise {
+        future_to_promise(async move {
+            let t0 = now_ms();
+            let choice = choice_of(&backend)?;
+            let seed = seed_of(seed)?;
+            let cfg = FlowConfig::preset(&name).ok_or_else(|| {
+                js_err(format!(
+                    "unknown preset `{name}` (nina-mlp, nina-transformer)"
+                ))
+            })?;
+            let mut model = NinaModel::random(cfg, seed).map_err(js_err)?;
+            model.meta.source = Some(format!(
+                "preset {name}, seeded random weights (seed {seed})"
+            ));
+            bind(model, choice, t0).await.map(Into::into)
+        })
+    }
+
+    /// The same model on another backend ('auto' | 'webgpu' | 'cpu'): a new policy (this one is
+    /// untouched), without parsing the file or generating the weights again.
+    #[wasm_bindgen(js_name = withBackend)]
+    pub fn with_backend(&self, backend: String) -> Promise {
+        let inner = self.inner.clone();
+        future_to_promise(async move {
+            let t0 = now_ms();
+            let choice = choice_of(&backend)?;
+            let model = lock(&inner)?
+                .model()
+                .map(|m| m.as_ref().clone())
+                .ok_or_else(|| js_err("this policy holds no NinA model"))?;
+            bind(model, choice, t0).await.map(Into::into)
         })
     }
 
@@ -280,7 +486,7 @@ impl NinaPolicy {
         let inner = self.inner.clone();
         future_to_promise(async move {
             let (on_gpu, n) = {
-                let p = inner.borrow();
+                let p = lock(&inner)?;
                 (p.backend().path == PathKind::Wgsl, p.config().flat_dim())
             };
             let gpu = GPU.with(|g| g.borrow().clone());
@@ -308,9 +514,13 @@ impl NinaPolicy {
 
     #[wasm_bindgen(js_name = backendInfo)]
     pub fn backend_info(&self) -> JsValue {
-        let p = self.inner.borrow();
-        let info = p.backend();
+        let info = &self.fixed.backend;
         let mut description = describe(info, self.browser.as_ref());
+        if info.path == PathKind::Wgsl
+            && self.browser.as_ref().is_some_and(|b| b.software.is_some())
+        {
+            description.push_str(", a software or fallback adapter: expect it to be slower than the CPU path in wasm");
+        }
         if let Some(n) = &self.auto_note {
             description = format!("{description}; {n}");
         }
@@ -324,32 +534,84 @@ impl NinaPolicy {
     }
 
     pub fn config(&self) -> JsValue {
-        to_js(self.inner.borrow().config())
+        to_js(&self.fixed.config)
     }
 
     #[wasm_bindgen(js_name = modelCard)]
     pub fn model_card(&self) -> JsValue {
-        to_js(&self.inner.borrow().info().model_card)
+        to_js(&self.fixed.card)
     }
 
     pub fn encoder(&self) -> JsValue {
-        to_js(&self.inner.borrow().encoder().map(|e| &e.config))
+        to_js(&self.fixed.encoder)
     }
 
+    /// Milliseconds from the call of `load` / `preset` / `withBackend` to the bound policy (parse
+    /// or weight generation, then `setupMs`).
     #[wasm_bindgen(js_name = loadMs)]
     pub fn load_ms(&self) -> f64 {
         self.load_ms
     }
 
+    /// Milliseconds spent building the execution path alone: weight packing and upload, pipeline
+    /// compile and the warm-up dispatch (and, for 'auto' on a hardware adapter, its timing of both
+    /// paths). What `nina bench` calls setup_ms.
+    #[wasm_bindgen(js_name = setupMs)]
+    pub fn setup_ms(&self) -> f64 {
+        self.setup_ms
+    }
+
+    /// Parameters and provenance: `{ params, source }` (`source`: e.g. "preset nina-mlp, seeded
+    /// random weights (seed 0)", or null for a file).
+    #[wasm_bindgen(js_name = modelInfo)]
+    pub fn model_info(&self) -> JsValue {
+        to_js(&serde_json::json!({ "params": self.fixed.params, "source": self.fixed.source }))
+    }
+
+    /// Device work of the last call: `{ dispatches, submissions }` (0 on the CPU path).
+    #[wasm_bindgen(js_name = lastStats)]
+    pub fn last_stats(&self) -> JsValue {
+        to_js(&self.stats.get())
+    }
+
+    /// A bare round-trip probe of `floats` values each way on this policy's WebGPU device (see
+    /// `NinaProbe`); resolves to null on the CPU path.
+    pub fn probe(&self, floats: u32) -> Promise {
+        let on_gpu = self.fixed.backend.path == PathKind::Wgsl;
+        future_to_promise(async move {
+            if floats == 0 || floats > MAX_PROBE_FLOATS {
+                return Err(js_err(format!(
+                    "input `floats`: must be 1 to {MAX_PROBE_FLOATS}, got {floats}"
+                )));
+            }
+            let gpu = GPU.with(|g| g.borrow().clone());
+            let (true, Some(gpu)) = (on_gpu, gpu) else {
+                return Ok(JsValue::NULL);
+            };
+            let t0 = now_ms();
+            let probe = nina_runtime::exec::wgsl::Probe::new(gpu, floats as usize)
+                .await
+                .map_err(js_err)?;
+            // Distinct values, so a misplaced or stale element shows in maxAbsDiff.
+            let x: Vec<f32> = (0..floats).map(|i| (i % 251) as f32 / 64.0 - 2.0).collect();
+            Ok(NinaProbe {
+                probe: Rc::new(probe),
+                x: Rc::new(x),
+                setup_ms: now_ms() - t0,
+            }
+            .into())
+        })
+    }
+
     /// n chunks for one observation, z ~ N(0, temperature^2) from ChaCha8(seed) (as native).
     pub fn sample(&self, obs: Vec<f32>, task: u32, n: u32, temperature: f32, seed: f64) -> Promise {
-        let inner = self.inner.clone();
+        let (inner, stats) = (self.inner.clone(), self.stats.clone());
         future_to_promise(async move {
             let t0 = now_ms();
             let seed = seed_of(seed)?;
-            let mut p = inner.borrow_mut();
+            let mut p = lock(&inner)?;
             let req = request(&obs, task, n as usize, temperature, Noise::Seed(seed), true);
-            let out = p.run_async(req).await.map_err(js_err)?;
+            let out = run(&mut p, &stats, req).await?;
             Ok(samples_result(out, now_ms() - t0))
         })
     }
@@ -357,10 +619,10 @@ impl NinaPolicy {
     /// Chunks for caller-supplied base noise z (n * T * D values); clamp=false gives the raw inverse.
     #[wasm_bindgen(js_name = sampleWithNoise)]
     pub fn sample_with_noise(&self, obs: Vec<f32>, task: u32, z: Vec<f32>, clamp: bool) -> Promise {
-        let inner = self.inner.clone();
+        let (inner, stats) = (self.inner.clone(), self.stats.clone());
         future_to_promise(async move {
             let t0 = now_ms();
-            let mut p = inner.borrow_mut();
+            let mut p = lock(&inner)?;
             let f = p.config().flat_dim();
             if z.is_empty() || z.len() % f != 0 {
                 return Err(js_err(format!(
@@ -370,7 +632,7 @@ impl NinaPolicy {
             }
             let n = z.len() / f;
             let req = request(&obs, task, n, 1.0, Noise::Given(z.as_slice().into()), clamp);
-            let out = p.run_async(req).await.map_err(js_err)?;
+            let out = run(&mut p, &stats, req).await?;
             Ok(samples_result(out, now_ms() - t0))
         })
     }
@@ -378,9 +640,9 @@ impl NinaPolicy {
     /// log p(actions | obs) for n chunks of one observation.
     #[wasm_bindgen(js_name = logProb)]
     pub fn log_prob(&self, obs: Vec<f32>, task: u32, actions: Vec<f32>) -> Promise {
-        let inner = self.inner.clone();
+        let (inner, stats) = (self.inner.clone(), self.stats.clone());
         future_to_promise(async move {
-            let mut p = inner.borrow_mut();
+            let mut p = lock(&inner)?;
             let f = p.config().flat_dim();
             if actions.is_empty() || actions.len() % f != 0 {
                 return Err(js_err(format!(
@@ -394,10 +656,17 @@ impl NinaPolicy {
                 },
                 ..request(&obs, task, actions.len() / f, 1.0, Noise::Stream, false)
             };
-            let out = p.run_async(req).await.map_err(js_err)?;
+            let out = run(&mut p, &stats, req).await?;
             Ok(Float32Array::from(&out.log_prob.unwrap_or_default()[..]).into())
         })
     }
+}
+
+/// One request through the policy layer, recording the call's device work.
+async fn run(p: &mut Policy, stats: &Cell<ExecStats>, req: Request<'_>) -> Result<Output, JsValue> {
+    let out = p.run_async(req).await;
+    stats.set(p.stats());
+    out.map_err(js_err)
 }
 
 async fn on_gpu(model: NinaModel) -> Result<Policy, String> {
@@ -427,7 +696,8 @@ async fn auto(
     let mut cpu = Policy::on_cpu(model, 1, None);
     let g = time_calls(&mut gpu, 5).await?;
     let c = time_calls(&mut cpu, 5).await?;
-    let timing = format!("auto timed 5 warm 8-sample calls of each: WebGPU {g:.3} ms, CPU {c:.3} ms");
+    let timing =
+        format!("auto timed 5 warm 8-sample calls of each: WebGPU {g:.3} ms, CPU {c:.3} ms");
     if g <= c {
         Ok((gpu, Some(format!("{timing}; kept WebGPU"))))
     } else {
