@@ -5,7 +5,6 @@
 //! Data flows one way: a model file -> [`io`] -> [`model::NinaModel`] -> an [`exec`] path ->
 //! [`policy::Policy`] -> a front end.
 
-#[cfg(feature = "burn")]
 pub mod baseline;
 pub mod config;
 pub mod encoder;

@@ -328,3 +328,75 @@ pub fn from_json(j: &serde_json::Value) -> Value {
         ),
     }
 }
+
+/// Recorded frames of every request type (the seeds of the fuzz corpus, `fuzz/corpus/request`, and
+/// of the stable fuzz test below).
+#[allow(dead_code)]
+pub fn sample_frames() -> Vec<Vec<u8>> {
+    let f = |pairs: Vec<(&str, Value)>| encode(pairs);
+    let bin = |n: usize| Value::Binary((0..n).flat_map(|i| (i as f32 * 0.01).to_le_bytes()).collect());
+    vec![
+        f(vec![("type", "infer".into()), ("id", 1.into()), ("h", bin(16)), ("seed", 7.into())]),
+        f(vec![
+            ("type", "infer".into()),
+            ("obs", Value::Array((0..4).map(|i| Value::F32(i as f32)).collect())),
+            ("task", 2.into()),
+            ("batch", 2.into()),
+            ("num_samples", 3.into()),
+            ("temperature", Value::F64(0.5)),
+            ("return_log_prob", true.into()),
+            ("clamp", false.into()),
+            ("protocol", 1.into()),
+        ]),
+        f(vec![("type", "infer".into()), ("h", bin(16)), ("noise", bin(20))]),
+        f(vec![("type", "log_prob".into()), ("h", bin(16)), ("actions", bin(20)), ("num_samples", 1.into())]),
+        f(vec![("type", "reset".into()), ("seed", 3.into())]),
+        f(vec![("type", "metadata".into()), ("id", "a".into())]),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nina_runtime::{FlowConfig, PolicyKind, Rules};
+    use rand::{RngExt, SeedableRng};
+
+    /// A fixed-seed fuzzing pass over the parser and the policy layer's checks behind it (the
+    /// coverage-guided one is fuzz/fuzz_targets/request.rs): mutated frames never panic.
+    #[test]
+    fn mutated_frames_never_panic() {
+        let shape = FlowConfig {
+            n_layers: 2,
+            affine_dim: 8,
+            act_window_size: 10,
+            action_dim: 2,
+            vlm_dim: 16,
+            cond_dim: 8,
+            ..FlowConfig::nina_mlp()
+        };
+        let rules = Rules::new(shape, None, PolicyKind::Nina);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let frames = sample_frames();
+        let mut n = 0;
+        for _ in 0..1000 {
+            for base in &frames {
+                let mut b = base.clone();
+                for _ in 0..rng.random_range(1..4) {
+                    let i = rng.random_range(0..b.len());
+                    match rng.random_range(0..4u32) {
+                        0 => b[i] ^= 1 << rng.random_range(0..8),
+                        1 => b[i] = [0x00, 0xff, 0xdd, 0xc5, 0xcf, 0xcb, 0x7f][rng.random_range(0..7)],
+                        2 => b.truncate(i.max(1)),
+                        _ => b.insert(i, rng.random()),
+                    }
+                }
+                let p = parse(&b, 4096, Floats::Bin);
+                if let Ok(Frame::Work(req)) = p.frame {
+                    let _ = rules.prepare(req, &mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
+                }
+                n += 1;
+            }
+        }
+        assert!(n >= 6000);
+    }
+}
