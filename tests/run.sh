@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# The test command (README): formatting; every crate's tests in the dev profile (the WGSL kernels on
-# a real wgpu adapter when lavapipe is installed); a type-check of the CUDA training build; the browser
-# package built and driven in headless Chromium (WebGPU and the CPU fallback, parity with the native
-# CLI); the MetaWorld client against a real `nina serve`; the result tables in docs/ against
-# docs/results/. Prerequisites are installed by .ci/run.
+# The test command (README): formatting; every crate's tests in the dev profile (the WGSL kernels on a
+# real wgpu adapter when lavapipe is installed; the burn paths included); the lean CLI (no burn) built
+# and run; a type-check of the CUDA training build; the Python package installed the README's way and
+# its tests; the browser package built and driven in headless Chromium (WebGPU and the CPU fallback,
+# parity with the native CLI, the benchmark page); the MetaWorld client against a real `nina serve`;
+# a small load test of the server; the docs' result tables against the raw reports. Prerequisites are
+# installed by .ci/run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -14,9 +16,10 @@ if [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ]; then
   [ -n "${VK_ICD_FILENAMES:-}" ] || export VK_ICD_FILENAMES=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json
   export NINA_REQUIRE_ADAPTER="${NINA_REQUIRE_ADAPTER:-1}"
 fi
-if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
-  XDG_RUNTIME_DIR=$(mktemp -d); chmod 700 "$XDG_RUNTIME_DIR"; export XDG_RUNTIME_DIR
-fi
+# node >= 20 from .ci/run's fallback, if it installed one.
+[ -x .tools/node/node_modules/.bin/node ] && export PATH="$PWD/.tools/node/node_modules/.bin:$PATH"
+# The Python packages live in .venv (.ci/run); without it, the interpreter on PATH.
+PY=python3; [ -x .venv/bin/python ] && PY=.venv/bin/python
 
 step() { echo; echo "== $* ($(date +%T))"; }
 t0=$(date +%s)
@@ -24,15 +27,37 @@ t0=$(date +%s)
 step "cargo fmt --check"
 cargo fmt --all -- --check
 
-step "cargo test --workspace"
-cargo test --workspace --locked
-# The `nina` binary the integration tests just used (built with the workspace's unified features; a
-# separate `cargo run -p nina-cli` would rebuild the runtime with a different feature set).
-NINA="${CARGO_TARGET_DIR:-target}/debug/nina"
-[ -x "$NINA" ] || { echo "missing $NINA after cargo test"; exit 1; }
+step "cargo test --workspace (the full build: --features nina-cli/burn)"
+cargo test --workspace --locked --features nina-cli/burn
+# The `nina` binary the integration tests just used (the full one, with burn), kept apart from the lean
+# build below, which writes the same path.
+T="${CARGO_TARGET_DIR:-target}"
+[ -x "$T/debug/nina" ] || { echo "missing $T/debug/nina after cargo test"; exit 1; }
+cp "$T/debug/nina" "$T/debug/nina-full"
+NINA="$T/debug/nina-full"
+
+step "the lean CLI (the README's first command: no burn) builds and runs"
+cargo build -p nina-cli --locked
+out=$("$T/debug/nina" sample --model models/lasa-mlp.safetensors --obs 0.5,-0.3 --task 13 --n 2 --seed 7 2>&1)
+echo "$out" | head -4
+if echo "$out" | grep -q '^error'; then echo "the lean nina printed an error line"; exit 1; fi
+echo "$out" | grep -q 'sample 1: log p' || { echo "the lean nina printed no samples"; exit 1; }
+note=$("$T/debug/nina" bench --models nina-mlp,flower-31m --paths cpu,burn-ndarray --batch 1 --runs 3 2>&1)
+echo "$note" | grep -q 'built without burn' || { echo "the lean bench did not say what it left out: $note"; exit 1; }
+lean=$("$T/debug/nina" serve --model models/mt10-flower.safetensors --port 0 2>&1 || true)
+echo "$lean" | grep -q 'features burn' || { echo "the lean serve did not say how to get burn: $lean"; exit 1; }
 
 step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backend compiles kernels with NVRTC at run time)"
 cargo check -p nina-train --features cuda --locked
+
+if [ -x .venv/bin/python ]; then
+  step "Python package: pip install ./python into .venv (the README's way), then pytest python/tests"
+  .venv/bin/python -m pip install -q ./python
+  .venv/bin/python -m pytest -q python/tests
+else
+  echo; echo "== Python package skipped: no .venv (run .ci/run)"
+  [ -z "${CI:-}" ] || exit 1
+fi
 
 if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -d web/e2e/node_modules ]; then
   step "browser: build the wasm package, drive the page in headless Chromium"
@@ -40,27 +65,30 @@ if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -
   parity=$(mktemp --suffix .json)
   "$NINA" sample --model models/lasa-mlp.safetensors --obs 0.5,-0.3 --task 13 --n 2 \
     --seed 7 --no-clamp --backend cpu --json "$parity" --model-url models/lasa-mlp.safetensors
-  port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-  python3 -m http.server "$port" --bind 127.0.0.1 --directory web/www > /dev/null 2>&1 &
+  port=$("$PY" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+  "$PY" -m http.server "$port" --bind 127.0.0.1 --directory web/www > /dev/null 2>&1 &
   srv=$!
   trap 'kill $srv 2> /dev/null || true' EXIT
   sleep 1
-  NINA_WEB_URL="http://127.0.0.1:$port/" NINA_PARITY_JSON="$parity" node web/e2e/run.mjs
+  NINA_BIN="$NINA" NINA_WEB_URL="http://127.0.0.1:$port/" NINA_PARITY_JSON="$parity" node web/e2e/run.mjs
   kill $srv 2> /dev/null || true
 else
   echo; echo "== browser test skipped: chromium, wasm-bindgen or web/e2e/node_modules missing (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1
 fi
 
-if python3 -c 'import metaworld, msgpack, websockets, packaging' 2> /dev/null; then
+if "$PY" -c 'import metaworld, msgpack, websockets, packaging' 2> /dev/null; then
   step "MetaWorld smoke test: nina serve (shipped mt10-mlp) + tools/metaworld/eval_client.py, 2 episodes of reach-v3, + protocol.py"
-  python3 tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors
+  "$PY" tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors
+  step "server load test (small): 8 clients x 20 requests bit for bit, a slow reader, a connect-and-drop storm, 300 idle sockets, 20 half-sent 8 MiB frames"
+  "$PY" tools/loadtest.py --nina "$NINA" --clients 8 --requests 20 --slow-reader --storm 50 \
+    --idle-sockets 300 --half-frames 20 --settle 3 --server-args "--handshake-timeout 2" --rss-bound-mb 400
 else
-  echo; echo "== MetaWorld smoke test skipped: python3 packages metaworld, msgpack, websockets, packaging missing (run .ci/run)"
+  echo; echo "== MetaWorld smoke and load tests skipped: python packages metaworld, msgpack, websockets, packaging missing (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1
 fi
 
 step "result tables in docs/ match docs/results (tools/results.py --check; standard library only)"
-python3 tools/results.py --check
+"$PY" tools/results.py --check
 
 echo; echo "all tests passed in $(( $(date +%s) - t0 )) s"

@@ -167,14 +167,17 @@ fn fused_wgsl_matches_reference_and_cpu_on_every_fixture() {
 }
 
 /// burn-wgpu runs the same burn Modules as burn-ndarray (checked on every fixture in parity.rs); here
-/// one fixture per kind shows the backend itself is right. (All eight take minutes on lavapipe, most
-/// of it compiling burn's per-op kernels.)
+/// the two smallest fixtures, one per kind, show the backend itself is right. Most of the time goes
+/// into compiling burn's per-op kernels on the adapter (the paper-size fixtures took 10 minutes on
+/// lavapipe for the same check), so each case says how long it took.
 #[test]
 fn burn_wgpu_matches_reference() {
     if gpu_or_skip("burn-wgpu parity").is_none() {
         return;
     }
-    for name in ["mlp-paper", "mlp-noplu", "trans-mid"] {
+    for name in ["mlp-t6d4", "trans-t4d3"] {
+        let t0 = std::time::Instant::now();
+        eprintln!("burn-wgpu parity: {name} ...");
         let case = load_case(&name);
         let mut exec = BurnExec::wgpu(&case.model, None).unwrap();
         check(
@@ -183,6 +186,7 @@ fn burn_wgpu_matches_reference() {
             &mut exec,
             &mut CpuExec::new(&case.model),
         );
+        eprintln!("burn-wgpu parity: {name} done in {:.1} s", t0.elapsed().as_secs_f64());
     }
 }
 
