@@ -2,16 +2,31 @@
 // wasm package (docs/web-api.md). No framework, no bundler; the only network traffic is to this server.
 //
 // URL parameters: ?model=PATH (default models/lasa-mlp.safetensors), ?backend=auto|webgpu|cpu (default
-// auto), ?shape=NAME or index, ?k=1..16.
-// Test hooks: window.ninaReady and window.ninaTest (see the end of this file and web/README.md).
+// auto), ?shape=NAME or index, ?start=x,y, ?k=1..16, ?seed=N.
+// The page reports its state in the DOM (web/README.md): body[data-state], body[data-backend],
+// body[data-rollout-done], the rollout caption's data-* and the samples table's rows.
+
+import { MAX_CHUNKS, NEAR, newRollout, runRollout } from './rollout.js';
 
 const params = new URLSearchParams(location.search);
-const DEFAULT_MODEL = 'models/lasa-mlp.safetensors';
-const MODEL_URL = params.get('model') || DEFAULT_MODEL;
-const INITIAL_BACKEND = params.get('backend') || 'auto';
-const NEAR = 0.02;            // "near the origin": stop re-planning inside this radius (state units)
-const FAR = 3;                // stop a sample that has wandered this far out (state units)
-const MAX_CHUNKS = 30;
+const SHIPPED = [
+  { url: 'models/lasa-mlp.safetensors', label: 'NinA-MLP trained on LASA' },
+  { url: 'models/lasa-transformer.safetensors', label: 'NinA-Transformer trained on LASA' },
+];
+const MODEL_URL = params.get('model') || SHIPPED[0].url;
+const BACKENDS = ['auto', 'webgpu', 'cpu'];
+const INITIAL_BACKEND = BACKENDS.includes(params.get('backend')) ? params.get('backend') : 'auto';
+// The README's example (`nina sample --obs 0.5,-0.3 --task 13`): shape 13, Multi_Models_2, from (0.5, -0.3).
+const DEFAULT = { task: 13, start: [0.5, -0.3], seed: 0 };
+// Starts where the 8 samples visibly take different ways, one per multimodal shape: the best of a grid
+// search by web/e2e/find-presets.mjs (rollout.js's splitScore over a 15 x 15 grid and seeds 0-2; how
+// they were chosen and their scores: web/README.md, "Presets").
+const PRESETS = [
+  { label: 'Multi_Models_1', task: 12, start: [0.875, 0], seed: 0 },
+  { label: 'Multi_Models_2', task: 13, start: [0.75, -0.125], seed: 1 },
+  { label: 'Multi_Models_3', task: 14, start: [0.125, 0.75], seed: 0 },
+  { label: 'Multi_Models_4', task: 15, start: [-0.5, 0.25], seed: 0 },
+];
 const LATENCY_WINDOW = 50;
 const STEPS_PER_SECOND = 150; // animation speed of the rollouts
 const COLORS = ['#1f77b4', '#ff7f0e', '#2ca02c', '#d62728', '#9467bd', '#8c564b', '#e377c2', '#17becf',
@@ -20,6 +35,7 @@ const COLORS = ['#1f77b4', '#ff7f0e', '#2ca02c', '#d62728', '#9467bd', '#8c564b'
 const $ = (id) => document.getElementById(id);
 const canvas = $('canvas');
 const ctx2d = canvas.getContext('2d');
+const body = document.body;
 
 const S = {
   nina: null,            // the imported package
@@ -28,15 +44,14 @@ const S = {
   info: null,            // policy.backendInfo()
   cfg: null, enc: null, card: null,
   T: 0, D: 0, a2s: 0.0625, a2sSource: '',
-  modelUrl: MODEL_URL,
-  loadSummary: null,     // { backend, loadMs, fetchMs, wallMs }
+  choice: INITIAL_BACKEND,
   loading: null,         // promise of the latest (re)load
-  webgpu: null,          // promise of { ok, reason, adapter }
-  task: 0, k: 8, temperature: 1, seed: 0, maxChunks: MAX_CHUNKS,
-  start: [0.6, 0.6],
+  task: DEFAULT.task, k: 8, temperature: 1, seed: DEFAULT.seed, maxChunks: MAX_CHUNKS,
+  start: DEFAULT.start.slice(),
   rollout: null,
   busy: 0,
-  latencies: [],
+  calls: { many: [], one: [] }, // { n, ms } of the last LATENCY_WINDOW sample() calls of K > 1 and of 1 sample
+  timerMs: null,         // the resolution of performance.now() here
   bytes: new Map(),      // url -> Uint8Array (so a backend switch does not re-fetch)
 };
 
@@ -50,30 +65,6 @@ function serial(fn) {
   return p;
 }
 
-// `seed` is a u64 on the Rust side; depending on the binding it is a Number or a BigInt in JS.
-let seedAsBigInt = false;
-async function callSample(policy, obs, task, n, temperature, seed) {
-  const s = seed >>> 0;
-  if (!seedAsBigInt) {
-    try {
-      return await policy.sample(obs, task, n, temperature, s);
-    } catch (e) {
-      if (!(e instanceof TypeError && /bigint/i.test(String(e.message)))) throw e;
-      seedAsBigInt = true;
-    }
-  }
-  return await policy.sample(obs, task, n, temperature, BigInt(s));
-}
-
-// wasm-bindgen/serde may hand JSON objects over as Map; the page (and the test hooks) want plain objects.
-function plain(x) {
-  if (x instanceof Map) return Object.fromEntries([...x].map(([k, v]) => [k, plain(v)]));
-  if (Array.isArray(x)) return x.map(plain);
-  if (x && typeof x === 'object' && !ArrayBuffer.isView(x)) return Object.fromEntries(Object.entries(x).map(([k, v]) => [k, plain(v)]));
-  return x;
-}
-const infoOf = (policy) => plain(policy.backendInfo());
-
 function errText(e) {
   return e && e.message ? e.message : String(e);
 }
@@ -82,6 +73,19 @@ function showError(msg) {
   const el = $('error');
   el.hidden = !msg;
   el.textContent = msg || '';
+}
+
+// The smallest step performance.now() takes here (browsers coarsen it: 0.1 ms in Chromium unless the
+// page is cross-origin isolated).
+function timerResolution() {
+  let best = Infinity;
+  const end = performance.now() + 3;
+  let last = performance.now();
+  while (last < end) {
+    const t = performance.now();
+    if (t > last) { best = Math.min(best, t - last); last = t; }
+  }
+  return best;
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -128,25 +132,16 @@ async function fetchBytes(url) {
   return { bytes, fetchMs: performance.now() - t0 };
 }
 
-async function loadPolicy(url, backend) {
-  const { bytes, fetchMs } = await fetchBytes(url);
-  setLoad(backend === 'cpu' ? 'preparing the CPU path…' : 'compiling kernels…', null);
-  const t0 = performance.now();
-  const policy = await S.nina.NinaPolicy.load(bytes, backend);
-  return { policy, fetchMs, wallMs: performance.now() - t0 };
-}
-
 function checkModel(policy) {
-  const cfg = plain(policy.config());
-  const enc = plain(policy.encoder());
+  const cfg = policy.config();
+  const enc = policy.encoder();
   if (cfg.action_dim !== 2) {
-    throw new Error(`this model has action_dim ${cfg.action_dim}; the LASA demo needs a 2-D action (velocity)`);
+    throw new Error(`this model has action_dim ${cfg.action_dim}; the LASA demo needs a 2-D action (the pen's velocity)`);
   }
   if (!enc || enc.state_dim !== 2) {
-    throw new Error('this model has no 2-D state encoder (nina.encoder with state_dim 2); ' +
-      'the LASA demo feeds it the pen position');
+    throw new Error('this model has no 2-D state encoder (nina.encoder with state_dim 2); the LASA demo feeds it the pen position');
   }
-  return { cfg, enc, card: plain(policy.modelCard()) };
+  return { cfg, enc, card: policy.modelCard() };
 }
 
 function actionToState(card) {
@@ -155,165 +150,124 @@ function actionToState(card) {
   return [S.demos.action_to_state, 'lasa_demos.json'];
 }
 
-// (Re)load the policy with `backend` ('auto' | 'webgpu' | 'cpu'). On failure the previous policy stays.
+// The model could not be used at all: say why, list the shipped models, and take the controls away.
+function modelUnusable(msg) {
+  body.dataset.state = 'failed';
+  setLoad('no usable model', 0, 'failed');
+  $('app').hidden = true;
+  const box = $('model-error');
+  box.hidden = false;
+  $('model-error-text').textContent = msg;
+  const ul = $('model-choices');
+  ul.textContent = '';
+  for (const m of SHIPPED) {
+    const li = document.createElement('li');
+    const a = document.createElement('a');
+    const q = new URLSearchParams(location.search);
+    q.set('model', m.url);
+    a.href = `?${q}`;
+    a.textContent = m.url;
+    li.append(a, ` (${m.label})`);
+    ul.appendChild(li);
+  }
+}
+
+// (Re)load the policy with `backend` ('auto' | 'webgpu' | 'cpu'). On failure the previous policy stays
+// (and the promise rejects; `unusable` marks a model the page cannot use at all).
 function activate(backend) {
   if (S.rollout) S.rollout.cancelled = true;
   setControlsBusy(+1);
+  const prev = S.choice;
+  S.choice = backend;
+  body.dataset.state = 'loading';
   const p = serial(async () => {
-    const t0 = performance.now();
-    let loaded;
+    let fetched;
     try {
-      loaded = await loadPolicy(S.modelUrl, backend);
+      fetched = await fetchBytes(MODEL_URL);
     } catch (e) {
-      setLoad(`load failed (${backend}): ${errText(e)}`, 0, 'failed');
-      throw e;
+      throw Object.assign(new Error(errText(e)), { unusable: true });
+    }
+    setLoad(backend === 'cpu' ? 'preparing the CPU path…' : backend === 'webgpu' ? 'compiling kernels…' : 'choosing a backend…', null);
+    const t0 = performance.now();
+    let policy;
+    try {
+      policy = await S.nina.NinaPolicy.load(fetched.bytes, backend);
+    } catch (e) {
+      // 'auto' and 'cpu' fall back or need no device: a failure there is the model's.
+      throw Object.assign(new Error(`NinaPolicy.load(…, '${backend}') failed: ${errText(e)}`), { unusable: backend !== 'webgpu' });
     }
     let meta;
     try {
-      meta = checkModel(loaded.policy);
+      meta = checkModel(policy);
     } catch (e) {
-      loaded.policy.free();
-      setLoad(`unusable model: ${errText(e)}`, 0, 'failed');
-      throw e;
+      policy.free();
+      throw Object.assign(new Error(`${MODEL_URL} is not a LASA policy: ${errText(e)}`), { unusable: true });
     }
+    // One untimed call, so the latency line reports warm calls (the first one runs cold code).
+    await policy.sample(Float32Array.from(S.start), S.task, S.k, 1, 0).catch(() => {});
     if (S.policy) S.policy.free();
-    S.policy = loaded.policy;
-    S.info = infoOf(S.policy);
+    S.policy = policy;
+    S.info = policy.backendInfo();
     Object.assign(S, meta);
     S.T = meta.cfg.act_window_size;
     S.D = meta.cfg.action_dim;
     [S.a2s, S.a2sSource] = actionToState(meta.card);
-    S.latencies = [];
-    const loadMs = S.policy.loadMs();
-    S.loadSummary = { backend: S.info, loadMs, fetchMs: loaded.fetchMs, wallMs: performance.now() - t0 };
-    setLoad(`ready: ${S.info.path === 'wgsl' ? 'WebGPU' : 'CPU'}`, 1, 'done');
-    $('load-time').textContent = `loaded in ${Math.round(S.loadSummary.wallMs)} ms` +
-      ` (fetch ${Math.round(loaded.fetchMs)} ms, NinaPolicy.load ${loadMs.toFixed(1)} ms)`;
-    return S.loadSummary;
+    S.calls = { many: [], one: [] };
+    S.load = { loadMs: policy.loadMs(), fetchMs: fetched.fetchMs, wallMs: performance.now() - t0 };
+    setLoad(`ready: ${S.info.path === 'wgsl' ? 'WebGPU' : 'CPU in wasm'}`, 1, 'done');
+    $('load-time').textContent = `loaded in ${Math.round(S.load.wallMs + fetched.fetchMs)} ms`;
+    body.dataset.backend = S.info.path;
+    return S.info;
   });
-  S.loading = p.finally(() => {
+  S.loading = p.then((info) => info, (e) => {
+    S.choice = prev;
+    if (S.policy) {
+      setLoad(`switch to ${backend} failed; kept the previous backend`, 1, 'done');
+      showError(errText(e));
+    }
+    throw e;
+  }).finally(() => {
     setControlsBusy(-1);
+    body.dataset.state = S.policy ? 'ready' : 'failed';
+    body.dataset.backendChoice = S.choice;
     updatePanel();
   });
-  S.loading.catch((e) => showError(errText(e)));
+  S.loading.catch(() => {});
   return S.loading;
 }
 
-async function probeWebGPU() {
-  if (!navigator.gpu) return { ok: false, reason: 'navigator.gpu is not available' };
-  try {
-    const a = await navigator.gpu.requestAdapter();
-    if (!a) return { ok: false, reason: 'no WebGPU adapter' };
-    const i = a.info || {};
-    return { ok: true, reason: null, adapter: { vendor: i.vendor, architecture: i.architecture, device: i.device, description: i.description, isFallbackAdapter: !!(a.isFallbackAdapter || i.isFallbackAdapter) } };
-  } catch (e) {
-    return { ok: false, reason: `requestAdapter failed: ${errText(e)}` };
-  }
-}
-
 // ---------------------------------------------------------------------------------------------------
-// Rollouts: closed loop, re-planning every T steps.
+// Rollouts: closed loop, re-planning every T steps (rollout.js); drawn step by step.
 
-function mixSeed(seed, chunk, sample) {
-  let h = (seed >>> 0) ^ Math.imul(chunk + 1, 0x9e3779b1) ^ Math.imul(sample + 1, 0x85ebca77);
-  h = Math.imul(h ^ (h >>> 16), 0x7feb352d);
-  return (h ^ (h >>> 15)) >>> 0;
-}
-
-function makeRollout(o) {
-  const ro = {
-    ...o,
-    samples: Array.from({ length: o.k }, () => ({ states: [o.start.slice()], replans: [0], logps: [], status: 'running' })),
-    ms: [],
-    cancelled: false,
-    finished: false,
-    revealed: 0,
-    lastFrame: null,
-    policy: S.policy,
-    error: null,
-  };
-  let firstResolve;
-  ro.firstChunk = new Promise((r) => { firstResolve = r; });
-  ro.markFirst = firstResolve;
-  return ro;
-}
-
-function applyChunk(ro, i, actions, offset, logp) {
-  const s = ro.samples[i];
-  let [x, y] = s.states[s.states.length - 1];
-  for (let t = 0; t < S.T; t++) {
-    x += ro.a2s * actions[offset + t * S.D];
-    y += ro.a2s * actions[offset + t * S.D + 1];
-    s.states.push([x, y]);
-  }
-  s.logps.push(logp);
-  s.replans.push(s.states.length - 1);
-  const r = Math.hypot(x, y);
-  if (!Number.isFinite(r)) s.status = 'non-finite';
-  else if (r < NEAR) s.status = 'reached';
-  else if (r > FAR) s.status = 'diverged';
-  else if (s.logps.length >= ro.maxChunks) s.status = 'budget';
-}
-
-function recordLatency(ro, ms) {
-  ro.ms.push(ms);
-  S.latencies.push(ms);
-  if (S.latencies.length > LATENCY_WINDOW) S.latencies.splice(0, S.latencies.length - LATENCY_WINDOW);
-}
-
-async function policyCall(ro, fn) {
-  return serial(async () => {
-    if (ro.cancelled || ro.policy !== S.policy) return null;
-    return fn(S.policy);
-  });
-}
-
-async function computeRollout(ro) {
-  const obs = new Float32Array(2);
-  try {
-    obs.set(ro.start);
-    const r = await policyCall(ro, (p) => callSample(p, obs, ro.task, ro.k, ro.temperature, ro.seed));
-    ro.markFirst();
-    if (!r) return ro;
-    recordLatency(ro, r.ms);
-    const TD = S.T * S.D;
-    for (let i = 0; i < ro.k; i++) applyChunk(ro, i, r.actions, i * TD, r.logProb[i]);
-    requestDraw();
-    for (let c = 1; c < ro.maxChunks; c++) {
-      const active = ro.samples.map((s, i) => [s, i]).filter(([s]) => s.status === 'running');
-      if (!active.length) break;
-      for (const [s, i] of active) {
-        obs.set(s.states[s.states.length - 1]);
-        const rc = await policyCall(ro, (p) => callSample(p, obs, ro.task, 1, ro.temperature, mixSeed(ro.seed, c, i)));
-        if (!rc) return ro;
-        recordLatency(ro, rc.ms);
-        applyChunk(ro, i, rc.actions, 0, rc.logProb[0]);
-        requestDraw();
-      }
-    }
-  } catch (e) {
-    ro.error = e;
-    ro.markFirst();
-    showError(`sampling failed: ${errText(e)}`);
-    console.error('nina: sampling failed:', e);
-  } finally {
-    ro.finished = true;
-    requestDraw();
-  }
-  return ro;
-}
-
-function startRollout(over = {}) {
+function startRollout() {
   if (S.rollout) S.rollout.cancelled = true;
   if (!S.policy) return null;
-  const ro = makeRollout({
-    start: over.start || S.start, task: over.task ?? S.task, k: over.k ?? S.k,
-    temperature: over.temperature ?? S.temperature, seed: over.seed ?? S.seed,
-    maxChunks: Math.max(1, Math.min(MAX_CHUNKS, over.maxChunks ?? S.maxChunks)), a2s: S.a2s,
-  });
+  const ro = newRollout({ start: S.start, task: S.task, k: S.k, temperature: S.temperature, seed: S.seed,
+    maxChunks: S.maxChunks, a2s: S.a2s });
+  Object.assign(ro, { revealed: 0, lastFrame: null, policy: S.policy, backend: S.info.path });
+  let firstResolve;
+  ro.firstChunk = new Promise((r) => { firstResolve = r; });
   S.rollout = ro;
   showError('');
-  ro.done = computeRollout(ro);
+  body.dataset.rolloutDone = '0';
+  const call = (obs, task, n, temperature, seed) => serial(async () => {
+    if (ro.cancelled || ro.policy !== S.policy) return null;
+    const r = await S.policy.sample(obs, task, n, temperature, seed);
+    const w = n === 1 ? S.calls.one : S.calls.many;
+    w.push({ n, ms: r.ms });
+    if (w.length > LATENCY_WINDOW) w.splice(0, w.length - LATENCY_WINDOW);
+    return r;
+  });
+  ro.done = runRollout(ro, call, { T: S.T, D: S.D, onChunk: () => { firstResolve(); requestDraw(); } })
+    .then(() => {
+      firstResolve();
+      if (ro.error && !ro.cancelled) {
+        showError(`sampling failed: ${errText(ro.error)}`);
+        console.error('nina: sampling failed:', ro.error);
+      }
+      requestDraw();
+    });
+  updateCaption();
   requestDraw();
   return ro;
 }
@@ -348,19 +302,28 @@ function requestDraw() {
   requestAnimationFrame(frame);
 }
 
+// How far each sample is drawn: the animation clock, never past what has been computed.
+function shownSteps(ro, s) {
+  return Math.min(s.states.length, 1 + Math.floor(ro.revealed));
+}
+
 function frame(now) {
   drawPending = false;
   const ro = S.rollout;
-  if (ro) {
+  let more = false;
+  if (ro && !ro.cancelled) {
     const dt = ro.lastFrame == null ? 0 : Math.min(0.1, (now - ro.lastFrame) / 1000);
     ro.lastFrame = now;
     ro.revealed += dt * STEPS_PER_SECOND;
+    const longest = Math.max(...ro.samples.map((s) => s.states.length));
+    more = !ro.finished || ro.revealed + 1 < longest;
   }
   draw();
   updateSamplesTable();
+  updatePanel();
   if (ro && !ro.cancelled) {
-    const longest = Math.max(...ro.samples.map((s) => s.states.length));
-    if (!ro.finished || ro.revealed < longest) requestDraw();
+    if (more) requestDraw();
+    else if (body.dataset.rolloutDone !== '1') body.dataset.rolloutDone = '1';
   }
 }
 
@@ -398,6 +361,11 @@ function dot(g, p, r, fill) {
   ctx2d.fill();
 }
 
+function ring(g, p, r, stroke, width) {
+  ctx2d.strokeStyle = stroke; ctx2d.lineWidth = width;
+  ctx2d.beginPath(); ctx2d.arc(g.px(p[0]), g.py(p[1]), r, 0, 2 * Math.PI); ctx2d.stroke();
+}
+
 function draw() {
   fitCanvas();
   const g = geom(), u = g.s / 600;
@@ -431,35 +399,29 @@ function draw() {
     c.lineWidth = 6 * u;
     c.lineCap = 'round'; c.lineJoin = 'round';
     polyline(g, shape.demo, shape.demo.length);
-    dot(g, shape.demo[0], 4 * u, 'rgba(60,60,60,0.35)');
     c.fillStyle = '#55554f';
     c.font = `${13 * u}px system-ui, sans-serif`;
-    c.fillText(`${shape.name}${shape.multimodal ? ' (multimodal)' : ''}`, g.px(-1) + 6 * u, g.py(1) + 16 * u);
+    c.fillText(`${shape.index}: ${shape.name}${shape.multimodal ? ' (multimodal)' : ''}`, g.px(-1) + 6 * u, g.py(1) + 16 * u);
   }
-  // the attractor
-  c.strokeStyle = '#444'; c.lineWidth = 1.2 * u;
-  c.beginPath(); c.arc(g.px(0), g.py(0), Math.max(3 * u, (NEAR / 2) * g.w), 0, 2 * Math.PI); c.stroke();
+  // the goal: the origin, drawn at the "near" radius
+  ring(g, [0, 0], Math.max(3 * u, (NEAR / 2) * g.w), '#444', 1.2 * u);
 
   const ro = S.rollout;
-  if (ro) {
+  if (ro && !ro.cancelled) {
     c.lineWidth = 2 * u;
     ro.samples.forEach((s, i) => {
       const col = COLORS[i % COLORS.length];
-      const n = Math.min(s.states.length, 1 + Math.floor(ro.revealed));
+      const n = shownSteps(ro, s);
       c.strokeStyle = col;
+      c.lineWidth = 2 * u;
       c.globalAlpha = 0.9;
       polyline(g, s.states, n);
       c.globalAlpha = 1;
       for (const k of s.replans) if (k > 0 && k < n) dot(g, s.states[k], 2 * u, col);
-      if (n >= 1) dot(g, s.states[n - 1], 3.5 * u, col);
+      if (n >= 1) dot(g, s.states[n - 1], 4 * u, col);
     });
-    // start state
-    c.strokeStyle = '#111'; c.lineWidth = 2 * u;
-    c.beginPath(); c.arc(g.px(ro.start[0]), g.py(ro.start[1]), 6 * u, 0, 2 * Math.PI); c.stroke();
-  } else {
-    c.strokeStyle = '#111'; c.lineWidth = 2 * u;
-    c.beginPath(); c.arc(g.px(S.start[0]), g.py(S.start[1]), 6 * u, 0, 2 * Math.PI); c.stroke();
   }
+  ring(g, ro && !ro.cancelled ? ro.start : S.start, 7 * u, '#111', 2 * u);
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -471,52 +433,94 @@ function median(xs) {
   return a.length % 2 ? a[h] : (a[h - 1] + a[h]) / 2;
 }
 
+function fmtMs(m) {
+  if (!Number.isFinite(m)) return '–';
+  if (S.timerMs && m < S.timerMs) return `< ${S.timerMs.toPrecision(1)} ms`;
+  return `${m < 1 ? m.toFixed(2) : m.toFixed(1)} ms`;
+}
+
+// Latency of what the page calls: the first chunk of a rollout is one sample() call for all K samples,
+// each re-plan one call for 1 sample; both as medians of their own recent calls.
+function latencyText() {
+  const k = S.rollout ? S.rollout.k : S.k;
+  const big = S.calls.many.filter((c) => c.n === k).map((c) => c.ms);
+  const one = S.calls.one.map((c) => c.ms);
+  const parts = [];
+  if (big.length) {
+    const m = median(big);
+    parts.push(`${fmtMs(m)} per sample() call of K = ${k} samples (${fmtMs(m / k)} per sample; median of ${big.length})`);
+  }
+  if (one.length) parts.push(`${fmtMs(median(one))} per re-plan call of 1 sample (median of ${one.length})`);
+  if (!parts.length) return '–';
+  return parts.join('; ') + (S.timerMs >= 0.05 ? `; this browser's timer steps by ${S.timerMs.toPrecision(1)} ms` : '');
+}
+
 function updatePanel() {
   const info = S.info;
   if (info) {
     $('backend-desc').textContent = info.description;
+    // The reason on its own line only when the backend line does not already give it.
     const fb = $('fallback');
-    fb.hidden = !info.fallback_reason;
+    fb.hidden = !info.fallback_reason || info.description.includes(info.fallback_reason);
     fb.textContent = info.fallback_reason ? `WebGPU not used: ${info.fallback_reason}` : '';
-    if (S.busy === 0) {
-      $('backend-webgpu').checked = info.path === 'wgsl';
-      $('backend-cpu').checked = info.path === 'cpu';
-    }
   }
-  if (S.loadSummary) {
-    $('load-ms').textContent = `${S.loadSummary.loadMs.toFixed(1)} ms in NinaPolicy.load` +
-      (S.loadSummary.fetchMs ? `, ${Math.round(S.loadSummary.fetchMs)} ms fetch` : '');
+  if (S.busy === 0) for (const b of BACKENDS) $(`backend-${b}`).checked = S.choice === b;
+  if (S.load) {
+    $('load-ms').textContent = `${S.load.loadMs.toFixed(1)} ms in NinaPolicy.load` +
+      (S.load.fetchMs ? `, ${Math.round(S.load.fetchMs)} ms fetch` : '');
   }
   if (S.cfg) {
-    const name = (S.card && S.card.name) || S.modelUrl.split('/').pop();
-    $('model-name').textContent = `${name} (${S.cfg.backbone}, ${S.cfg.n_layers} layers)`;
-    $('chunk-shape').textContent = `T = ${S.T} steps × D = ${S.D}`;
-    $('hint-T').textContent = String(S.T);
+    const name = (S.card && S.card.name) || MODEL_URL.split('/').pop();
+    $('model-name').textContent = `${name} (NinA-${S.cfg.backbone === 'mlp' ? 'MLP' : S.cfg.backbone === 'trans' ? 'Transformer' : S.cfg.backbone}, ${S.cfg.n_layers} flow steps)`;
+    $('chunk-shape').textContent = `T = ${S.T} steps × D = ${S.D} (dx, dy)`;
     $('a2s').textContent = `${S.a2s.toPrecision(4)} (from ${S.a2sSource})`;
+    for (const el of document.querySelectorAll('.T')) el.textContent = String(S.T);
     const nt = S.enc ? S.enc.num_tasks : 0;
     for (const opt of $('shape').options) opt.disabled = nt > 0 && Number(opt.value) >= nt;
   }
-  const m = median(S.latencies);
-  $('latency').textContent = !Number.isFinite(m) ? '–'
-    : `${m < 0.1 ? '< 0.1' : m.toFixed(2)} ms per sample() call (median of the last ${S.latencies.length})`;
+  $('latency').textContent = latencyText();
 }
 
+function updateCaption() {
+  const ro = S.rollout;
+  const el = $('rollout-caption');
+  if (!ro) { el.textContent = ''; return; }
+  const sh = S.demos.shapes[ro.task];
+  el.textContent = `${ro.k} sample${ro.k > 1 ? 's' : ''} of shape ${ro.task} (${sh ? sh.name : '?'}) from ` +
+    `(${ro.start[0].toFixed(3)}, ${ro.start[1].toFixed(3)}), seed ${ro.seed}, temperature ${ro.temperature.toFixed(2)}, ` +
+    `on ${ro.backend === 'wgsl' ? 'WebGPU' : 'the CPU in wasm'}`;
+  Object.assign(el.dataset, { task: String(ro.task), k: String(ro.k), seed: String(ro.seed),
+    start: ro.start.join(','), temperature: String(ro.temperature), backend: ro.backend });
+}
+
+// Each row shows what the drawing shows: the chunks drawn so far, their log-likelihoods, where the dot
+// is now; the outcome only once the sample's whole path is drawn.
 function updateSamplesTable() {
-  updatePanel();
   const ro = S.rollout;
   const tb = $('samples').tBodies[0];
-  if (!ro) { tb.textContent = ''; return; }
+  if (!ro || ro.cancelled) { if (!ro) tb.textContent = ''; return; }
   while (tb.rows.length > ro.samples.length) tb.deleteRow(-1);
   ro.samples.forEach((s, i) => {
     const row = tb.rows[i] || tb.insertRow(-1);
     while (row.cells.length < 5) row.insertCell(-1);
-    const last = s.states[s.states.length - 1];
+    const n = shownSteps(ro, s);
+    const drawn = s.replans.filter((k) => k > 0 && k <= n - 1).length;
+    const complete = s.status !== 'running' && n >= s.states.length;
+    const lp = s.logps.slice(0, drawn);
+    const pos = s.states[n - 1];
+    const mean = lp.length ? lp.reduce((a, b) => a + b, 0) / lp.length : NaN;
     row.cells[0].className = 'swatch';
-    row.cells[0].innerHTML = `<span style="background:${COLORS[i % COLORS.length]}"></span>`;
-    row.cells[1].textContent = s.logps.length ? s.logps[0].toFixed(2) : '…';
-    row.cells[2].textContent = s.logps.length ? s.logps.reduce((a, b) => a + b, 0).toFixed(1) : '…';
-    row.cells[3].textContent = `${s.logps.length}${s.status === 'running' ? '' : s.status === 'reached' ? ' ✓' : ' (' + s.status + ')'}`;
-    row.cells[4].textContent = Math.hypot(last[0], last[1]).toFixed(3);
+    row.cells[0].innerHTML = `<span style="background:${COLORS[i % COLORS.length]}"></span>${i + 1}`;
+    row.cells[1].textContent = lp.length ? lp[0].toFixed(1) : '…';
+    row.cells[2].textContent = lp.length ? mean.toFixed(1) : '…';
+    row.cells[3].textContent = `${drawn}${!complete ? '' : s.status === 'reached' ? ' ✓' : ` (${s.status})`}`;
+    row.cells[4].textContent = Math.hypot(pos[0], pos[1]).toFixed(3);
+    const d = row.dataset;
+    const status = complete ? s.status : 'running';
+    if (d.chunks !== String(drawn) || d.status !== status) {
+      Object.assign(d, { chunks: String(drawn), status, logpFirst: lp.length ? String(lp[0]) : '',
+        logpMean: lp.length ? String(mean) : '', end: `${pos[0]},${pos[1]}` });
+    }
   });
 }
 
@@ -534,9 +538,18 @@ function setTask(t) {
   $('shape').value = String(t);
 }
 
+function setSeed(s) {
+  S.seed = s;
+  $('seed').value = String(s);
+}
+
 function demoStart() {
-  const shape = S.demos.shapes[S.task];
-  S.start = shape.demo[0].slice();
+  S.start = S.demos.shapes[S.task].demo[0].slice();
+}
+
+function parseStart(s) {
+  const v = (s || '').split(',').map(Number);
+  return v.length === 2 && v.every((x) => Number.isFinite(x) && Math.abs(x) <= 1) ? v : null;
 }
 
 function wireUi() {
@@ -544,7 +557,7 @@ function wireUi() {
   for (const sh of S.demos.shapes) {
     const o = document.createElement('option');
     o.value = String(sh.index);
-    o.textContent = `${sh.index}: ${sh.name}${sh.multimodal ? '  ◆ multimodal' : ''}`;
+    o.textContent = `${sh.index}: ${sh.name}${sh.multimodal ? ' ◆ multimodal' : ''}`;
     sel.appendChild(o);
   }
   const ksel = $('k');
@@ -554,17 +567,53 @@ function wireUi() {
     ksel.appendChild(o);
   }
   const pk = Number(params.get('k'));
-  S.k = pk >= 1 && pk <= 16 ? Math.floor(pk) : 8;
+  S.k = Number.isInteger(pk) && pk >= 1 && pk <= 16 ? pk : 8;
   ksel.value = String(S.k);
+  const msel = $('model-select');
+  for (const m of SHIPPED) {
+    const o = document.createElement('option');
+    o.value = m.url; o.textContent = m.label;
+    msel.appendChild(o);
+  }
+  if (!SHIPPED.some((m) => m.url === MODEL_URL)) {
+    const o = document.createElement('option');
+    o.value = MODEL_URL; o.textContent = MODEL_URL;
+    msel.appendChild(o);
+  }
+  msel.value = MODEL_URL;
+  msel.addEventListener('change', () => {
+    const q = new URLSearchParams(location.search);
+    q.set('model', msel.value);
+    location.search = `?${q}`;
+  });
 
   const ps = params.get('shape');
-  let t = S.demos.shapes.findIndex((s) => s.multimodal);
+  let t = DEFAULT.task;
   if (ps != null) {
     const byName = S.demos.shapes.findIndex((s) => s.name === ps);
-    t = byName >= 0 ? byName : Number(ps) >= 0 && Number(ps) < S.demos.shapes.length ? Number(ps) : t;
+    const n = Number(ps);
+    t = byName >= 0 ? byName : Number.isInteger(n) && n >= 0 && n < S.demos.shapes.length ? n : t;
   }
-  setTask(Math.max(0, t));
-  demoStart();
+  setTask(t);
+  S.start = parseStart(params.get('start')) || (t === DEFAULT.task ? DEFAULT.start.slice() : S.demos.shapes[t].demo[0].slice());
+  const pseed = Number(params.get('seed'));
+  setSeed(params.get('seed') != null && Number.isSafeInteger(pseed) && pseed >= 0 ? pseed : DEFAULT.seed);
+
+  const pre = $('presets');
+  for (const p of PRESETS) {
+    const b = document.createElement('button');
+    b.type = 'button';
+    b.textContent = p.label;
+    b.title = `shape ${p.task} from (${p.start.join(', ')}), seed ${p.seed}`;
+    b.dataset.task = String(p.task);
+    b.dataset.start = p.start.join(',');
+    b.addEventListener('click', () => {
+      setTask(p.task); S.start = p.start.slice(); setSeed(p.seed);
+      if (S.k !== 8) { S.k = 8; ksel.value = '8'; }
+      requestRollout();
+    });
+    pre.appendChild(b);
+  }
 
   sel.addEventListener('change', () => { setTask(Number(sel.value)); demoStart(); requestRollout(); });
   ksel.addEventListener('change', () => { S.k = Number(ksel.value); requestRollout(); });
@@ -573,19 +622,22 @@ function wireUi() {
     $('temp-out').textContent = S.temperature.toFixed(2);
   });
   $('temp').addEventListener('change', () => requestRollout());
-  $('seed').addEventListener('change', () => { S.seed = Math.max(0, Math.floor(Number($('seed').value) || 0)) >>> 0; requestRollout(); });
+  $('seed').addEventListener('change', () => {
+    const v = Math.floor(Number($('seed').value));
+    setSeed(Number.isSafeInteger(v) && v >= 0 ? v : 0);
+    requestRollout();
+  });
   $('max-chunks').addEventListener('change', () => {
     S.maxChunks = Math.max(1, Math.min(MAX_CHUNKS, Math.floor(Number($('max-chunks').value) || MAX_CHUNKS)));
     $('max-chunks').value = String(S.maxChunks);
     requestRollout();
   });
-  $('resample').addEventListener('click', () => { S.seed = (S.seed + 1) >>> 0; $('seed').value = String(S.seed); requestRollout(); });
+  $('resample').addEventListener('click', () => { setSeed(S.seed + 1); requestRollout(); });
   $('demo-start').addEventListener('click', () => { demoStart(); requestRollout(); });
 
-  for (const id of ['backend-webgpu', 'backend-cpu']) {
-    $(id).addEventListener('change', (ev) => {
-      const want = ev.target.value;
-      activate(want).then(() => requestRollout(), () => updatePanel());
+  for (const b of BACKENDS) {
+    $(`backend-${b}`).addEventListener('change', () => {
+      activate(b).then(() => requestRollout(), () => updatePanel());
     });
   }
 
@@ -608,144 +660,30 @@ function wireUi() {
 }
 
 async function setupWebGPUOption() {
-  const w = await S.webgpu;
+  const w = await S.nina.webgpuAdapter();
   const opt = $('backend-webgpu');
-  opt.disabled = !w.ok;
+  opt.disabled = !w.available;
   const note = $('webgpu-note');
-  if (!w.ok) {
+  if (!w.available) {
     note.textContent = `WebGPU unavailable in this browser: ${w.reason}`;
     opt.parentElement.title = w.reason;
-  } else {
-    const a = w.adapter;
-    note.textContent = `WebGPU adapter: ${[a.vendor, a.architecture, a.description].filter(Boolean).join(' ') || 'unnamed'}` +
-      (a.isFallbackAdapter ? ' (software fallback adapter)' : '');
+    return w;
   }
+  const name = [w.vendor, w.architecture, w.description || w.device].filter(Boolean).join(' ') || 'its name is not exposed';
+  note.textContent = `WebGPU adapter: ${name}` + (w.software ? ' (a software adapter: auto leaves it out)' : '');
+  return w;
 }
-
-// ---------------------------------------------------------------------------------------------------
-// Test hooks (web/e2e/run.mjs relies on these; keep them working)
-
-function backendMatches(want, info) {
-  if (!info) return false;
-  return want === 'auto' || (want === 'webgpu' && info.path === 'wgsl') || (want === 'cpu' && info.path === 'cpu');
-}
-
-function sameModel(url) {
-  return url == null || new URL(url, location.href).href === new URL(S.modelUrl, location.href).href;
-}
-
-// Run fn(policy, info) on the page's policy when it matches (model, backend), else on a temporary one.
-async function withPolicy(modelUrl, backend, fn) {
-  if (S.loading) await S.loading.catch(() => {});
-  if (sameModel(modelUrl) && backendMatches(backend, S.info)) {
-    return serial(() => fn(S.policy, infoOf(S.policy)));
-  }
-  return serial(async () => {
-    const { bytes } = await fetchBytes(modelUrl || S.modelUrl);
-    const p = await S.nina.NinaPolicy.load(bytes, backend);
-    try {
-      return await fn(p, infoOf(p));
-    } finally {
-      p.free();
-      setLoad(`ready: ${S.info && S.info.path === 'wgsl' ? 'WebGPU' : 'CPU'}`, 1, 'done');
-    }
-  });
-}
-
-const summary = (s) => ({ backend: s.backend, loadMs: s.loadMs, fetchMs: s.fetchMs, wallMs: s.wallMs });
-
-window.ninaTest = {
-  /** Promise of { backend, loadMs, fetchMs, wallMs } for the latest (re)load. */
-  ready: () => (S.loading || window.ninaReady).then(summary),
-  /** The page policy's backendInfo(), or null before the first load. */
-  backendInfo: () => (S.policy ? infoOf(S.policy) : null),
-  /** The page's own navigator.gpu probe: { ok, reason, adapter }. */
-  webgpu: () => S.webgpu,
-  /** Reload the page policy with 'auto' | 'webgpu' | 'cpu'; resolves to backendInfo(). */
-  setBackend: async (backend) => { await activate(backend); return infoOf(S.policy); },
-  /**
-   * Closed-loop rollout without animation on `backend` (switches the page policy first if needed).
-   * opts: { start: [x, y], task, k, temperature, seed, maxChunks } (defaults: the page's settings).
-   * -> { states: [k][steps][2], logProb: [k][chunks], status: [k], ms: [per call], medianMs, totalMs, T, backend }
-   */
-  async rollout(backend, opts = {}) {
-    if (S.loading) await S.loading.catch(() => {});
-    if (backend && !backendMatches(backend, S.info)) await activate(backend);
-    await S.loading;
-    if (opts.task != null) setTask(opts.task);
-    if (opts.k != null) { S.k = opts.k; $('k').value = String(opts.k); }
-    if (opts.start) S.start = opts.start.slice();
-    const t0 = performance.now();
-    const ro = startRollout(opts);
-    await ro.done;
-    if (ro.error) throw ro.error;
-    if (ro.cancelled) throw new Error('rollout was cancelled (the page started another one)');
-    ro.revealed = Infinity;
-    requestDraw();
-    await new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)));
-    return {
-      states: ro.samples.map((s) => s.states),
-      logProb: ro.samples.map((s) => s.logps),
-      status: ro.samples.map((s) => s.status),
-      ms: ro.ms.slice(),
-      medianMs: median(ro.ms),
-      totalMs: performance.now() - t0,
-      T: S.T,
-      backend: infoOf(S.policy),
-    };
-  },
-  /** policy.sample on (modelUrl or the page's model, backend) -> { actions, logProb, ms, backend } (plain arrays). */
-  async sample(modelUrl, backend, obs, task, n, temperature, seed) {
-    return withPolicy(modelUrl, backend, async (p, info) => {
-      const r = await callSample(p, Float32Array.from(obs), task, n, temperature, seed);
-      return { actions: Array.from(r.actions), logProb: Array.from(r.logProb), ms: r.ms, backend: info };
-    });
-  },
-  /**
-   * Latency yardstick on the page policy's backend: the median of `iters` one-sample sample() calls
-   * against the median bare submit-and-readback on the same WebGPU device (policy.bareRoundTripMs;
-   * null on the CPU path) -> { sampleMs, bareMs, ratio, backend }.
-   */
-  async latencyProbe(iters = 30, obs = [0.5, -0.3], task = 13) {
-    return withPolicy(null, S.info ? S.info.path === 'wgsl' ? 'webgpu' : 'cpu' : 'auto', async (p, info) => {
-      const ms = [];
-      for (let i = 0; i < iters; i++) {
-        const t0 = performance.now();
-        await callSample(p, Float32Array.from(obs), task, 1, 1.0, i);
-        ms.push(performance.now() - t0);
-      }
-      const bare = p.bareRoundTripMs ? await p.bareRoundTripMs(iters) : null;
-      const sampleMs = median(ms);
-      return { sampleMs, bareMs: bare, ratio: bare ? sampleMs / bare : null, backend: info };
-    });
-  },
-  /** policy.sampleWithNoise (clamp defaults to false, like `nina infer`) -> { actions, logProb, ms, backend }. */
-  async sampleWithNoise(modelUrl, backend, obs, task, z, clamp = false) {
-    return withPolicy(modelUrl, backend, async (p, info) => {
-      const r = await p.sampleWithNoise(Float32Array.from(obs), task, Float32Array.from(z), clamp);
-      return { actions: Array.from(r.actions), logProb: Array.from(r.logProb), ms: r.ms, backend: info };
-    });
-  },
-  /** The rollout on screen (started by the UI or by rollout()): settings, progress, per-sample chunk counts. */
-  current: () => {
-    const ro = S.rollout;
-    if (!ro) return null;
-    return { start: ro.start.slice(), task: ro.task, k: ro.k, seed: ro.seed, finished: ro.finished, cancelled: ro.cancelled,
-      error: ro.error ? errText(ro.error) : null, chunks: ro.samples.map((s) => s.logps.length),
-      status: ro.samples.map((s) => s.status), backend: S.info ? S.info.path : null };
-  },
-  /** Page settings and the latency window. */
-  state: () => ({ modelUrl: S.modelUrl, task: S.task, k: S.k, start: S.start.slice(), T: S.T, D: S.D,
-    actionToState: S.a2s, actionToStateSource: S.a2sSource, latencies: S.latencies.slice(), medianMs: median(S.latencies) }),
-};
 
 // ---------------------------------------------------------------------------------------------------
 // Start
 
 async function main() {
+  body.dataset.state = 'loading';
+  body.dataset.rolloutDone = '0';
   $('model-url').textContent = MODEL_URL;
+  $('card-link').href = MODEL_URL.replace(/\.safetensors$/, '') + '.md';
+  S.timerMs = timerResolution();
   draw();
-  S.webgpu = probeWebGPU();
   setLoad('loading the wasm package…', null);
   const [demosResp, mod] = await Promise.all([
     fetch('lasa_demos.json').then((r) => {
@@ -753,7 +691,7 @@ async function main() {
       return r.json();
     }),
     import('./pkg/nina_web.js').catch((e) => {
-      throw new Error(`could not import ./pkg/nina_web.js (build the nina-web package into web/www/pkg/): ${errText(e)}`);
+      throw new Error(`could not import ./pkg/nina_web.js (build the nina-web package: bash web/build.sh): ${errText(e)}`);
     }),
   ]);
   S.demos = demosResp;
@@ -761,18 +699,25 @@ async function main() {
   await mod.default();
   wireUi();
   draw();
-  await setupWebGPUOption();
-  const w = await S.webgpu;
-  const first = INITIAL_BACKEND === 'webgpu' && !w.ok ? 'auto' : INITIAL_BACKEND;
-  const s = await activate(first);
+  const gpu = await setupWebGPUOption();
+  try {
+    await activate(INITIAL_BACKEND === 'webgpu' && !gpu.available ? 'auto' : INITIAL_BACKEND);
+  } catch (e) {
+    if (e.unusable) throw e;
+    // ?backend=webgpu and the device or the kernels failed: say so, and let auto choose.
+    showError(errText(e));
+    await activate('auto');
+  }
   requestRollout();
-  return s;
 }
 
-window.ninaReady = main().then(summary, (e) => {
+main().catch((e) => {
   const msg = errText(e);
-  setLoad(`failed: ${msg}`, 0, 'failed');
-  showError(msg);
-  throw e;
+  if (e.unusable) {
+    modelUnusable(msg);
+  } else {
+    body.dataset.state = 'failed';
+    setLoad(`failed: ${msg}`, 0, 'failed');
+    showError(msg);
+  }
 });
-window.ninaReady.catch(() => {}); // rejection is shown on the page; tests read it from the promise
