@@ -1,0 +1,464 @@
+// nina browser benchmark (bench.html): NinA policies on the fused WGSL kernels (WebGPU) and the CPU
+// path in wasm, plus a bare submit-and-readback probe, at batch 1 and 64; every path checked against the
+// wasm CPU path on the same noise before it is timed. Writes a file in the `nina bench --json` schema
+// (native/src/bench.rs, docs/benchmarks.md) that `nina bench --merge` reads beside native files.
+//
+// URL parameters: ?autorun=1 (run without a click), ?seconds=S (time budget per record, default 1),
+// ?runs=N (a fixed number of timed calls instead), ?models=a,b (nina-mlp, nina-transformer, lasa-mlp,
+// lasa-transformer), ?paths=wgsl,cpu, ?batch=1,64, ?probe=0 (leave the probe out), ?seed=N,
+// ?max_call_s=S (skip, as a row saying so, a WebGPU record whose one call is predicted from a smaller
+// batch of the same model to take over S seconds: a software adapter's NinA-Transformer at batch 64).
+// When a run ends: body[data-bench-done="1"] and the JSON in <pre id="bench-json">
+// (body[data-bench-done="error"] and #bench-error when it could not run at all).
+
+const params = new URLSearchParams(location.search);
+const list = (k, d) => (params.get(k) || d).split(',').map((s) => s.trim()).filter(Boolean);
+const ALL_MODELS = ['nina-mlp', 'nina-transformer', 'lasa-mlp', 'lasa-transformer'];
+const CFG = {
+  autorun: params.get('autorun') === '1',
+  seconds: Number(params.get('seconds')) > 0 ? Number(params.get('seconds')) : 1,
+  runs: Number.isInteger(Number(params.get('runs'))) && Number(params.get('runs')) > 0 ? Number(params.get('runs')) : 0,
+  models: list('models', ALL_MODELS.join(',')),
+  paths: list('paths', 'wgsl,cpu'),
+  batch: list('batch', '1,64').map(Number),
+  probe: params.get('probe') !== '0',
+  seed: Number.isSafeInteger(Number(params.get('seed'))) && Number(params.get('seed')) >= 0 ? Number(params.get('seed')) : 0,
+  // Skip a WebGPU record whose calls would take longer than this, predicted from the same model at a
+  // smaller batch (linearly: an upper bound); unset, everything runs. For CI on software adapters.
+  maxCallS: Number(params.get('max_call_s')) > 0 ? Number(params.get('max_call_s')) : 0,
+};
+// The paper's chunk (T = 10, D = 7): the probe moves batch x 70 floats each way.
+const PROBE_FLOATS_PER_SAMPLE = 70;
+// The LASA models' observation: the README's example (shape 13 from (0.5, -0.3)).
+const LASA_OBS = { state: [0.5, -0.3], task: 13 };
+const REFERENCE = 'wasm32 cpu';
+const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', probe: 'webgpu' };
+const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', probe: '#8c8c8c' };
+
+const $ = (id) => document.getElementById(id);
+const B = { nina: null, adapter: null, build: null, timerMs: null, file: null, running: false };
+
+const errText = (e) => (e && e.message ? e.message : String(e));
+
+// Lets the page paint and take input between calls (no 4 ms clamp, unlike nested setTimeout).
+function yieldNow() {
+  if (globalThis.scheduler && typeof scheduler.yield === 'function') return scheduler.yield();
+  return new Promise((r) => {
+    const ch = new MessageChannel();
+    ch.port1.onmessage = () => r();
+    ch.port2.postMessage(0);
+  });
+}
+
+function timerResolution() {
+  let best = Infinity;
+  const end = performance.now() + 3;
+  let last = performance.now();
+  while (last < end) {
+    const t = performance.now();
+    if (t > last) { best = Math.min(best, t - last); last = t; }
+  }
+  return best;
+}
+
+// Seeded standard normals (mulberry32 + Box-Muller): the benchmark's inputs, the same on every run.
+function normals(n, seed) {
+  let a = (seed * 0x9e3779b1 + 0x6d2b79f5) >>> 0;
+  const u = () => {
+    a = (a + 0x6d2b79f5) >>> 0;
+    let t = a;
+    t = Math.imul(t ^ (t >>> 15), t | 1);
+    t ^= t + Math.imul(t ^ (t >>> 7), t | 61);
+    return (((t ^ (t >>> 14)) >>> 0) + 1) / 4294967297;
+  };
+  const out = new Float32Array(n);
+  for (let i = 0; i < n; i += 2) {
+    const r = Math.sqrt(-2 * Math.log(u())), th = 2 * Math.PI * u();
+    out[i] = r * Math.cos(th);
+    if (i + 1 < n) out[i + 1] = r * Math.sin(th);
+  }
+  return out;
+}
+
+function percentile(sorted, p) {
+  return sorted[Math.round((sorted.length - 1) * p)];
+}
+
+// The native `time_runs`: warm-up, then timed calls until the budget (or CFG.runs) is used.
+async function timeRuns(fn, firstMs, onRun) {
+  const budgetMs = CFG.seconds * 1000;
+  const slow = firstMs > budgetMs / 4;
+  for (let i = 0; i < (slow ? 1 : 3); i++) { await fn(); await yieldNow(); }
+  const minRuns = slow ? 3 : 10;
+  const t = [];
+  const start = performance.now();
+  for (;;) {
+    const t0 = performance.now();
+    await fn();
+    t.push(performance.now() - t0);
+    onRun(t.length);
+    await yieldNow();
+    const done = CFG.runs > 0 ? t.length >= CFG.runs
+      : (performance.now() - start >= budgetMs && t.length >= minRuns) || t.length >= 1000;
+    if (done) return t;
+  }
+}
+
+function summarise(rec, times) {
+  rec.samples_ms = times.slice();
+  const s = [...times].sort((a, b) => a - b);
+  rec.runs = s.length;
+  rec.median_ms = percentile(s, 0.5);
+  rec.p10_ms = percentile(s, 0.1);
+  rec.p90_ms = percentile(s, 0.9);
+  rec.per_sample_us = (rec.median_ms * 1e3) / rec.batch;
+}
+
+function adapterName(a) {
+  if (!a || !a.available) return 'none';
+  return a.description || a.device || [a.vendor, a.architecture].filter(Boolean).join(' ') || 'WebGPU adapter (its name is not exposed)';
+}
+
+function softwareNote(a) {
+  if (!a || !a.available || !a.software) return null;
+  const t = JSON.stringify(a);
+  const which = /swiftshader/i.test(t) ? 'SwiftShader' : /llvmpipe/i.test(t) ? 'llvmpipe' : /lavapipe/i.test(t) ? 'lavapipe' : 'a CPU rasteriser';
+  return `software adapter (${which}${a.is_fallback_adapter ? ', reported by the browser as a fallback adapter' : ''}): figures say nothing about real GPUs`;
+}
+
+function browserName() {
+  const ua = navigator.userAgent;
+  const m = ua.match(/(Firefox|Edg|OPR|Chrome|Chromium|Version)\/([\d.]+)/);
+  const name = m ? ({ Edg: 'Edge', OPR: 'Opera', Version: 'Safari' }[m[1]] || m[1]) + ' ' + m[2].split('.')[0] : 'browser';
+  const os = (navigator.userAgentData && navigator.userAgentData.platform) || navigator.platform || '';
+  return `${name}${os ? ' on ' + os : ''}`;
+}
+
+function gpuAdapterLabel() {
+  return adapterName(B.adapter) + (B.adapter && B.adapter.software ? ' [software]' : '');
+}
+
+function newRecord(model, path, batch) {
+  return {
+    model, path, adapter: path === 'cpu' ? 'cpu' : gpuAdapterLabel(), api: PATH_API[path] || path,
+    machine: B.host, batch, setup_ms: 0, first_call_ms: 0, median_ms: 0, p10_ms: 0, p90_ms: 0,
+    per_sample_us: 0, runs: 0, dispatches: 0, submissions: 0, max_abs_diff: 0, status: 'ok',
+    samples_ms: [], reference: REFERENCE,
+  };
+}
+
+// ---------------------------------------------------------------------------------------------------
+// What runs
+
+async function subject(name) {
+  const N = B.nina.NinaPolicy;
+  if (name === 'nina-mlp' || name === 'nina-transformer') {
+    const ref = await N.preset(name, CFG.seed, 'cpu');
+    const cfg = ref.config();
+    return { name, ref, cfg, obs: normals(cfg.vlm_dim, CFG.seed + 1), task: 0 };
+  }
+  const m = /^lasa-(mlp|transformer)$/.exec(name);
+  if (!m) throw new Error(`unknown model \`${name}\` (${ALL_MODELS.join(', ')})`);
+  const url = `models/${name}.safetensors`;
+  const resp = await fetch(url);
+  if (!resp.ok) throw new Error(`could not fetch ${url}: HTTP ${resp.status}`);
+  const ref = await N.load(new Uint8Array(await resp.arrayBuffer()), 'cpu');
+  return { name, ref, cfg: ref.config(), obs: Float32Array.from(LASA_OBS.state), task: LASA_OBS.task };
+}
+
+function plan() {
+  const rows = [];
+  if (CFG.probe && CFG.paths.includes('wgsl')) for (const b of CFG.batch) rows.push({ model: 'bare-round-trip', path: 'probe', batch: b });
+  for (const m of CFG.models) for (const b of CFG.batch) for (const p of CFG.paths) rows.push({ model: m, path: p, batch: b });
+  return rows;
+}
+
+// The progress line, with the seconds the current step has taken (ticking while a GPU call is awaited).
+const tick = { text: '', since: 0, timer: null };
+function progress(done, total, text) {
+  $('progress').max = total;
+  $('progress').value = done;
+  if (text !== tick.text) { tick.text = text; tick.since = performance.now(); }
+  const show = () => {
+    const s = (performance.now() - tick.since) / 1000;
+    $('progress-text').textContent = tick.text + (s >= 2 && B.running ? ` (${s.toFixed(0)} s)` : '');
+  };
+  show();
+  if (!tick.timer) tick.timer = setInterval(() => { if (B.running) show(); }, 500);
+}
+
+async function measurePolicy(rec, s, z, xRef, scale, say) {
+  const pol = await s.ref.withBackend(rec.path === 'wgsl' ? 'webgpu' : 'cpu');
+  try {
+    const info = pol.backendInfo();
+    if (info.path !== rec.path) throw new Error(`bound ${info.path}, not ${rec.path}: ${info.description}`);
+    rec.setup_ms = pol.setupMs();
+    say('first call and check');
+    const t1 = performance.now();
+    const r = await pol.sampleWithNoise(s.obs, s.task, z, false);
+    rec.first_call_ms = performance.now() - t1;
+    let d = 0;
+    for (let i = 0; i < xRef.length; i++) d = Math.max(d, Math.abs(r.actions[i] - xRef[i]));
+    if (r.actions.length !== xRef.length) throw new Error(`returned ${r.actions.length} values, expected ${xRef.length}`);
+    rec.max_abs_diff = d;
+    const times = await timeRuns(() => pol.sampleWithNoise(s.obs, s.task, z, false), rec.first_call_ms,
+      (n) => say(`timing (${n} runs)`));
+    summarise(rec, times);
+    const st = pol.lastStats();
+    rec.dispatches = st.dispatches;
+    rec.submissions = st.submissions;
+    if (!(rec.max_abs_diff <= 1e-3 * scale)) rec.status = 'mismatch';
+  } finally {
+    pol.free();
+  }
+}
+
+async function measureProbe(rec, gpuPolicy, say) {
+  const probe = await gpuPolicy.probe(rec.batch * PROBE_FLOATS_PER_SAMPLE);
+  if (!probe) throw new Error('no WebGPU device to probe');
+  try {
+    rec.setup_ms = probe.setupMs();
+    say('first call');
+    let worst = 0;
+    const t1 = performance.now();
+    const first = await probe.run();
+    rec.first_call_ms = performance.now() - t1;
+    worst = first.maxAbsDiff;
+    const times = await timeRuns(async () => { worst = Math.max(worst, (await probe.run()).maxAbsDiff); },
+      rec.first_call_ms, (n) => say(`timing (${n} runs)`));
+    summarise(rec, times);
+    rec.dispatches = 1;
+    rec.submissions = 1;
+    rec.max_abs_diff = worst;
+    if (worst !== 0) rec.status = 'mismatch';
+  } finally {
+    probe.free();
+  }
+}
+
+// Seconds one WebGPU call of (model, batch) would take, scaled linearly from the largest smaller batch
+// that ran, when that is over ?max_call_s; else null.
+function predictedCallS(results, model, path, batch) {
+  if (!CFG.maxCallS || path !== 'wgsl') return null;
+  const base = results.filter((r) => r.model === model && r.path === path && r.batch < batch && r.status === 'ok')
+    .sort((a, b) => b.batch - a.batch)[0];
+  if (!base) return null;
+  const s = (base.median_ms * batch) / base.batch / 1000;
+  return s > CFG.maxCallS ? s : null;
+}
+
+async function run() {
+  B.running = true;
+  $('run').disabled = true;
+  $('download').disabled = true;
+  $('bench-error').hidden = true;
+  document.body.dataset.benchDone = '0';
+  const rows = plan();
+  const results = [];
+  B.results = results;
+  render(results);
+  let done = 0;
+  const t0 = performance.now();
+  const say = (row, what) => progress(done, rows.length, `${done + 1}/${rows.length}: ${row.model} ${row.path} batch ${row.batch}: ${what}`);
+
+  // The probe first: the device's own round trip, the yardstick for every GPU row.
+  const probeRows = rows.filter((r) => r.path === 'probe');
+  if (probeRows.length) {
+    let gpu = null, why = null;
+    try {
+      if (!B.adapter.available) throw new Error(`no WebGPU adapter: ${B.adapter.reason}`);
+      gpu = await B.nina.NinaPolicy.preset('nina-mlp', CFG.seed, 'webgpu');
+    } catch (e) { why = errText(e); }
+    for (const row of probeRows) {
+      const rec = newRecord(row.model, 'probe', row.batch);
+      try {
+        if (!gpu) throw new Error(why);
+        await measureProbe(rec, gpu, (w) => say(row, w));
+      } catch (e) { rec.status = `failed: ${errText(e)}`; }
+      results.push(rec); done++; render(results);
+      await yieldNow();
+    }
+    if (gpu) gpu.free();
+  }
+
+  for (const model of CFG.models) {
+    const mine = rows.filter((r) => r.model === model);
+    let s = null, why = null;
+    progress(done, rows.length, `${done + 1}/${rows.length}: ${model}: ${model.startsWith('nina-') ? 'generating seeded random weights' : 'fetching the model'}`);
+    await yieldNow();
+    try { s = await subject(model); } catch (e) { why = errText(e); }
+    for (const b of CFG.batch) {
+      let z = null, xRef = null, scale = 1;
+      if (s) {
+        try {
+          z = normals(b * s.cfg.act_window_size * s.cfg.action_dim, CFG.seed + 2 + b);
+          xRef = (await s.ref.sampleWithNoise(s.obs, s.task, z, false)).actions;
+          for (const v of xRef) scale = Math.max(scale, Math.abs(v));
+        } catch (e) { why = `the wasm CPU reference failed: ${errText(e)}`; xRef = null; }
+      }
+      for (const row of mine.filter((r) => r.batch === b)) {
+        const rec = newRecord(model, row.path, b);
+        try {
+          if (!xRef) throw new Error(why);
+          const guess = predictedCallS(results, model, row.path, b);
+          if (guess != null) {
+            rec.status = `skipped: one call predicted to take ${guess.toFixed(0)} s from a smaller batch (over ?max_call_s=${CFG.maxCallS})`;
+            results.push(rec); done++; render(results);
+            continue;
+          }
+          if (row.path === 'wgsl' && !B.adapter.available) throw new Error(`no WebGPU adapter: ${B.adapter.reason}`);
+          if (!(row.path in PATH_API) || row.path === 'probe') throw new Error(`unknown path \`${row.path}\` (wgsl, cpu)`);
+          await measurePolicy(rec, s, z, xRef, scale, (w) => say(row, w));
+        } catch (e) { rec.status = `failed: ${errText(e)}`; }
+        results.push(rec); done++; render(results);
+        await yieldNow();
+      }
+    }
+    if (s) s.ref.free();
+  }
+
+  B.file = benchFile(results);
+  const text = JSON.stringify(B.file, null, 2);
+  $('bench-json').textContent = text;
+  progress(rows.length, rows.length, `done: ${results.length} records in ${((performance.now() - t0) / 1000).toFixed(1)} s` +
+    `, ${results.filter((r) => r.status === 'mismatch').length} mismatch, ${results.filter((r) => r.status.startsWith('failed')).length} failed`);
+  $('download').disabled = false;
+  $('run').disabled = false;
+  B.running = false;
+  document.body.dataset.benchDone = '1';
+}
+
+function benchFile(results) {
+  const a = B.adapter;
+  const adapters = [];
+  if (a && a.available) {
+    const detail = `vendor "${a.vendor}", architecture "${a.architecture}", device "${a.device}", description "${a.description}", isFallbackAdapter ${a.is_fallback_adapter}`;
+    adapters.push({
+      name: gpuAdapterLabel(), backend: 'webgpu', device_type: a.software ? 'Cpu' : 'Other',
+      driver: detail + (softwareNote(a) ? `; ${softwareNote(a)}` : ''),
+    });
+  }
+  return {
+    machine: { cpu: 'browser', cores: navigator.hardwareConcurrency || 0, os: navigator.userAgentData?.platform || navigator.platform || '', hostname: B.host },
+    adapters,
+    versions: {
+      nina: B.build.nina, profile: B.build.profile, wasm_bindgen: B.buildFile.wasm_bindgen || 'unknown',
+      browser: browserName(), timer_resolution_ms: B.timerMs, cross_origin_isolated: !!globalThis.crossOriginIsolated,
+    },
+    date: `unix ${Math.floor(Date.now() / 1000)}`,
+    revision: B.buildFile.revision || 'unknown',
+    runner: navigator.userAgent,
+    results,
+  };
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Table and plot
+
+const f = (v, d) => (Number.isFinite(v) ? v.toFixed(d) : '');
+
+function render(results) {
+  const tb = $('results').tBodies[0];
+  tb.textContent = '';
+  for (const r of results) {
+    const row = tb.insertRow(-1);
+    const ran = r.status === 'ok' || r.status === 'mismatch';
+    const cells = [r.model, r.path, r.api, r.batch, ran ? f(r.setup_ms, 1) : '', ran ? f(r.first_call_ms, 2) : '',
+      ran ? f(r.median_ms, 3) : '', ran ? f(r.p10_ms, 3) : '', ran ? f(r.p90_ms, 3) : '', ran ? f(r.per_sample_us, 1) : '',
+      ran ? r.runs : '', ran ? `${r.dispatches} / ${r.submissions}` : '', ran ? r.max_abs_diff.toExponential(1) : '', r.status];
+    for (const c of cells) row.insertCell(-1).textContent = String(c);
+    row.dataset.model = r.model; row.dataset.path = r.path; row.dataset.batch = String(r.batch); row.dataset.status = r.status;
+    if (r.status !== 'ok') row.cells[13].className = 'bad';
+  }
+  plot(results);
+}
+
+function plot(results) {
+  const rows = results.filter((r) => (r.status === 'ok' || r.status === 'mismatch') && r.median_ms > 0);
+  const el = $('plot');
+  if (!rows.length) { el.textContent = ''; return; }
+  const W = 900, left = 260, right = 70, rh = 18, top = 24, H = top + rows.length * rh + 10;
+  const lo = Math.floor(Math.log10(Math.max(1e-3, Math.min(...rows.map((r) => r.p10_ms || r.median_ms))))),
+    hi = Math.ceil(Math.log10(Math.max(...rows.map((r) => r.p90_ms || r.median_ms))) + 1e-9);
+  const span = Math.max(1, hi - lo);
+  const x = (ms) => left + ((Math.log10(Math.max(ms, 10 ** lo)) - lo) / span) * (W - left - right);
+  let s = `<svg viewBox="0 0 ${W} ${H}" xmlns="http://www.w3.org/2000/svg" role="img" aria-label="median latency per call, log scale">`;
+  for (let e = lo; e <= lo + span; e++) {
+    s += `<line x1="${x(10 ** e)}" y1="${top - 6}" x2="${x(10 ** e)}" y2="${H - 6}" stroke="#ddd"/>` +
+      `<text x="${x(10 ** e)}" y="${top - 10}" text-anchor="middle">${10 ** e >= 1 ? 10 ** e : (10 ** e).toPrecision(1)} ms</text>`;
+  }
+  rows.forEach((r, i) => {
+    const y = top + i * rh;
+    const col = COLORS[r.path] || '#555';
+    s += `<text x="${left - 6}" y="${y + 12}" text-anchor="end">${r.model} · ${r.path} · batch ${r.batch}${r.status === 'mismatch' ? ' · MISMATCH' : ''}</text>` +
+      `<rect x="${left}" y="${y + 3}" width="${Math.max(1, x(r.median_ms) - left)}" height="${rh - 7}" fill="${col}" opacity="0.85"/>` +
+      `<line x1="${x(r.p10_ms)}" y1="${y + rh / 2}" x2="${x(r.p90_ms)}" y2="${y + rh / 2}" stroke="#111"/>` +
+      `<text x="${Math.min(W - right - 40, x(r.p90_ms) + 4)}" y="${y + 12}">${r.median_ms.toPrecision(3)}</text>`;
+  });
+  el.innerHTML = s + '</svg>';
+}
+
+function download() {
+  const blob = new Blob([JSON.stringify(B.file, null, 2)], { type: 'application/json' });
+  const a = document.createElement('a');
+  a.href = URL.createObjectURL(blob);
+  const who = (B.adapter && B.adapter.available ? adapterName(B.adapter) : 'no-webgpu').replace(/[^A-Za-z0-9]+/g, '-').slice(0, 40);
+  a.download = `nina-bench-browser-${who}-${new Date().toISOString().slice(0, 10)}.json`;
+  document.body.appendChild(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+}
+
+// ---------------------------------------------------------------------------------------------------
+
+async function main() {
+  document.body.dataset.benchDone = '0';
+  $('seconds').value = String(CFG.seconds);
+  $('seconds').addEventListener('change', () => {
+    const v = Number($('seconds').value);
+    if (v > 0) CFG.seconds = v;
+  });
+  B.timerMs = timerResolution();
+  const [mod, buildFile] = await Promise.all([
+    import('./pkg/nina_web.js').catch((e) => {
+      throw new Error(`could not import ./pkg/nina_web.js (build the package: bash web/build.sh): ${errText(e)}`);
+    }),
+    fetch('pkg/build-info.json').then((r) => (r.ok ? r.json() : {})).catch(() => ({})),
+  ]);
+  await mod.default();
+  B.nina = mod;
+  B.buildFile = buildFile;
+  B.build = mod.buildInfo();
+  B.adapter = await mod.webgpuAdapter();
+  B.host = `browser (${browserName()})`;
+  const a = B.adapter;
+  $('env-adapter').textContent = a.available
+    ? `${adapterName(a)}: vendor "${a.vendor}", architecture "${a.architecture}", device "${a.device}", description "${a.description}", isFallbackAdapter ${a.is_fallback_adapter}`
+    : `no WebGPU adapter (${a.reason}): the wgsl rows and the probe fail with that reason`;
+  $('env-browser').textContent = `${browserName()}, ${navigator.hardwareConcurrency || '?'} logical cores; ${navigator.userAgent}`;
+  $('env-revision').textContent = `${buildFile.revision || 'unknown'} (nina ${B.build.nina}, ${B.build.profile})`;
+  $('env-timer').textContent = `performance.now() steps by ${B.timerMs.toPrecision(2)} ms` +
+    (globalThis.crossOriginIsolated ? ' (cross-origin isolated)' : ' (not cross-origin isolated: browsers coarsen the timer; web/serve.sh serves the page isolated)');
+  const sw = softwareNote(a);
+  $('software-warning').hidden = !sw;
+  $('software-warning').textContent = sw ? `This is a ${sw}.` : '';
+  document.body.dataset.adapterSoftware = sw ? '1' : '0';
+  $('run').disabled = false;
+  $('run').addEventListener('click', () => { if (!B.running) run().catch(fail); });
+  $('download').addEventListener('click', download);
+  progress(0, 1, `ready: ${plan().length} records to run`);
+  if (CFG.autorun) await run();
+}
+
+function fail(e) {
+  const msg = errText(e);
+  $('bench-error').hidden = false;
+  $('bench-error').textContent = msg;
+  progress(0, 1, 'failed');
+  document.body.dataset.benchDone = 'error';
+  B.running = false;
+  console.error('nina bench:', e);
+}
+
+main().catch(fail);
