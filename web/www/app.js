@@ -637,7 +637,8 @@ function wireUi() {
 
   for (const b of BACKENDS) {
     $(`backend-${b}`).addEventListener('change', () => {
-      activate(b).then(() => requestRollout(), () => updatePanel());
+      // On failure the previous policy stays: redraw its rollout (the switch cancelled it).
+      activate(b).then(() => requestRollout(), () => { updatePanel(); requestRollout(); });
     });
   }
 
