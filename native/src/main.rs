@@ -2,6 +2,7 @@
 
 mod adapters;
 mod bench;
+mod card;
 mod convert;
 mod infer;
 mod info;
@@ -36,6 +37,9 @@ enum Cmd {
     Sample(sample::Args),
     /// Write a model in our self-describing format (e.g. a reference state_dict plus its config.json).
     Convert(convert::Args),
+    /// The model card (Markdown with YAML front matter, the Hugging Face convention) from what the file
+    /// embeds.
+    Card(card::Args),
     /// Serve a policy over WebSocket + msgpack (docs/protocol.md), with an HTTP health endpoint.
     Serve(serve::Args),
     /// Every wgpu adapter (name, API, type, driver, limits, f16) and the CPU path.
@@ -52,6 +56,7 @@ fn main() {
         Cmd::Info(a) => info::run(a),
         Cmd::Infer(a) => infer::run(a),
         Cmd::Convert(a) => convert::run(a),
+        Cmd::Card(a) => card::run(a),
         Cmd::Sample(a) => sample::run(a),
         Cmd::Bench(a) => bench::run(a),
         Cmd::Adapters(a) => adapters::run(a),

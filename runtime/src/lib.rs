@@ -6,6 +6,7 @@
 //! [`policy::Policy`] -> a front end.
 
 pub mod baseline;
+pub mod card;
 pub mod config;
 pub mod encoder;
 pub mod error;

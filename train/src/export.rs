@@ -33,8 +33,32 @@ pub fn nina_model<B: Backend>(
     }
 }
 
-/// Writes any policy to `path`.
+/// Writes any policy to `path`, and its Markdown model card beside it (`path` with `.md`).
 pub fn save<B: Backend>(
+    p: &Policy<B>,
+    arch: &Arch,
+    card: serde_json::Value,
+    action_stats: Option<serde_json::Value>,
+    path: &Path,
+) -> Result<()> {
+    save_weights(p, arch, card, action_stats, path)?;
+    write_card(path)
+}
+
+/// The Markdown card of the model file at `path` (Hugging Face convention, generated from what the
+/// file embeds: `nina card` writes the same), as `path` with the extension `.md`.
+pub fn write_card(path: &Path) -> Result<()> {
+    let f = nina_runtime::io::TensorFile::open(path)?;
+    let name = path.file_name().map_or_else(
+        || "model.safetensors".into(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    let md = nina_runtime::card::markdown(&f, &name)?;
+    let out = path.with_extension("md");
+    std::fs::write(&out, md).with_context(|| format!("writing {}", out.display()))
+}
+
+fn save_weights<B: Backend>(
     p: &Policy<B>,
     arch: &Arch,
     card: serde_json::Value,

@@ -1,0 +1,279 @@
+//! A model card a person can read beside the model file, in the Hugging Face convention (YAML front
+//! matter: licence, library, tags, datasets, metrics; then what it is, how it was trained, its
+//! results, how to run it), generated from what the file itself holds: the embedded card
+//! (`nina.model_card`), the config or architecture, the kind, and the tensors' shapes. It needs no
+//! weights loaded and no burn, so every build writes the same card for every kind of file:
+//! `nina card MODEL`, and nina-train beside every export.
+
+use crate::error::Result;
+use crate::io::names::meta;
+use crate::io::TensorFile;
+use serde_json::Value;
+use std::fmt::Write;
+
+/// The project's licence, which the weights it trains carry (the data's own terms are in the card).
+pub const LICENSE: &str = "apache-2.0";
+
+fn num(v: &Value) -> Option<f64> {
+    v.as_f64()
+}
+
+fn yaml_str(s: &str) -> String {
+    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+}
+
+/// Parameters of the head and of the encoder, from the tensors' shapes.
+fn counts(f: &TensorFile) -> (usize, usize) {
+    let mut head = 0;
+    let mut enc = 0;
+    for n in f.names() {
+        let numel: usize = f.shape(&n).map_or(0, |s| s.iter().product());
+        if n.starts_with("encoder.") {
+            enc += numel;
+        } else if !n.ends_with(".perm") && !n.ends_with(".inv_perm") {
+            head += numel;
+        }
+    }
+    (head, enc)
+}
+
+/// The Markdown card of the model file `f`, named `file_name` (as it sits in `models/`).
+pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
+    let md = f.metadata();
+    let json = |k: &str| {
+        md.get(k)
+            .and_then(|s| serde_json::from_str::<Value>(s).ok())
+    };
+    let card = json(meta::MODEL_CARD).unwrap_or(Value::Null);
+    let kind = crate::io::policy_kind(f)?;
+    let config = json(meta::CONFIG);
+    let arch = json("nina.arch");
+    let encoder = json(meta::ENCODER);
+    let (head, enc) = counts(f);
+    let name = card
+        .get("name")
+        .and_then(Value::as_str)
+        .unwrap_or(file_name.trim_end_matches(".safetensors"));
+    let card_kind = card
+        .get("kind")
+        .and_then(Value::as_str)
+        .unwrap_or(kind.as_str());
+    let data = card.get("data").cloned().unwrap_or(Value::Null);
+    let data_name = data.get("name").and_then(Value::as_str);
+    let metrics = card.get("metrics").cloned().unwrap_or(Value::Null);
+    let training = card.get("training").cloned().unwrap_or(Value::Null);
+
+    let mut s = String::new();
+    // Front matter.
+    let _ = writeln!(s, "---");
+    let _ = writeln!(s, "license: {LICENSE}");
+    let _ = writeln!(s, "library_name: nina");
+    let _ = writeln!(s, "pipeline_tag: robotics");
+    let _ = writeln!(s, "tags:");
+    let mut tags = vec!["robotics", "imitation-learning", "action-chunking"];
+    tags.push(match kind {
+        crate::PolicyKind::Nina => "normalizing-flow",
+        crate::PolicyKind::Flower => "diffusion",
+        crate::PolicyKind::Mse => "regression",
+    });
+    tags.push(card_kind);
+    for t in tags {
+        let _ = writeln!(s, "  - {t}");
+    }
+    if let Some(d) = data_name {
+        let _ = writeln!(s, "datasets:\n  - {d}");
+    }
+    let scalar_metrics: Vec<(String, f64)> = metrics
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .filter(|(k, _)| {
+                    !matches!(k.as_str(), "held_out_episodes" | "episodes" | "temperature")
+                })
+                .filter_map(|(k, v)| num(v).map(|x| (k.clone(), x)))
+                .collect()
+        })
+        .unwrap_or_default();
+    if !scalar_metrics.is_empty() {
+        let _ = writeln!(
+            s,
+            "model-index:\n  - name: {}\n    results:\n      - task:\n          type: robotics",
+            yaml_str(name)
+        );
+        if let Some(d) = data_name {
+            let _ = writeln!(
+                s,
+                "        dataset:\n          name: {d}\n          type: {d}"
+            );
+        }
+        let _ = writeln!(s, "        metrics:");
+        for (k, v) in &scalar_metrics {
+            let _ = writeln!(s, "          - type: {k}\n            value: {v}");
+        }
+    }
+    let _ = writeln!(s, "---\n");
+
+    // What it is.
+    let _ = writeln!(s, "# {name}\n");
+    let what = match kind {
+        crate::PolicyKind::Nina => "A NinA normalizing-flow action decoder (RealNVP affine couplings with tanh-bounded scales and PLU layers): one pass through the inverse flow samples an action chunk, and the flow gives its exact log-likelihood.",
+        crate::PolicyKind::Flower => "The FLOWER diffusion baseline (a DiT action expert sampled as a rectified flow in 4 Euler steps), trained on the same data for comparison with NinA; it has no exact likelihood.",
+        crate::PolicyKind::Mse => "An MSE regression head (three Linear layers with GELU) trained on the same data for comparison with NinA: one deterministic chunk, no likelihood.",
+    };
+    let _ = writeln!(s, "{what}\n");
+    let _ = writeln!(s, "| | |\n|---|---|");
+    let _ = writeln!(s, "| file | `{file_name}` |");
+    let _ = writeln!(
+        s,
+        "| kind | `{}` (`nina.kind`), trained as `{card_kind}` |",
+        kind.as_str()
+    );
+    if let Some(c) = config
+        .as_ref()
+        .and_then(|c| crate::FlowConfig::from_json(&c.to_string()).ok())
+    {
+        let _ = writeln!(s, "| flow | {} |", c.describe());
+        let _ = writeln!(
+            s,
+            "| chunk | T = {} steps x D = {} actions |",
+            c.act_window_size, c.action_dim
+        );
+    } else if let Some(a) = &arch {
+        let g = |k: &str| a.get(k).and_then(Value::as_u64).unwrap_or(0);
+        let _ = writeln!(
+            s,
+            "| chunk | T = {} steps x D = {} actions, conditioning width {} |",
+            g("horizon"),
+            g("action_dim"),
+            g("vlm_dim")
+        );
+    }
+    let _ = writeln!(
+        s,
+        "| parameters | {head} in the head, {enc} in the observation encoder |"
+    );
+    if let Some(e) = &encoder {
+        let g = |k: &str| e.get(k).cloned().unwrap_or(Value::Null);
+        let _ = writeln!(
+            s,
+            "| observation | raw state of {} values{} |",
+            g("state_dim"),
+            match g("num_tasks").as_u64() {
+                Some(n) if n > 0 => format!(" and a task id in 0..{}", n - 1),
+                _ => String::new(),
+            }
+        );
+    }
+    let _ = writeln!(s);
+
+    // Data.
+    match &data {
+        Value::Object(d) => {
+            let _ = writeln!(s, "## Data\n");
+            if let Some(src) = d.get("source").and_then(Value::as_str) {
+                let _ = writeln!(s, "{src}.\n");
+            }
+            let tasks = d.get("tasks").and_then(Value::as_array).map_or(0, Vec::len);
+            let tr = d.get("train_episodes").and_then(Value::as_u64);
+            let ho = d.get("held_out_episodes").and_then(Value::as_u64);
+            let mut line = Vec::new();
+            if tasks > 0 {
+                line.push(format!("{tasks} tasks"));
+            }
+            if let Some(t) = tr {
+                line.push(format!("{t} training episodes"));
+            }
+            if let Some(h) = ho {
+                line.push(format!("{h} held out"));
+            }
+            if !line.is_empty() {
+                let _ = writeln!(s, "{}.\n", line.join(", "));
+            }
+            if let Some(l) = d.get("license").and_then(Value::as_str) {
+                let _ = writeln!(s, "Licence of the data: {l}\n");
+            }
+        }
+        Value::String(d) => {
+            let _ = writeln!(s, "## Data\n\n{d}\n");
+        }
+        _ => {}
+    }
+
+    // Training.
+    match &training {
+        Value::Object(t) => {
+            let _ = writeln!(s, "## Training\n");
+            let _ = writeln!(s, "| | |\n|---|---|");
+            for (k, v) in t {
+                let shown = match v {
+                    Value::String(x) => x.clone(),
+                    Value::Number(_) | Value::Bool(_) => v.to_string(),
+                    Value::Null => continue,
+                    other => format!("`{other}`"),
+                };
+                let _ = writeln!(s, "| {k} | {} |", shown.replace('|', "\\|"));
+            }
+            if let Some(l) = card.get("final_loss").and_then(Value::as_f64) {
+                let _ = writeln!(s, "| final loss | {l} |");
+            }
+            let _ = writeln!(s);
+        }
+        Value::String(t) => {
+            let _ = writeln!(s, "## Training\n\n{t}\n");
+        }
+        _ => {}
+    }
+
+    // Results.
+    if !scalar_metrics.is_empty() {
+        let _ = writeln!(s, "## Results\n");
+        let eps = metrics.get("held_out_episodes").and_then(Value::as_u64);
+        let _ = writeln!(
+            s,
+            "On the held-out demonstrations{}, as the training run measured them:\n",
+            eps.map(|e| format!(" ({e} episodes)")).unwrap_or_default()
+        );
+        let _ = writeln!(s, "| metric | value |\n|---|---|");
+        for (k, v) in &scalar_metrics {
+            let _ = writeln!(s, "| {k} | {v:.4} |");
+        }
+        let _ = writeln!(s);
+    }
+    if data_name == Some("metaworld_mt10") {
+        let _ = writeln!(s, "Success rates in MetaWorld (50 episodes per task through `nina serve`, with 95% confidence intervals) are in `docs/metaworld.md`.\n");
+    } else if data_name == Some("lasa") {
+        let _ = writeln!(
+            s,
+            "Rollout distances per shape and the temperature sweep are in `docs/training.md`.\n"
+        );
+    }
+    if let Some(n) = card.get("notes").and_then(Value::as_str) {
+        let _ = writeln!(s, "## Notes\n\n{n}\n");
+    }
+
+    // How to run it.
+    let _ = writeln!(s, "## How to run it\n");
+    let obs = match &encoder {
+        Some(e) => {
+            let sd = e.get("state_dim").and_then(Value::as_u64).unwrap_or(1) as usize;
+            let mut v = vec!["0.1"; sd.min(64)];
+            if sd <= 2 {
+                v = vec!["0.5", "-0.3"][..sd].to_vec();
+            }
+            format!("--obs {} --task 0", v.join(","))
+        }
+        None => "--obs <vlm_dim comma-separated values>".to_string(),
+    };
+    let build = if kind == crate::PolicyKind::Nina {
+        ""
+    } else {
+        " --features burn"
+    };
+    let _ = writeln!(s, "    cargo run --release -p nina-cli{build} -- sample --model models/{file_name} {obs} --n 4 --seed 7");
+    let _ = writeln!(s, "    cargo run --release -p nina-cli{build} -- serve --model models/{file_name}    # WebSocket policy server (docs/protocol.md)\n");
+    if kind == crate::PolicyKind::Nina {
+        let _ = writeln!(s, "From Python (`pip install ./python`): `nina.load(\"models/{file_name}\")` (docs/python.md).\n");
+    }
+    let _ = writeln!(s, "This card is generated from the file's own metadata by `nina card models/{file_name}`; `nina info --json` prints all of it.");
+    Ok(s)
+}
