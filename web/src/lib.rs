@@ -176,7 +176,9 @@ pub fn build_info() -> JsValue {
     }))
 }
 
-/// The page's WebGPU device (opened once).
+/// The page's WebGPU device (opened once). An `Arc` because the runtime's GPU paths share a device
+/// that way natively; the browser has one thread.
+#[allow(clippy::arc_with_non_send_sync)]
 async fn webgpu() -> Result<Arc<Gpu>, String> {
     if let Some(g) = GPU.with(|g| g.borrow().clone()) {
         return Ok(g);
@@ -248,6 +250,7 @@ struct Fixed {
     encoder: Option<nina_runtime::encoder::EncoderConfig>,
     params: usize,
     source: Option<String>,
+    model: Option<Arc<NinaModel>>,
 }
 
 impl Fixed {
@@ -259,11 +262,14 @@ impl Fixed {
             encoder: p.encoder().map(|e| e.config.clone()),
             params: p.info().params,
             source: p.info().source.clone(),
+            model: p.model().cloned(),
         }
     }
 }
 
-/// One call at a time per policy: a second call while one is awaited is refused, not a panic.
+/// One call at a time per policy: a second call while one is awaited is refused, not a panic. The
+/// borrow is held across the call's await on purpose (it is what makes a second call busy), hence the
+/// `await_holding_refcell_ref` allowances on the calls.
 fn lock(inner: &Rc<RefCell<Policy>>) -> Result<RefMut<'_, Policy>, JsValue> {
     inner.try_borrow_mut().map_err(|_| {
         js_err("this policy is busy with another call: await it before the next (one call at a time per policy)")
@@ -466,12 +472,11 @@ impl NinaPolicy {
     /// untouched), without parsing the file or generating the weights again.
     #[wasm_bindgen(js_name = withBackend)]
     pub fn with_backend(&self, backend: String) -> Promise {
-        let inner = self.inner.clone();
+        let model = self.fixed.model.clone();
         future_to_promise(async move {
             let t0 = now_ms();
             let choice = choice_of(&backend)?;
-            let model = lock(&inner)?
-                .model()
+            let model = model
                 .map(|m| m.as_ref().clone())
                 .ok_or_else(|| js_err("this policy holds no NinA model"))?;
             bind(model, choice, t0).await.map(Into::into)
@@ -483,12 +488,11 @@ impl NinaPolicy {
     /// runs on: the yardstick for a sample call's latency. Resolves to null on the CPU path.
     #[wasm_bindgen(js_name = bareRoundTripMs)]
     pub fn bare_round_trip_ms(&self, iters: u32) -> Promise {
-        let inner = self.inner.clone();
+        let (on_gpu, n) = (
+            self.fixed.backend.path == PathKind::Wgsl,
+            self.fixed.config.flat_dim(),
+        );
         future_to_promise(async move {
-            let (on_gpu, n) = {
-                let p = lock(&inner)?;
-                (p.backend().path == PathKind::Wgsl, p.config().flat_dim())
-            };
             let gpu = GPU.with(|g| g.borrow().clone());
             let (true, Some(gpu)) = (on_gpu, gpu) else {
                 return Ok(JsValue::NULL);
@@ -604,6 +608,7 @@ impl NinaPolicy {
     }
 
     /// n chunks for one observation, z ~ N(0, temperature^2) from ChaCha8(seed) (as native).
+    #[allow(clippy::await_holding_refcell_ref)]
     pub fn sample(&self, obs: Vec<f32>, task: u32, n: u32, temperature: f32, seed: f64) -> Promise {
         let (inner, stats) = (self.inner.clone(), self.stats.clone());
         future_to_promise(async move {
@@ -618,6 +623,7 @@ impl NinaPolicy {
 
     /// Chunks for caller-supplied base noise z (n * T * D values); clamp=false gives the raw inverse.
     #[wasm_bindgen(js_name = sampleWithNoise)]
+    #[allow(clippy::await_holding_refcell_ref)]
     pub fn sample_with_noise(&self, obs: Vec<f32>, task: u32, z: Vec<f32>, clamp: bool) -> Promise {
         let (inner, stats) = (self.inner.clone(), self.stats.clone());
         future_to_promise(async move {
@@ -639,6 +645,7 @@ impl NinaPolicy {
 
     /// log p(actions | obs) for n chunks of one observation.
     #[wasm_bindgen(js_name = logProb)]
+    #[allow(clippy::await_holding_refcell_ref)]
     pub fn log_prob(&self, obs: Vec<f32>, task: u32, actions: Vec<f32>) -> Promise {
         let (inner, stats) = (self.inner.clone(), self.stats.clone());
         future_to_promise(async move {
