@@ -6,9 +6,9 @@ batch 1, in one run on one machine:
 
   rust        the median of `nina bench --paths cpu --batch 1` (the policy layer's `run`, no Python), when a
               `nina` binary is built
-  rust here   the same request timed in Rust inside the extension (`Policy._rust_median_us`, GIL released):
-              the Rust median in the package's own build, so the overhead is measured even without a
-              release `nina` binary
+  rust here   the same request timed in Rust inside the extension (`Policy._rust_times_us`, GIL released),
+              in blocks interleaved with the Python calls' (so a burst of other load hits both): the Rust
+              median in the package's own build, so the overhead is measured even without a release binary
   python      the median per call of `Policy.sample_with_noise(h, z, clamp=False, return_log_prob=True)`:
               the same work as `nina bench`'s call (given noise, unclamped, with log p)
   python seed `Policy.sample(h, seed=0)`: noise drawn from a seed, clamped (the everyday call)
@@ -34,9 +34,12 @@ import time
 
 import numpy as np
 
-import nina
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+# The installed package, not the source folder python/nina beside this script (it has no extension built).
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != HERE]
+import nina  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.append(os.path.join(ROOT, "tools"))
 
 
@@ -62,6 +65,24 @@ def median_us(fn, seconds, min_runs=50):
         fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times) * 1e6, len(times)
+
+
+def interleaved(p, h, z, seconds, block=100):
+    """(Python median us, in-extension Rust median us, runs each): blocks of `block` calls of each, alternated
+    for `seconds`, after a warm-up."""
+    call = lambda: p.sample_with_noise(h, z, clamp=False, return_log_prob=True)  # noqa: E731
+    for _ in range(20):
+        call()
+    p._rust_times_us(h[None], z, 20)
+    py, rust = [], []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end or len(py) < 5 * block:
+        for _ in range(block):
+            t = time.perf_counter()
+            call()
+            py.append(time.perf_counter() - t)
+        rust += p._rust_times_us(h[None], z, block)
+    return statistics.median(py) * 1e6, statistics.median(rust), len(py)
 
 
 def rust_median_us(exe, model, seconds):
@@ -92,6 +113,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", default=f"{os.path.join(ROOT, 'models', 'lasa-mlp.safetensors')},nina-mlp")
     ap.add_argument("--nina", default=None, help="the nina binary (default: target/release/nina, else target/debug)")
+    ap.add_argument("--no-nina", action="store_true", help="only the Python and in-extension figures (no CLI, no server)")
     ap.add_argument("--seconds", type=float, default=2.0, help="time budget per measurement")
     ap.add_argument("--json", default=None, help="write the figures here")
     args = ap.parse_args()
@@ -104,6 +126,10 @@ def main():
             if os.path.isfile(c):
                 exe = c
                 break
+    if args.no_nina:
+        exe = None
+    elif exe is not None and not os.path.isfile(exe):
+        sys.exit(f"no nina binary at {exe}")
     rows = []
     cond = {
         "cpu": cpu_name(), "cores": os.cpu_count(), "load_average": os.getloadavg(),
@@ -118,11 +144,12 @@ def main():
         h = rng.standard_normal(cfg["vlm_dim"]).astype(np.float32)
         z = rng.standard_normal((1, cfg["act_window_size"], cfg["action_dim"])).astype(np.float32)
         name = os.path.splitext(os.path.basename(model))[0]
-        py, n_py = median_us(lambda: p.sample_with_noise(h, z, clamp=False, return_log_prob=True), args.seconds)
-        seeded, _ = median_us(lambda: p.sample(h, seed=0), args.seconds)
-        here, n_here = p._rust_median_us(h[None], z, args.seconds)
+        if name == "model":                              # tests/fixtures/nina/CASE/model.safetensors
+            name = os.path.basename(os.path.dirname(os.path.abspath(model)))
+        py, here, n_py = interleaved(p, h, z, args.seconds)
+        seeded, _ = median_us(lambda: p.sample(h, seed=0), args.seconds / 2)
         row = {"model": name, "backend": p.backend, "python_us": py, "python_runs": n_py, "python_seed_us": seeded,
-               "rust_here_us": here, "rust_here_runs": n_here, "overhead_here_us": py - here}
+               "rust_here_us": here, "rust_here_runs": n_py, "overhead_here_us": py - here}
         if exe:
             rust, n_rust, prof = rust_median_us(exe, model, args.seconds)
             ws, where = websocket_us(exe, model, h, z, args.seconds)
@@ -134,7 +161,7 @@ def main():
     print("conditions:", json.dumps(cond))
     if exe is None:
         print("no nina binary: only the Python figures (build one: cargo build --release -p nina-cli)")
-    comparable = cond.get("nina_binary_profile") == cond["package_profile"]
+    comparable = exe is not None and cond.get("nina_binary_profile") == cond["package_profile"]
     if exe is not None and not comparable:
         print(f"NOTE: the nina binary is a {cond.get('nina_binary_profile')} build and the package a "
               f"{cond['package_profile']} build: its `rust us`, `overhead us` and `ws / py` are not comparable; "

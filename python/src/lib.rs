@@ -471,44 +471,34 @@ impl PyPolicy {
         )
     }
 
-    /// For python/bench.py: the median wall time in microseconds (and the number of runs) of the
-    /// policy's `run` on `nina bench`'s request (one observation h, the given noise z [n, T, D],
-    /// unclamped, with log p), timed in Rust with the GIL released: the Rust side of the Python
-    /// overhead, in this build.
-    #[pyo3(signature = (h, z, seconds=1.0))]
-    fn _rust_median_us(
+    /// For python/bench.py: the wall time in microseconds of each of `runs` calls of the policy's
+    /// `run` on `nina bench`'s request (one observation h, the given noise z [n, T, D], unclamped,
+    /// with log p), timed in Rust with the GIL released: the Rust side of the Python overhead, in
+    /// this build and this process.
+    #[pyo3(signature = (h, z, runs=100))]
+    fn _rust_times_us(
         &self,
         py: Python<'_>,
         h: &Bound<'_, PyAny>,
         z: &Bound<'_, PyAny>,
-        seconds: f64,
-    ) -> PyResult<(f64, usize)> {
+        runs: usize,
+    ) -> PyResult<Vec<f64>> {
         let h = floats(NAMES.h, h)?;
         let z = floats(NAMES.noise, z)?;
-        let f = self.t * self.d;
-        let n = z.data().len() / f.max(1);
+        let n = z.data().len() / (self.t * self.d).max(1);
         let (h, z) = (h.data(), z.data());
-        let budget = std::time::Duration::from_secs_f64(seconds.max(0.01));
         py.detach(|| {
             let mut p = self.lock();
-            let call = |p: &mut Policy| {
-                let req = Request::sample(h, 1, n)
-                    .with_noise(Noise::Given(Cow::Borrowed(z)))
-                    .with_clamp(false);
-                p.run(req).map(|_| ())
-            };
-            for _ in 0..10 {
-                call(&mut p)?;
-            }
-            let mut times = Vec::new();
-            let start = std::time::Instant::now();
-            while start.elapsed() < budget || times.len() < 50 {
-                let t = std::time::Instant::now();
-                call(&mut p)?;
-                times.push(t.elapsed().as_secs_f64() * 1e6);
-            }
-            times.sort_by(f64::total_cmp);
-            Ok((times[times.len() / 2], times.len()))
+            (0..runs.max(1))
+                .map(|_| {
+                    let req = Request::sample(h, 1, n)
+                        .with_noise(Noise::Given(Cow::Borrowed(z)))
+                        .with_clamp(false);
+                    let t = std::time::Instant::now();
+                    p.run(req)?;
+                    Ok(t.elapsed().as_secs_f64() * 1e6)
+                })
+                .collect::<nina_runtime::Result<Vec<f64>>>()
         })
         .map_err(|e| errors::to_py(py, e))
     }

@@ -7,12 +7,17 @@ import shutil
 import struct
 import subprocess
 
+import sys
+
 import numpy as np
 import pytest
 
-import nina
-
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# The installed package, not the source folder python/nina (no extension built there) when pytest runs
+# with python/ as the working directory.
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.join(ROOT, "python")]
+import nina  # noqa: E402
+
 FIXTURES = os.path.join(ROOT, "tests", "fixtures", "nina")
 MODELS = os.path.join(ROOT, "models")
 CASES = sorted(d for d in os.listdir(FIXTURES) if os.path.isfile(os.path.join(FIXTURES, d, "vectors.safetensors")))

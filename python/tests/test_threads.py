@@ -1,5 +1,6 @@
 """The GIL is released while the model runs (two policies on two threads run in parallel), and one policy
 shared by several threads is safe (its calls take turns on the policy's lock)."""
+import hashlib
 import os
 import threading
 import time
@@ -44,6 +45,14 @@ def test_gil_released_during_a_call(monkeypatch):
     assert inside and spins > 0, f"the main thread ran only after the call ({call * 1e3:.0f} ms) returned"
 
 
+def in_two_threads(fn_a, fn_b):
+    ts = [threading.Thread(target=fn_a), threading.Thread(target=fn_b)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+
+
 def test_two_policies_run_in_parallel(monkeypatch):
     if (os.cpu_count() or 1) < 2:
         pytest.skip(f"needs 2 cores to show parallelism, this machine has {os.cpu_count()}")
@@ -55,27 +64,35 @@ def test_two_policies_run_in_parallel(monkeypatch):
     h = np.random.default_rng(0).standard_normal(p1.config["vlm_dim"]).astype(np.float32)
     for p in (p1, p2):
         p.sample(h, n=N, seed=0)                         # warm up
-
-    def both():
-        ts = [threading.Thread(target=p.sample, args=(h,), kwargs={"n": N, "seed": 0}) for p in (p1, p2)]
-        for t in ts:
-            t.start()
-        for t in ts:
-            t.join()
-
-    ones, twos = [], []
-    for _ in range(3):                                   # interleaved, so a burst of load hits both
-        ones.append(timed(lambda: p1.sample(h, n=N, seed=0)))
-        twos.append(timed(both))
-    one, one_cpu = min(ones)
-    two, _ = min(twos)
-    share = one_cpu / one
-    if share < 0.85:
-        pytest.skip(f"the machine is busy: a lone call got {share:.0%} of a core, so two cannot show parallelism")
-    ratio = two / one
-    print(f"one call {one * 1e3:.1f} ms, two policies on two threads {two * 1e3:.1f} ms: {ratio:.2f}x")
-    assert ratio < 1.6, (f"two calls on two threads took {ratio:.2f}x one call ({two * 1e3:.1f} ms vs "
-                         f"{one * 1e3:.1f} ms): the GIL is not released")
+    # The control: what two threads can gain on this machine right now, with work known to release the GIL
+    # (hashlib hashes large buffers without it), sized like one nina call.
+    data = bytes(1 << 20)
+    per = timed(lambda: hashlib.sha256(data).digest())[0]
+    one_nina = timed(lambda: p1.sample(h, n=N, seed=0))[0]
+    reps = max(1, int(one_nina / max(per, 1e-6)))
+    digest = lambda: [hashlib.sha256(data).digest() for _ in range(reps)]  # noqa: E731
+    # Best of up to 20 interleaved rounds, so that a burst of other load does not decide the result: calls
+    # that serialize (the GIL held) take at least twice the fastest single call in every round, so the
+    # best round cannot pass for them.
+    ones, twos, c_ones, c_twos = [], [], [], []
+    for _ in range(20):
+        c_ones.append(timed(digest)[0])
+        c_twos.append(timed(lambda: in_two_threads(digest, digest))[0])
+        ones.append(timed(lambda: p1.sample(h, n=N, seed=0))[0])
+        twos.append(timed(lambda: in_two_threads(lambda: p1.sample(h, n=N, seed=0),
+                                                 lambda: p2.sample(h, n=N, seed=0)))[0])
+        if len(ones) >= 3 and min(twos) / min(ones) < 1.6:
+            break
+    control = min(c_twos) / min(c_ones)
+    ratio = min(twos) / min(ones)
+    print(f"one call {min(ones) * 1e3:.1f} ms, two policies on two threads {min(twos) * 1e3:.1f} ms: {ratio:.2f}x "
+          f"(best of {len(ones)} rounds; GIL-free control {control:.2f}x)")
+    if ratio >= 1.6 and control >= 1.5:
+        pytest.skip(f"the machine is busy: two threads of GIL-free hashing took {control:.2f}x one (nina: "
+                    f"{ratio:.2f}x), so no parallelism can show")
+    assert ratio < 1.6, (f"two calls on two threads took {ratio:.2f}x one call ({min(twos) * 1e3:.1f} ms vs "
+                         f"{min(ones) * 1e3:.1f} ms) while GIL-free work took {control:.2f}x: the GIL is not "
+                         f"released")
 
 
 def test_one_policy_shared_by_threads():
