@@ -337,7 +337,7 @@ impl PyPolicy {
         if !return_log_prob {
             return Ok(actions);
         }
-        let lp = lp.map_or_else(|| py.None().into_bound(py), |a| a);
+        let lp = lp.unwrap_or_else(|| py.None().into_bound(py));
         Ok((actions, lp).into_pyobject(py)?.into_any())
     }
 
