@@ -664,7 +664,7 @@ pub fn table(f: &BenchFile) -> String {
         f.machine.cpu,
         f.machine.cores,
         f.machine.os,
-        f.versions["nina"],
+        f.versions["nina"].as_str().unwrap_or("?"),
         f.versions["profile"].as_str().unwrap_or("?")
     ));
     s.push_str("| model | path | adapter | api | batch | setup ms | first call ms | median ms | p10 ms | p90 ms | per sample us | dispatches | submissions | max abs diff | status |\n");
