@@ -90,8 +90,15 @@ fn mutate(base: &[u8], rng: &mut ChaCha8Rng) -> Vec<u8> {
                 .collect();
             if !digits.is_empty() {
                 let at = digits[rng.random_range(0..digits.len())];
-                let with = ["1000000000000", "18446744073709551615", "4611686018427387904", "0", "-1", "1e308", "NaN"]
-                    [rng.random_range(0..7)];
+                let with = [
+                    "1000000000000",
+                    "18446744073709551615",
+                    "4611686018427387904",
+                    "0",
+                    "-1",
+                    "1e308",
+                    "NaN",
+                ][rng.random_range(0..7)];
                 let mut t = text.clone();
                 t.replace_range(at..at + 1, with);
                 let mut out = (t.len() as u64).to_le_bytes().to_vec();
@@ -146,8 +153,10 @@ fn mutated_model_files_never_panic() {
 
 #[test]
 fn mutated_metadata_json_never_panics() {
-    let text = std::fs::read_to_string(root().join("tests/fixtures/nina/trans-small/config.json")).unwrap();
-    let flower = serde_json::to_string(&nina_runtime::baseline::FlowerConfig::flower_31m()).unwrap();
+    let text = std::fs::read_to_string(root().join("tests/fixtures/nina/trans-small/config.json"))
+        .unwrap();
+    let flower =
+        serde_json::to_string(&nina_runtime::baseline::FlowerConfig::flower_31m()).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut n = 0;
     for base in [text, flower] {
@@ -156,9 +165,12 @@ fn mutated_metadata_json_never_panics() {
             for _ in 0..rng.random_range(1..5) {
                 let i = rng.random_range(0..t.len());
                 match rng.random_range(0..3u32) {
-                    0 => t[i] = ['9', '0', '-', '.', 'e', '"', '{', '}', ','][rng.random_range(0..9)],
+                    0 => {
+                        t[i] = ['9', '0', '-', '.', 'e', '"', '{', '}', ','][rng.random_range(0..9)]
+                    }
                     1 => {
-                        let s = ["1000000000000", "4294967297", "-3", "1e400", "null", "true"][rng.random_range(0..6)];
+                        let s = ["1000000000000", "4294967297", "-3", "1e400", "null", "true"]
+                            [rng.random_range(0..6)];
                         t.splice(i..i, s.chars());
                     }
                     _ => {
@@ -167,9 +179,11 @@ fn mutated_metadata_json_never_panics() {
                 }
             }
             let s: String = t.into_iter().collect();
-            let _ = FlowConfig::from_json(&s).map(|c| nina_runtime::NinaModel::skeleton(c).map(|m| m.param_counts()));
+            let _ = FlowConfig::from_json(&s)
+                .map(|c| nina_runtime::NinaModel::skeleton(c).map(|m| m.param_counts()));
             let _ = nina_runtime::baseline::FlowerConfig::from_json(&s);
-            let _ = serde_json::from_str::<nina_runtime::encoder::EncoderConfig>(&s).map(|e| e.validate());
+            let _ = serde_json::from_str::<nina_runtime::encoder::EncoderConfig>(&s)
+                .map(|e| e.validate());
             n += 1;
         }
     }

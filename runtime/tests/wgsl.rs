@@ -186,7 +186,10 @@ fn burn_wgpu_matches_reference() {
             &mut exec,
             &mut CpuExec::new(&case.model),
         );
-        eprintln!("burn-wgpu parity: {name} done in {:.1} s", t0.elapsed().as_secs_f64());
+        eprintln!(
+            "burn-wgpu parity: {name} done in {:.1} s",
+            t0.elapsed().as_secs_f64()
+        );
     }
 }
 

@@ -334,12 +334,26 @@ pub fn from_json(j: &serde_json::Value) -> Value {
 #[allow(dead_code)]
 pub fn sample_frames() -> Vec<Vec<u8>> {
     let f = |pairs: Vec<(&str, Value)>| encode(pairs);
-    let bin = |n: usize| Value::Binary((0..n).flat_map(|i| (i as f32 * 0.01).to_le_bytes()).collect());
+    let bin = |n: usize| {
+        Value::Binary(
+            (0..n)
+                .flat_map(|i| (i as f32 * 0.01).to_le_bytes())
+                .collect(),
+        )
+    };
     vec![
-        f(vec![("type", "infer".into()), ("id", 1.into()), ("h", bin(16)), ("seed", 7.into())]),
         f(vec![
             ("type", "infer".into()),
-            ("obs", Value::Array((0..4).map(|i| Value::F32(i as f32)).collect())),
+            ("id", 1.into()),
+            ("h", bin(16)),
+            ("seed", 7.into()),
+        ]),
+        f(vec![
+            ("type", "infer".into()),
+            (
+                "obs",
+                Value::Array((0..4).map(|i| Value::F32(i as f32)).collect()),
+            ),
             ("task", 2.into()),
             ("batch", 2.into()),
             ("num_samples", 3.into()),
@@ -348,8 +362,17 @@ pub fn sample_frames() -> Vec<Vec<u8>> {
             ("clamp", false.into()),
             ("protocol", 1.into()),
         ]),
-        f(vec![("type", "infer".into()), ("h", bin(16)), ("noise", bin(20))]),
-        f(vec![("type", "log_prob".into()), ("h", bin(16)), ("actions", bin(20)), ("num_samples", 1.into())]),
+        f(vec![
+            ("type", "infer".into()),
+            ("h", bin(16)),
+            ("noise", bin(20)),
+        ]),
+        f(vec![
+            ("type", "log_prob".into()),
+            ("h", bin(16)),
+            ("actions", bin(20)),
+            ("num_samples", 1.into()),
+        ]),
         f(vec![("type", "reset".into()), ("seed", 3.into())]),
         f(vec![("type", "metadata".into()), ("id", "a".into())]),
     ]
@@ -385,7 +408,10 @@ mod tests {
                     let i = rng.random_range(0..b.len());
                     match rng.random_range(0..4u32) {
                         0 => b[i] ^= 1 << rng.random_range(0..8),
-                        1 => b[i] = [0x00, 0xff, 0xdd, 0xc5, 0xcf, 0xcb, 0x7f][rng.random_range(0..7)],
+                        1 => {
+                            b[i] =
+                                [0x00, 0xff, 0xdd, 0xc5, 0xcf, 0xcb, 0x7f][rng.random_range(0..7)]
+                        }
                         2 => b.truncate(i.max(1)),
                         _ => b.insert(i, rng.random()),
                     }
