@@ -53,7 +53,7 @@ cargo check -p nina-train --features cuda --locked
 if [ -x .venv/bin/python ]; then
   step "Python package: pip install ./python into .venv (the README's way), then pytest python/tests"
   .venv/bin/python -m pip install -q ./python
-  .venv/bin/python -m pytest -q python/tests
+  NINA="$NINA" .venv/bin/python -m pytest -q -rs python/tests
 else
   echo; echo "== Python package skipped: no .venv (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1
