@@ -6,8 +6,13 @@ use nina_runtime::io::{self, TensorFile};
 use nina_runtime::NinaModel;
 use std::path::PathBuf;
 
+/// The reference fixtures: `NINA_FIXTURES` when set (a test binary carried to another machine, e.g.
+/// by tools/gpu-pack.sh), else the checkout's tests/fixtures/nina.
 pub fn fixtures_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/nina")
+    match std::env::var_os("NINA_FIXTURES") {
+        Some(d) => PathBuf::from(d),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/nina"),
+    }
 }
 
 /// Every fixture case directory, sorted.

@@ -1,0 +1,105 @@
+#!/usr/bin/env bash
+# One script for a GPU machine: every adapter and path timed by `nina bench --json` (its outputs checked
+# against the reference), the WGSL parity tests on the real adapter, and the CUDA training throughput of
+# both NinA kinds at the paper's size, all written to one folder with a description of the machine.
+#
+#     bash tools/gpu-run.sh [--pack DIR | --bin DIR] [--out DIR] [--quick]
+#
+# --pack DIR: a folder made by tools/gpu-pack.sh (binaries, models, fixtures; for machines with no package
+#   registry); --bin DIR: a folder with `nina` (and optionally `nina-train`, `wgsl-tests`), default
+#   target/release. --quick: short timing budgets (a smoke run). Steps that cannot run (no CUDA, no test
+#   binary, no hardware adapter) say why in the folder's summary and the script goes on; it fails only
+#   when a result is wrong (a parity test fails, a bench row mismatches).
+# Contributing a result: docs/performance.md ("Contribute a GPU row").
+set -uo pipefail
+cd "$(dirname "$0")/.."
+BIN=target/release; OUT=""; QUICK=""; PACK=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --pack) PACK="$2"; BIN="$2/bin"; shift 2 ;;
+    --bin) BIN="$2"; shift 2 ;;
+    --out) OUT="$2"; shift 2 ;;
+    --quick) QUICK=1; shift ;;
+    *) echo "unknown argument $1"; exit 2 ;;
+  esac
+done
+NINA="$BIN/nina"
+[ -x "$NINA" ] || { echo "no nina binary at $NINA (build: cargo build --release -p nina-cli --features burn, or tools/gpu-pack.sh)"; exit 2; }
+host=$(hostname 2> /dev/null || echo host)
+OUT="${OUT:-gpu-results/$host-$(date -u +%Y%m%dT%H%M%SZ)}"
+mkdir -p "$OUT"
+MODELS=models; FIXTURES=tests/fixtures/nina
+[ -n "$PACK" ] && { MODELS="$PACK/models"; FIXTURES="$PACK/fixtures/nina"; }
+summary="$OUT/SUMMARY.md"
+fail=0
+say() { echo "$*" | tee -a "$summary"; }
+run() { local name="$1"; shift; echo "== $name: $*"; ( "$@" ) > "$OUT/$name.log" 2>&1; local rc=$?; echo "   exit $rc ($OUT/$name.log)"; return $rc; }
+
+say "# GPU run on $host, $(date -u +%Y-%m-%dT%H:%M:%SZ)"
+say ""
+say "revision: $(cat "$PACK/REVISION" 2> /dev/null || git describe --always --abbrev=12 --dirty 2> /dev/null || echo unknown); binaries: $BIN"
+{
+  echo "== uname"; uname -a
+  echo "== cpu"; (lscpu 2> /dev/null || grep -m1 'model name' /proc/cpuinfo)
+  echo "== memory"; (free -g 2> /dev/null || true)
+  echo "== nvidia-smi"; (nvidia-smi 2> /dev/null || echo "no nvidia-smi")
+  echo "== nvidia-smi --query"; (nvidia-smi --query-gpu=name,driver_version,memory.total,compute_cap --format=csv 2> /dev/null || true)
+  echo "== vulkaninfo --summary"; (vulkaninfo --summary 2> /dev/null || echo "no vulkaninfo")
+  echo "== environment"; env | grep -E '^(VK_|WGPU_|CUDA|NINA_)' || true
+} > "$OUT/machine.txt" 2>&1
+
+# 1. Adapters.
+run adapters "$NINA" adapters --json > /dev/null
+"$NINA" adapters --json > "$OUT/adapters.json" 2> /dev/null
+"$NINA" adapters >> "$summary" 2>&1
+say ""
+
+# 2. Every adapter and path, every NinA preset and FLOWER preset, checked against burn-ndarray.
+secs=1.0; [ -n "$QUICK" ] && secs=0.2
+if run bench "$NINA" bench --seconds "$secs" --json "$OUT/bench.json" --svg "$OUT/bench.svg"; then
+  say "bench: $OUT/bench.json ($(grep -c '"status": "ok"' "$OUT/bench.json") records ok)"
+else
+  say "bench: FAILED (see $OUT/bench.log)"; fail=1
+fi
+if grep -q '"status": "mismatch"' "$OUT/bench.json" 2> /dev/null; then
+  say "bench: a path MISMATCHES the reference:"; grep -B16 '"status": "mismatch"' "$OUT/bench.json" | grep -E '"(model|path|adapter|batch)"' | tee -a "$summary"; fail=1
+fi
+# The shipped models too (they are what users run).
+for m in "$MODELS"/lasa-mlp.safetensors "$MODELS"/mt10-mlp.safetensors "$MODELS"/mt10-transformer.safetensors; do
+  [ -e "$m" ] || continue
+  b=$(basename "$m" .safetensors)
+  run "bench-$b" "$NINA" bench --model "$m" --paths cpu,wgsl --seconds "$secs" --json "$OUT/bench-$b.json" || fail=1
+done
+"$NINA" bench --merge "$OUT"/bench*.json > "$OUT/bench-table.md" 2> /dev/null && say "table: $OUT/bench-table.md"
+
+# 3. The WGSL parity tests on the real adapter (every fixture through the fused kernels and burn-wgpu
+#    against the reference outputs and the CPU path). VK_ICD_FILENAMES is left as the machine has it.
+if [ -x "$BIN/wgsl-tests" ]; then
+  if NINA_REQUIRE_ADAPTER=1 NINA_FIXTURES="$FIXTURES" run wgsl-parity "$BIN/wgsl-tests" --test-threads 1 --nocapture \
+      fused_wgsl_matches_reference_and_cpu_on_every_fixture outputs_stay_finite_at_extreme_inputs \
+      probe_round_trip_is_exact burn_wgpu_matches_reference; then
+    say "wgsl parity: passed ($(grep -c ' ok$' "$OUT/wgsl-parity.log") tests; $OUT/wgsl-parity.log)"
+  else
+    say "wgsl parity: FAILED ($OUT/wgsl-parity.log)"; fail=1
+  fi
+else
+  say "wgsl parity: skipped (no $BIN/wgsl-tests; tools/gpu-pack.sh builds it)"
+fi
+
+# 4. CUDA training throughput, both NinA kinds at the paper's size.
+if [ -x "$BIN/nina-train" ]; then
+  for kind in nina-mlp nina-transformer; do
+    if run "cuda-$kind" "$BIN/nina-train" throughput --device cuda --kind "$kind" --size paper; then
+      say "cuda $kind: $(tail -1 "$OUT/cuda-$kind.log")"
+    else
+      say "cuda $kind: did not run ($(tail -1 "$OUT/cuda-$kind.log"))"
+    fi
+  done
+else
+  say "cuda throughput: skipped (no $BIN/nina-train built with --features cuda)"
+fi
+
+say ""
+[ $fail = 0 ] && say "all results checked: OK" || say "SOME RESULTS ARE WRONG: see above"
+echo "results in $OUT"
+exit $fail
