@@ -63,8 +63,61 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
     let metrics = card.get("metrics").cloned().unwrap_or(Value::Null);
     let training = card.get("training").cloned().unwrap_or(Value::Null);
 
+    let facts = Facts {
+        kind,
+        card_kind,
+        name,
+        data_name,
+        scalar_metrics: scalar_metrics(&metrics),
+        file_name,
+    };
     let mut s = String::new();
-    // Front matter.
+    front_matter(&mut s, &facts);
+    overview(
+        &mut s,
+        &facts,
+        config.as_ref(),
+        arch.as_ref(),
+        encoder.as_ref(),
+        head,
+        enc,
+    );
+    data_section(&mut s, &data);
+    training_section(&mut s, &training, &card);
+    results_section(&mut s, &facts, &metrics, &card);
+    how_to_run(&mut s, &facts, encoder.as_ref());
+    Ok(s)
+}
+
+/// What the sections share.
+struct Facts<'a> {
+    kind: crate::PolicyKind,
+    card_kind: &'a str,
+    name: &'a str,
+    data_name: Option<&'a str>,
+    scalar_metrics: Vec<(String, f64)>,
+    file_name: &'a str,
+}
+
+/// The card's numeric metrics, without the bookkeeping fields.
+fn scalar_metrics(metrics: &Value) -> Vec<(String, f64)> {
+    metrics
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .filter(|(k, _)| {
+                    !matches!(k.as_str(), "held_out_episodes" | "episodes" | "temperature")
+                })
+                .filter_map(|(k, v)| num(v).map(|x| (k.clone(), x)))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// YAML front matter in the Hugging Face convention.
+fn front_matter(s: &mut String, f: &Facts<'_>) {
+    let (kind, card_kind, name, data_name) = (f.kind, f.card_kind, f.name, f.data_name);
+    let scalar_metrics = &f.scalar_metrics;
     let _ = writeln!(s, "---");
     let _ = writeln!(s, "license: {LICENSE}");
     let _ = writeln!(s, "library_name: nina");
@@ -83,17 +136,6 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
     if let Some(d) = data_name {
         let _ = writeln!(s, "datasets:\n  - {d}");
     }
-    let scalar_metrics: Vec<(String, f64)> = metrics
-        .as_object()
-        .map(|m| {
-            m.iter()
-                .filter(|(k, _)| {
-                    !matches!(k.as_str(), "held_out_episodes" | "episodes" | "temperature")
-                })
-                .filter_map(|(k, v)| num(v).map(|x| (k.clone(), x)))
-                .collect()
-        })
-        .unwrap_or_default();
     if !scalar_metrics.is_empty() {
         let _ = writeln!(
             s,
@@ -107,13 +149,24 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
             );
         }
         let _ = writeln!(s, "        metrics:");
-        for (k, v) in &scalar_metrics {
+        for (k, v) in scalar_metrics.iter() {
             let _ = writeln!(s, "          - type: {k}\n            value: {v}");
         }
     }
     let _ = writeln!(s, "---\n");
+}
 
-    // What it is.
+/// The title, what kind of policy it is, and its shape.
+fn overview(
+    s: &mut String,
+    f: &Facts<'_>,
+    config: Option<&Value>,
+    arch: Option<&Value>,
+    encoder: Option<&Value>,
+    head: usize,
+    enc: usize,
+) {
+    let (kind, card_kind, name, file_name) = (f.kind, f.card_kind, f.name, f.file_name);
     let _ = writeln!(s, "# {name}\n");
     let what = match kind {
         crate::PolicyKind::Nina => "A NinA normalizing-flow action decoder (RealNVP affine couplings with tanh-bounded scales and PLU layers): one pass through the inverse flow samples an action chunk, and the flow gives its exact log-likelihood.",
@@ -128,17 +181,14 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
         "| kind | `{}` (`nina.kind`), trained as `{card_kind}` |",
         kind.as_str()
     );
-    if let Some(c) = config
-        .as_ref()
-        .and_then(|c| crate::FlowConfig::from_json(&c.to_string()).ok())
-    {
+    if let Some(c) = config.and_then(|c| crate::FlowConfig::from_json(&c.to_string()).ok()) {
         let _ = writeln!(s, "| flow | {} |", c.describe());
         let _ = writeln!(
             s,
             "| chunk | T = {} steps x D = {} actions |",
             c.act_window_size, c.action_dim
         );
-    } else if let Some(a) = &arch {
+    } else if let Some(a) = arch {
         let g = |k: &str| a.get(k).and_then(Value::as_u64).unwrap_or(0);
         let _ = writeln!(
             s,
@@ -152,7 +202,7 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
         s,
         "| parameters | {head} in the head, {enc} in the observation encoder |"
     );
-    if let Some(e) = &encoder {
+    if let Some(e) = encoder {
         let g = |k: &str| e.get(k).cloned().unwrap_or(Value::Null);
         let _ = writeln!(
             s,
@@ -165,9 +215,10 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
         );
     }
     let _ = writeln!(s);
+}
 
-    // Data.
-    match &data {
+fn data_section(s: &mut String, data: &Value) {
+    match data {
         Value::Object(d) => {
             let _ = writeln!(s, "## Data\n");
             if let Some(src) = d.get("source").and_then(Value::as_str) {
@@ -198,9 +249,10 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
         }
         _ => {}
     }
+}
 
-    // Training.
-    match &training {
+fn training_section(s: &mut String, training: &Value, card: &Value) {
+    match training {
         Value::Object(t) => {
             let _ = writeln!(s, "## Training\n");
             let _ = writeln!(s, "| | |\n|---|---|");
@@ -223,8 +275,10 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
         }
         _ => {}
     }
+}
 
-    // Results.
+fn results_section(s: &mut String, f: &Facts<'_>, metrics: &Value, card: &Value) {
+    let (scalar_metrics, data_name) = (&f.scalar_metrics, f.data_name);
     if !scalar_metrics.is_empty() {
         let _ = writeln!(s, "## Results\n");
         let eps = metrics.get("held_out_episodes").and_then(Value::as_u64);
@@ -234,7 +288,7 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
             eps.map(|e| format!(" ({e} episodes)")).unwrap_or_default()
         );
         let _ = writeln!(s, "| metric | value |\n|---|---|");
-        for (k, v) in &scalar_metrics {
+        for (k, v) in scalar_metrics.iter() {
             let _ = writeln!(s, "| {k} | {v:.4} |");
         }
         let _ = writeln!(s);
@@ -250,10 +304,12 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
     if let Some(n) = card.get("notes").and_then(Value::as_str) {
         let _ = writeln!(s, "## Notes\n\n{n}\n");
     }
+}
 
-    // How to run it.
+fn how_to_run(s: &mut String, f: &Facts<'_>, encoder: Option<&Value>) {
+    let (kind, file_name) = (f.kind, f.file_name);
     let _ = writeln!(s, "## How to run it\n");
-    let obs = match &encoder {
+    let obs = match encoder {
         Some(e) => {
             let sd = e.get("state_dim").and_then(Value::as_u64).unwrap_or(1) as usize;
             let mut v = vec!["0.1"; sd.min(64)];
@@ -275,5 +331,4 @@ pub fn markdown(f: &TensorFile, file_name: &str) -> Result<String> {
         let _ = writeln!(s, "From Python (`pip install ./python`): `nina.load(\"models/{file_name}\")` (docs/python.md).\n");
     }
     let _ = writeln!(s, "This card is generated from the file's own metadata by `nina card models/{file_name}`; `nina info --json` prints all of it.");
-    Ok(s)
 }
