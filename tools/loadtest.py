@@ -188,6 +188,30 @@ def storm(url, n, half_frame_bytes=1 << 16):
     return dropped
 
 
+async def protocol_rtt(url, meta, samples, reps=50):
+    """Median round trip and reply size of one request in each reply form (protocol 1: msgpack arrays;
+    2: f32 bin), alternated on one connection."""
+    out = {}
+    async with ws_connect(url, max_size=256 << 20, compression=None, ping_interval=None) as ws:
+        times = {1: [], 2: []}
+        size = {}
+        for i in range(reps + 2):
+            for proto in (1, 2):
+                m = msgpack.unpackb(request(meta, 7, i, samples), raw=False)
+                m["protocol"] = proto
+                raw = msgpack.packb(m, use_bin_type=True)
+                t = time.perf_counter()
+                await ws.send(raw)
+                rep = await asyncio.wait_for(ws.recv(), 60)
+                if i >= 2:  # warm-up
+                    times[proto].append((time.perf_counter() - t) * 1e3)
+                size[proto] = len(rep)
+        for proto in (1, 2):
+            ts = sorted(times[proto])
+            out[f"protocol_{proto}"] = {"median_ms": round(ts[len(ts) // 2], 3), "reply_bytes": size[proto]}
+    return out
+
+
 def raise_nofile(n):
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     want = min(hard, max(soft, n + 256))
@@ -240,6 +264,8 @@ def main():
     ap.add_argument("--samples", type=int, default=1)
     ap.add_argument("--timeout", type=float, default=60.0)
     ap.add_argument("--slow-reader", action="store_true")
+    ap.add_argument("--protocol-samples", default="",
+                    help="comma-separated sample counts: round trip and reply size in each reply form (protocol 1 vs 2)")
     ap.add_argument("--storm", type=int, default=0)
     ap.add_argument("--idle-sockets", type=int, default=0)
     ap.add_argument("--half-frames", type=int, default=0)
@@ -320,6 +346,14 @@ def scenarios(args, url, meta, proc):
               f"{rec['server_rss_mb']} MB {extra}", flush=True)
         out.append(rec)
 
+    if args.protocol_samples:
+        for n in [int(x) for x in args.protocol_samples.split(",")]:
+            r = asyncio.run(protocol_rtt(url, meta, n))
+            rec = {"scenario": f"reply forms at {n} samples", **r}
+            print(f"  reply forms, 1 observation x {n} samples: protocol 1 (arrays) {r['protocol_1']['median_ms']} ms, "
+                  f"{r['protocol_1']['reply_bytes']} bytes; protocol 2 (f32 bin) {r['protocol_2']['median_ms']} ms, "
+                  f"{r['protocol_2']['reply_bytes']} bytes", flush=True)
+            out.append(rec)
     if args.slow_reader:
         res = {}
         t = threading.Thread(target=lambda: res.update(got=asyncio.run(slow_reader(url, meta, 32, 0.05))))

@@ -28,6 +28,15 @@ import mw_common  # noqa: E402
 from nina_client import NinaClient, NinaError, spawn_server, stop_server  # noqa: E402
 
 
+def run(cmd):
+    """Runs a client, showing its output only when it fails."""
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        sys.stdout.write(p.stdout)
+        sys.stderr.write(p.stderr)
+        raise SystemExit(f"{' '.join(cmd[:2])} failed with exit code {p.returncode}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--nina", default="target/debug/nina")
@@ -66,9 +75,10 @@ def main():
 
         out = os.path.join(tempfile.mkdtemp(), "smoke.json")
         t0 = time.time()
-        subprocess.run([sys.executable, os.path.join(HERE, "eval_client.py"), "--url", url, "--tasks", args.task,
-                        "--episodes", str(args.episodes), "--max-steps", str(args.max_steps), "--out", out],
-                       check=True)
+        # The clients' own tables are kept out of the log: episodes this short cannot reach the goal, so
+        # their 0% success is not a result (shown only if a step fails).
+        run([sys.executable, os.path.join(HERE, "eval_client.py"), "--url", url, "--tasks", args.task,
+             "--episodes", str(args.episodes), "--max-steps", str(args.max_steps), "--out", out])
         rep = json.load(open(out))
         r = rep["tasks"][args.task]
         assert r["episodes"] == args.episodes, r
@@ -78,10 +88,9 @@ def main():
         assert r["server_latency"]["n"] == r["latency"]["n"], "server timing missing from replies"
         # The protocol driver (sweep on training seeds, pick, held out) on the same binary and model, tiny.
         pdir = tempfile.mkdtemp()
-        subprocess.run([sys.executable, os.path.join(HERE, "protocol.py"), "--nina", args.nina, "--model", args.model,
-                        "--backend", args.backend, "--name", "smoke", "--out-dir", pdir, "--tasks", args.task,
-                        "--temperatures", "1,0.5", "--sweep-episodes", "1", "--episodes", "1",
-                        "--max-steps", "20"], check=True)
+        run([sys.executable, os.path.join(HERE, "protocol.py"), "--nina", args.nina, "--model", args.model,
+             "--backend", args.backend, "--name", "smoke", "--out-dir", pdir, "--tasks", args.task,
+             "--temperatures", "1,0.5", "--sweep-episodes", "1", "--episodes", "1", "--max-steps", "20"])
         summ = json.load(open(os.path.join(pdir, "smoke-protocol.json")))
         assert summ["pick"] in (1.0, 0.5) and set(summ["sweep"]["mean_success"]) == {"1.0", "0.5"}, summ
         assert summ["sweep"]["seeds"] == "0..0" and summ["heldout"]["seeds"] == f"{mw_common.EVAL_SEED_BASE}..{mw_common.EVAL_SEED_BASE}", summ
@@ -90,7 +99,8 @@ def main():
             assert rep["tasks"][args.task]["episodes"] == 1 and rep["backend"], name
         assert f"smoke-T{summ['pick']}-eval.json" in os.listdir(pdir), os.listdir(pdir)
         assert all(os.path.isfile(os.path.join(pdir, f)) for f in summ["reports"].values()), summ["reports"]
-        print(f"metaworld smoke test passed: {args.episodes} episodes of {args.task} through {url} "
+        print(f"metaworld smoke test passed: {args.episodes} episodes of {args.task} ({args.max_steps} steps each, "
+              f"too short to succeed: the plumbing is what is checked) through {url} "
               f"({r['latency']['n']} requests, rtt p50 {r['latency']['median_ms']:.2f} ms, "
               f"{time.time() - t0:.1f} s, backend {rep['backend']})")
     finally:
