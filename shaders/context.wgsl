@@ -9,7 +9,8 @@
 //   2 m = M [C][NCTX] then bias [NCTX], 3 h [n_obs][V], 4 ctx out [n_obs][NCTX].
 // Workgroups: (ceil(NCTX / WG), n_obs); WG invocations. Each workgroup recomputes c for its
 //   observation into workgroup memory (C floats), then writes WG outputs.
-// CPU reference: CpuExec::context (runtime/src/exec/cpu/mod.rs) and WgslModel::context_host.
+// CPU reference: Plan::context (runtime/src/exec/cpu/mod.rs; `CpuExec::context_values` for one
+//   observation), held to this kernel by runtime/tests/kernels.rs.
 
 // @constants (rewritten by the host for each model; defaults: the paper's NinA-MLP)
 const V: u32 = 1024u;

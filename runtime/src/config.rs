@@ -167,24 +167,7 @@ impl FlowConfig {
     /// and sizes past [`BOUNDS`] (a file's metadata is checked before any of it sizes an
     /// allocation or a loop).
     pub fn validate(&self) -> Result<()> {
-        for (field, max) in BOUNDS {
-            let v = self.field(field);
-            if v > *max {
-                return Err(NinaError::config(
-                    *field,
-                    format!("{v} is past the bound of {max} (docs/formats.md: every real model is far inside it)"),
-                ));
-            }
-        }
-        if self.flat_dim() > MAX_FLAT_DIM {
-            return Err(NinaError::config(
-                "action_dim",
-                format!(
-                    "act_window_size x action_dim = {} is past the bound of {MAX_FLAT_DIM} (the PLU layers are F x F)",
-                    self.flat_dim()
-                ),
-            ));
-        }
+        self.check_bounds()?;
         let positive = [
             ("n_layers", self.n_layers),
             ("affine_dim", self.affine_dim),
@@ -233,6 +216,31 @@ impl FlowConfig {
                     ));
                 }
             }
+        }
+        Ok(())
+    }
+
+    /// Every size field against [`BOUNDS`] (and F = T x D against [`MAX_FLAT_DIM`]), before any of
+    /// them sizes an allocation or a loop; `validate` starts with it, and the baselines' shapes use it
+    /// alone.
+    pub fn check_bounds(&self) -> Result<()> {
+        for (field, max) in BOUNDS {
+            let v = self.field(field);
+            if v > *max {
+                return Err(NinaError::config(
+                    *field,
+                    format!("{v} is past the bound of {max} (docs/formats.md: every real model is far inside it)"),
+                ));
+            }
+        }
+        if self.flat_dim() > MAX_FLAT_DIM {
+            return Err(NinaError::config(
+                "action_dim",
+                format!(
+                    "act_window_size x action_dim = {} is past the bound of {MAX_FLAT_DIM} (the PLU layers are F x F)",
+                    self.flat_dim()
+                ),
+            ));
         }
         Ok(())
     }

@@ -83,7 +83,7 @@ fn a_tiny_request_for_huge_work_is_refused_before_any_allocation() {
     let p = cpu("mt10-mlp.safetensors");
     let rules = p.rules().clone();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let h = vec![0.5f32];
+    let h = [0.5f32];
     let req = Request::sample(&h[..], 4096, 4096).with_names(InputNames::SERVER);
     let (r, bytes) = allocated(|| rules.prepare(req, &mut rng));
     let e = msg(r.unwrap_err());

@@ -10,9 +10,8 @@ use common::*;
 use nina_runtime::exec::burn::BurnExec;
 use nina_runtime::exec::cpu::CpuExec;
 use nina_runtime::exec::pack::{MlpLayout, TransLayout};
-use nina_runtime::exec::wgsl::{gpu, shaders, WgslExec};
+use nina_runtime::exec::wgsl::{shaders, WgslExec};
 use nina_runtime::{Backbone, Executor, FlowConfig, NinaModel};
-use std::sync::Arc;
 
 fn validate(label: &str, src: &str) -> Result<(), String> {
     let module = naga::front::wgsl::parse_str(src).map_err(|e| e.emit_to_string(src))?;
@@ -98,23 +97,6 @@ fn specialised_kernels_validate_for_every_model_shape() {
     }
 }
 
-/// The shared adapter, or None (with a message) when this machine has none and none is required.
-fn gpu_or_skip(test: &str) -> Option<Arc<gpu::Gpu>> {
-    match gpu::shared(None, true) {
-        Ok(g) => {
-            println!("{test}: running on {}", g.info);
-            Some(g)
-        }
-        Err(e) => {
-            if std::env::var("NINA_REQUIRE_ADAPTER").is_ok_and(|v| v == "1") {
-                panic!("{test}: NINA_REQUIRE_ADAPTER=1 but no adapter: {e}");
-            }
-            println!("{test}: no wgpu adapter ({e}); GPU paths not run, CPU path only");
-            None
-        }
-    }
-}
-
 fn check(path: &str, case: &Case, exec: &mut dyn Executor, cpu: &mut CpuExec) {
     let inv = exec.inverse(&case.h, case.batch, &case.z, 1).unwrap();
     let fwd = exec.forward(&case.h, case.batch, &case.actions, 1).unwrap();
@@ -178,7 +160,7 @@ fn burn_wgpu_matches_reference() {
     for name in ["mlp-t6d4", "trans-t4d3"] {
         let t0 = std::time::Instant::now();
         eprintln!("burn-wgpu parity: {name} ...");
-        let case = load_case(&name);
+        let case = load_case(name);
         let mut exec = BurnExec::wgpu(&case.model, None).unwrap();
         check(
             "burn-wgpu",

@@ -112,6 +112,13 @@ impl BaselineFile {
             vlm_dim: v,
             ..FlowConfig::nina_mlp()
         };
+        // The same bounds as a NinA config, named as `nina.arch` names them.
+        shape.check_bounds().map_err(|e| {
+            bad(format!(
+                "`nina.arch`: {}",
+                e.to_string().replace("act_window_size", "horizon")
+            ))
+        })?;
         let encoder = match json_field::<EncoderConfig>(f, meta::ENCODER)? {
             Some(ec) => Some(ObsEncoder::load(f, ec, v)?),
             None => None,

@@ -80,3 +80,21 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f32::max)
 }
+
+/// The shared adapter, or None (with a message) when this machine has none and none is required
+/// (NINA_REQUIRE_ADAPTER=1, set by tests/run.sh where lavapipe is installed, makes it a failure).
+pub fn gpu_or_skip(test: &str) -> Option<std::sync::Arc<nina_runtime::exec::wgsl::gpu::Gpu>> {
+    match nina_runtime::exec::wgsl::gpu::shared(None, true) {
+        Ok(g) => {
+            println!("{test}: running on {}", g.info);
+            Some(g)
+        }
+        Err(e) => {
+            if std::env::var("NINA_REQUIRE_ADAPTER").is_ok_and(|v| v == "1") {
+                panic!("{test}: NINA_REQUIRE_ADAPTER=1 but no adapter: {e}");
+            }
+            println!("{test}: no wgpu adapter ({e}); GPU paths not run, CPU path only");
+            None
+        }
+    }
+}

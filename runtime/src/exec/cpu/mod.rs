@@ -11,6 +11,7 @@ mod team;
 mod trans;
 
 pub use kernels::gelu;
+pub use trans::Snapshot;
 
 use super::pack::ContextPack;
 use super::{check_io, log_normal, BackendInfo, Executor, ForwardOut, InverseOut};
@@ -142,11 +143,13 @@ impl Plan {
             Steps::Trans(steps) => {
                 if inverse {
                     for (k, s) in steps.iter().enumerate().rev() {
-                        s.inverse::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc, team);
+                        let c = &ctx[k * n..(k + 1) * n];
+                        s.inverse::<FMA>(x, f, rows, c, ld, sc, team, &mut |_| {});
                     }
                 } else {
                     for (k, s) in steps.iter().enumerate() {
-                        s.forward::<FMA>(x, f, rows, &ctx[k * n..(k + 1) * n], ld, sc, team);
+                        let c = &ctx[k * n..(k + 1) * n];
+                        s.forward::<FMA>(x, f, rows, c, ld, sc, team, &mut |_| {});
                     }
                 }
             }
@@ -415,7 +418,65 @@ impl CpuExec {
     }
 }
 
+/// One row's state after each WGSL kernel, as the CPU path computes it (the per-kernel tests).
+#[derive(Clone, Debug)]
+pub struct KernelTrace {
+    pub kernel: &'static str,
+    /// The flow step (in the model's order) and the sub-block.
+    pub step: usize,
+    pub sub: Option<usize>,
+    pub values: Vec<f32>,
+    pub extra: Vec<f32>,
+}
+
 impl CpuExec {
+    /// The per-observation context ([NCTX]: what `context.wgsl` writes) for one observation `h`,
+    /// with the portable kernels: the reference of the per-kernel tests.
+    pub fn context_values(&self, h: &[f32]) -> Vec<f32> {
+        let (mut c, mut ctx) = (Vec::new(), Vec::new());
+        self.plan.context::<false>(h, &mut c, &mut ctx, None);
+        ctx.truncate(self.plan.nctx);
+        ctx
+    }
+
+    /// One row through the Transformer flow with a snapshot after each of the WGSL path's kernels, in
+    /// its dispatch order (portable kernels, one thread). Empty for the MLP backbone (its flow is one
+    /// kernel: the whole call is its reference).
+    pub fn trace_transformer(&self, h: &[f32], row: &[f32], inverse: bool) -> Vec<KernelTrace> {
+        let Steps::Trans(steps) = &self.plan.steps else {
+            return Vec::new();
+        };
+        let (f, n) = (self.plan.cfg.flat_dim(), self.plan.ctx_len);
+        let ctx = self.context_values(h);
+        let mut x = row.to_vec();
+        let mut ld = vec![0.0f64; 1];
+        let mut sc = Scratch::default();
+        let mut out = Vec::new();
+        let order: Vec<usize> = if inverse {
+            (0..steps.len()).rev().collect()
+        } else {
+            (0..steps.len()).collect()
+        };
+        for k in order {
+            let cx = &ctx[k * n..(k + 1) * n];
+            let mut snap = |s: Snapshot<'_>| {
+                out.push(KernelTrace {
+                    kernel: s.kernel,
+                    step: k,
+                    sub: s.sub,
+                    values: s.values.to_vec(),
+                    extra: s.extra.to_vec(),
+                })
+            };
+            if inverse {
+                steps[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut snap);
+            } else {
+                steps[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut snap);
+            }
+        }
+        out
+    }
+
     /// Runs one row step by step (portable kernels, one thread) and says where a value first stopped
     /// being finite: the conditioning, or flow step k of K. For error messages about a non-finite
     /// result; `None` when the row stays finite here.
@@ -445,10 +506,10 @@ impl CpuExec {
                 (Steps::Mlp(s), true) => s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc),
                 (Steps::Mlp(s), false) => s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc),
                 (Steps::Trans(s), true) => {
-                    s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None)
+                    s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut |_| {})
                 }
                 (Steps::Trans(s), false) => {
-                    s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None)
+                    s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut |_| {})
                 }
             }
             if x[..f].iter().any(|v| !v.is_finite()) || !ld[0].is_finite() {

@@ -13,6 +13,21 @@ use super::{PluCpu, Scratch};
 use crate::config::FlowConfig;
 use crate::model::{Coupling, FlowStep};
 
+/// One row's values after one of the WGSL path's Transformer kernels, as the CPU path computes them:
+/// what the per-kernel tests hold each kernel to (runtime/tests/kernels.rs). `values` is the state x
+/// for `trans_embed` and `trans_out`, else the kernel's scratch output (E, QKV or G).
+pub struct Snapshot<'a> {
+    pub kernel: &'static str,
+    /// The sub-block, for the per-sub-block kernels.
+    pub sub: Option<usize>,
+    pub values: &'a [f32],
+    /// The scratch E [T2][H] the embed kernel also writes (beside the state), else empty.
+    pub extra: &'a [f32],
+}
+
+/// Where a step's snapshots go (a no-op on the fast path).
+pub type Snap<'s> = &'s mut dyn FnMut(Snapshot<'_>);
+
 struct SubCpu {
     n1: Norm,
     /// [h -> 3h]: q, k, v of the self-attention.
@@ -137,6 +152,7 @@ impl TransStep {
 
     /// s = tanh(ff_mult(...)) into sc.s and t = ff_shift(...) into sc.t, [rows*n, D] each.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn conditioner<const FMA: bool>(
         &self,
         x: &[f32],
@@ -145,6 +161,7 @@ impl TransStep {
         ctx: &[f32],
         sc: &mut Scratch,
         team: Option<&Team>,
+        snap: Snap<'_>,
     ) {
         let (h, n, d) = (self.h, self.half_tokens, self.d);
         let m = samples * n;
@@ -159,9 +176,21 @@ impl TransStep {
         }
         self.input_proj
             .apply_on::<FMA>(team, &sc.x1, d, m, &mut sc.e, h);
+        snap(Snapshot {
+            kernel: "trans_embed.wgsl",
+            sub: None,
+            values: &x[..samples * fdim],
+            extra: &sc.e[..m * h],
+        });
         for (j, sb) in self.subs.iter().enumerate() {
             sb.n1.apply_to(&sc.e, &mut sc.a, h, m);
             sb.qkv.apply_on::<FMA>(team, &sc.a, h, m, &mut sc.b, 3 * h);
+            snap(Snapshot {
+                kernel: "trans_ln_linear.wgsl (qkv)",
+                sub: Some(j),
+                values: &sc.b[..m * 3 * h],
+                extra: &[],
+            });
             self.attention::<FMA>(&sc.b, &mut sc.a, samples, &mut sc.scores);
             // e += out_proj(att) + cross-attention bias, accumulated in place.
             let bias = &ctx[j * h..(j + 1) * h];
@@ -171,11 +200,23 @@ impl TransStep {
                     *ev += bv + ob;
                 }
             }
+            snap(Snapshot {
+                kernel: "trans_attn.wgsl",
+                sub: Some(j),
+                values: &sc.e[..m * h],
+                extra: &[],
+            });
         }
         self.norm3.apply(&mut sc.e, h, m);
         self.heads0
             .apply_on::<FMA>(team, &sc.e, h, m, &mut sc.a, 4 * h);
         gelu_rows::<FMA>(&mut sc.a, 4 * h, m, 4 * h);
+        snap(Snapshot {
+            kernel: "trans_ln_linear.wgsl (ffn)",
+            sub: None,
+            values: &sc.a[..m * 4 * h],
+            extra: &[],
+        });
         self.mult3
             .apply_on::<FMA>(team, &sc.a, 4 * h, m, &mut sc.s, d);
         self.shift3
@@ -199,6 +240,7 @@ impl TransStep {
     }
 
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn inverse<const FMA: bool>(
         &self,
         x: &mut [f32],
@@ -208,18 +250,26 @@ impl TransStep {
         ld: &mut [f64],
         sc: &mut Scratch,
         team: Option<&Team>,
+        snap: Snap<'_>,
     ) {
         ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
         if let Some(p) = &self.plu {
             matvec_rows::<FMA>(x, &mut sc.tmp, &p.w_inv, fdim, rows);
         }
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, snap);
         self.couple::<FMA>(x, fdim, rows, ld, sc, true);
         permute_rows(x, &mut sc.tmp, &self.inv_perm, self.d, rows);
+        snap(Snapshot {
+            kernel: "trans_out.wgsl",
+            sub: None,
+            values: &x[..rows * fdim],
+            extra: &[],
+        });
     }
 
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn forward<const FMA: bool>(
         &self,
         x: &mut [f32],
@@ -229,14 +279,21 @@ impl TransStep {
         ld: &mut [f64],
         sc: &mut Scratch,
         team: Option<&Team>,
+        snap: Snap<'_>,
     ) {
         ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
         permute_rows(x, &mut sc.tmp, &self.perm, self.d, rows);
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team);
+        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, snap);
         self.couple::<FMA>(x, fdim, rows, ld, sc, false);
         if let Some(p) = &self.plu {
             matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);
         }
+        snap(Snapshot {
+            kernel: "trans_out.wgsl",
+            sub: None,
+            values: &x[..rows * fdim],
+            extra: &[],
+        });
     }
 }

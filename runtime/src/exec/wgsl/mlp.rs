@@ -83,7 +83,11 @@ impl MlpKernels {
         io: &Io,
         rows: usize,
         forward: bool,
+        limit: usize,
     ) -> usize {
+        if limit == 0 {
+            return 0;
+        }
         let p = if forward {
             &self.forward
         } else {

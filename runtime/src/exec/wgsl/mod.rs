@@ -195,9 +195,9 @@ impl Io {
             input: mk("input", rows * f, U::STORAGE | U::COPY_DST | U::COPY_SRC),
             output: mk("output", rows * f, U::STORAGE | U::COPY_SRC | U::COPY_DST),
             log_prob: mk("log_prob", rows, U::STORAGE | U::COPY_SRC),
-            ctx: mk("ctx", obs * nctx, U::STORAGE),
+            ctx: mk("ctx", obs * nctx, U::STORAGE | U::COPY_SRC),
             staging: mk("staging", rows * (f + 1), U::MAP_READ | U::COPY_DST),
-            scratch: mk("scratch", rows * scratch_per_row, U::STORAGE),
+            scratch: mk("scratch", rows * scratch_per_row, U::STORAGE | U::COPY_SRC),
             cap_obs: obs,
             cap_rows: rows,
         }
@@ -359,10 +359,17 @@ impl WgslExec {
             self.context.record(&gpu, &mut pass, &self.io, n_obs);
             dispatches += 1;
             dispatches += match &self.kernels {
-                Kernels::Mlp(k) => k.record(&gpu, &mut pass, &self.io, rows, forward),
-                Kernels::Trans(k) => {
-                    k.record(&gpu, &mut pass, &self.io, rows, n_samples, n_obs, forward)
-                }
+                Kernels::Mlp(k) => k.record(&gpu, &mut pass, &self.io, rows, forward, usize::MAX),
+                Kernels::Trans(k) => k.record(
+                    &gpu,
+                    &mut pass,
+                    &self.io,
+                    rows,
+                    n_samples,
+                    n_obs,
+                    forward,
+                    usize::MAX,
+                ),
             };
         }
         let xbytes = (rows * f * 4) as u64;
@@ -417,9 +424,92 @@ impl WgslExec {
         &self.info
     }
 
+    /// One observation and one row through the context kernel and the first `flow_dispatches`
+    /// dispatches of the flow kernels, every buffer read back: what the per-kernel tests
+    /// (runtime/tests/kernels.rs) hold each kernel to its CPU reference with. Not a fast path.
+    pub async fn run_partial(
+        &mut self,
+        h: &[f32],
+        input: &[f32],
+        forward: bool,
+        flow_dispatches: usize,
+    ) -> Result<Stage> {
+        check_io(&self.cfg, h, 1, "input", input, 1)?;
+        let f = self.cfg.flat_dim();
+        self.ensure_io(1, 1);
+        let gpu = self.gpu.clone();
+        let q = &gpu.queue;
+        let params = Params {
+            n_obs: 1,
+            n_samples: 1,
+            rows: 1,
+            step: 0,
+        };
+        q.write_buffer(&self.io.params, 0, bytemuck::bytes_of(&params));
+        q.write_buffer(&self.io.h, 0, bytemuck::cast_slice(h));
+        q.write_buffer(&self.io.input, 0, bytemuck::cast_slice(input));
+        let scratch_floats = (self.io.scratch.size() / 4) as usize;
+        let nctx = self.context.nctx;
+        let sizes = [f, 1, nctx.max(1), scratch_floats];
+        let total: usize = sizes.iter().sum();
+        let staging = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("partial readback"),
+            size: (total * 4) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(&self.io.input, 0, &self.io.output, 0, (f * 4) as u64);
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            self.context.record(&gpu, &mut pass, &self.io, 1);
+            match &self.kernels {
+                Kernels::Mlp(k) => k.record(&gpu, &mut pass, &self.io, 1, forward, flow_dispatches),
+                Kernels::Trans(k) => {
+                    k.record(&gpu, &mut pass, &self.io, 1, 1, 1, forward, flow_dispatches)
+                }
+            };
+        }
+        let mut off = 0u64;
+        for (buf, floats) in [
+            (&self.io.output, sizes[0]),
+            (&self.io.log_prob, sizes[1]),
+            (&self.io.ctx, sizes[2]),
+            (&self.io.scratch, sizes[3]),
+        ] {
+            enc.copy_buffer_to_buffer(buf, 0, &staging, off, (floats * 4) as u64);
+            off += (floats * 4) as u64;
+        }
+        q.submit(Some(enc.finish()));
+        let all = read(&gpu, &staging, (total * 4) as u64).await?;
+        let (x, rest) = all.split_at(sizes[0]);
+        let (lp, rest) = rest.split_at(sizes[1]);
+        let (ctx, scratch) = rest.split_at(sizes[2]);
+        Ok(Stage {
+            x: x.to_vec(),
+            log_det: lp[0],
+            ctx: ctx[..nctx].to_vec(),
+            scratch: scratch.to_vec(),
+        })
+    }
+
     pub fn last_stats(&self) -> ExecStats {
         self.stats
     }
+}
+
+/// One row's buffers after a partial call (`WgslExec::run_partial`).
+#[derive(Clone, Debug)]
+pub struct Stage {
+    /// The state x [F] (the output once the flow kernels have run).
+    pub x: Vec<f32>,
+    /// The row's log-det accumulator (log p once the last step has run).
+    pub log_det: f32,
+    /// The context [NCTX] of the observation.
+    pub ctx: Vec<f32>,
+    /// The Transformer's scratch row (E, QKV, G at `pack::TransLayout`'s offsets); one element for
+    /// the MLP.
+    pub scratch: Vec<f32>,
 }
 
 /// Every kernel source as the host specialises it for `cfg` (name, WGSL): what the parity tests and

@@ -363,8 +363,9 @@ impl TransKernels {
         })
     }
 
-    /// Records every dispatch of one call; returns how many. `io.output` is the state x, updated in
-    /// place (it starts as a copy of the input, recorded by the caller).
+    /// Records every dispatch of one call (at most `limit` of them: the per-kernel tests stop after
+    /// one); returns how many. `io.output` is the state x, updated in place (it starts as a copy of
+    /// the input, recorded by the caller).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn record(
         &self,
@@ -375,6 +376,7 @@ impl TransKernels {
         n_samples: usize,
         n_obs: usize,
         forward: bool,
+        limit: usize,
     ) -> usize {
         let cfg = &self.cfg;
         let (kk, n, h) = (cfg.n_layers, cfg.block_depth, cfg.affine_dim);
@@ -429,27 +431,31 @@ impl TransKernels {
         );
         let r = rows as u32;
         let mut count = 0;
+        let mut dispatch = |pass: &mut wgpu::ComputePass,
+                            k: &Kernel,
+                            bg: &wgpu::BindGroup,
+                            slot: u32,
+                            groups: (u32, u32)| {
+            if count < limit {
+                pass.set_pipeline(&k.pipeline);
+                pass.set_bind_group(0, bg, &[slot]);
+                pass.dispatch_workgroups(groups.0, groups.1, 1);
+                count += 1;
+            }
+        };
         for step in 0..kk {
             let k = if forward { step } else { kk - 1 - step };
             let (first, last) = (step == 0, step + 1 == kk);
-            pass.set_pipeline(&emb.pipeline);
-            pass.set_bind_group(0, &bg_embed, &[push(k, 0, first, false)]);
-            pass.dispatch_workgroups(r, 1, 1);
+            dispatch(pass, emb, &bg_embed, push(k, 0, first, false), (r, 1));
             for j in 0..n {
-                pass.set_pipeline(&self.qkv.pipeline);
-                pass.set_bind_group(0, &bg_qkv, &[push(k, j, false, false)]);
-                pass.dispatch_workgroups((3 * h).div_ceil(self.qkv.wg) as u32, r, 1);
-                pass.set_pipeline(&self.attn.pipeline);
-                pass.set_bind_group(0, &bg_attn, &[push(k, j, false, false)]);
-                pass.dispatch_workgroups(h.div_ceil(self.attn.wg) as u32, r, 1);
+                let g = ((3 * h).div_ceil(self.qkv.wg) as u32, r);
+                dispatch(pass, &self.qkv, &bg_qkv, push(k, j, false, false), g);
+                let g = (h.div_ceil(self.attn.wg) as u32, r);
+                dispatch(pass, &self.attn, &bg_attn, push(k, j, false, false), g);
             }
-            pass.set_pipeline(&self.ffn.pipeline);
-            pass.set_bind_group(0, &bg_ffn, &[push(k, 0, false, false)]);
-            pass.dispatch_workgroups((4 * h).div_ceil(self.ffn.wg) as u32, r, 1);
-            pass.set_pipeline(&out.pipeline);
-            pass.set_bind_group(0, &bg_out, &[push(k, 0, false, last)]);
-            pass.dispatch_workgroups(r, 1, 1);
-            count += 3 + 2 * n;
+            let g = ((4 * h).div_ceil(self.ffn.wg) as u32, r);
+            dispatch(pass, &self.ffn, &bg_ffn, push(k, 0, false, false), g);
+            dispatch(pass, out, &bg_out, push(k, 0, false, last), (r, 1));
         }
         // The slots are uploaded before the pass executes (queue writes land before the submission).
         gpu.queue.write_buffer(&self.slots, 0, &slot_data);
