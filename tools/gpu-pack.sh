@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds what tools/gpu-run.sh needs on a GPU machine that has no package registry, and packs it into
 # one folder to carry there: stripped release binaries (nina with burn, nina-train with CUDA, the WGSL
-# parity test binary), the shipped models and the reference fixtures.
+# parity and per-kernel test binaries), the shipped models and the reference fixtures.
 #
 #     bash tools/gpu-pack.sh [OUT_DIR]          # default: gpu-pack/ (about 60 MB)
 #     # then on the GPU machine, in the checkout:  bash tools/gpu-run.sh --pack gpu-pack
@@ -21,15 +21,19 @@ if [ -z "${NINA_NO_CUDA:-}" ]; then
   cargo build --release --locked -p nina-train --features cuda
   cp "$T/release/nina-train" "$OUT/bin/nina-train"
 fi
-echo "== the WGSL parity test binary (cargo test --release --test wgsl --no-run)"
-wgsl=$(cargo test --release --locked -p nina-runtime --test wgsl --no-run --message-format=json 2> /dev/null \
+echo "== the WGSL test binaries (cargo test --release --test wgsl --test kernels --no-run)"
+cargo test --release --locked -p nina-runtime --test wgsl --test kernels --no-run --message-format=json 2> /dev/null \
   | python3 -c 'import json,sys
 for l in sys.stdin:
     m = json.loads(l)
-    if m.get("reason") == "compiler-artifact" and m.get("target", {}).get("name") == "wgsl" and m.get("executable"):
-        print(m["executable"])' | tail -1)
-[ -n "$wgsl" ] || { echo "no wgsl test binary found"; exit 1; }
-cp "$wgsl" "$OUT/bin/wgsl-tests"
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m.get("target", {}).get("name") in ("wgsl", "kernels"):
+        print(m["target"]["name"], m["executable"])' > "$OUT/.tests"
+while read -r name exe; do
+  [ "$name" = wgsl ] && cp "$exe" "$OUT/bin/wgsl-tests"
+  [ "$name" = kernels ] && cp "$exe" "$OUT/bin/kernel-tests"
+done < "$OUT/.tests"
+rm -f "$OUT/.tests"
+[ -x "$OUT/bin/wgsl-tests" ] && [ -x "$OUT/bin/kernel-tests" ] || { echo "the WGSL test binaries were not found"; exit 1; }
 strip "$OUT"/bin/* 2> /dev/null || true
 mkdir -p "$OUT/models" "$OUT/fixtures"
 cp models/*.safetensors "$OUT/models/"

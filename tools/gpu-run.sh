@@ -85,6 +85,16 @@ if [ -x "$BIN/wgsl-tests" ]; then
 else
   say "wgsl parity: skipped (no $BIN/wgsl-tests; tools/gpu-pack.sh builds it)"
 fi
+# Every kernel against its CPU function, one flow step and sub-block at a time.
+if [ -x "$BIN/kernel-tests" ]; then
+  if NINA_REQUIRE_ADAPTER=1 NINA_FIXTURES="$FIXTURES" run kernel-parity "$BIN/kernel-tests" --test-threads 1 --nocapture; then
+    say "per-kernel parity: passed ($(grep -m1 'checked, per kernel' "$OUT/kernel-parity.log"); $OUT/kernel-parity.log)"
+  else
+    say "per-kernel parity: FAILED ($OUT/kernel-parity.log)"; fail=1
+  fi
+else
+  say "per-kernel parity: skipped (no $BIN/kernel-tests; tools/gpu-pack.sh builds it)"
+fi
 
 # 4. CUDA training throughput, both NinA kinds at the paper's size.
 if [ -x "$BIN/nina-train" ]; then
