@@ -3,7 +3,7 @@
 # one folder to carry there: stripped release binaries (nina with burn, nina-train with CUDA, the WGSL
 # parity and per-kernel test binaries), the shipped models and the reference fixtures.
 #
-#     bash tools/gpu-pack.sh [OUT_DIR]          # default: gpu-pack/ (about 60 MB)
+#     bash tools/gpu-pack.sh [OUT_DIR]          # default: gpu-pack/ (about 160 MB: nina 47, nina-train 43, test binaries 37, fixtures 20, models 19)
 #     # then on the GPU machine, in the checkout:  bash tools/gpu-run.sh --pack gpu-pack
 #
 # Release builds of burn take about 30 minutes on 2 cores; CARGO_TARGET_DIR is respected. NINA_NO_CUDA=1

@@ -7,7 +7,8 @@
 #
 # --pack DIR: a folder made by tools/gpu-pack.sh (binaries, models, fixtures; for machines with no package
 #   registry); --bin DIR: a folder with `nina` (and optionally `nina-train`, `wgsl-tests`), default
-#   target/release. --quick: short timing budgets (a smoke run). Steps that cannot run (no CUDA, no test
+#   target/release. --quick: a smoke run for software adapters (0.2 s budgets, batch 1, presets nina-mlp and
+#   flower-31m only: the full preset list on lavapipe's burn paths ran past 17 minutes). Steps that cannot run (no CUDA, no test
 #   binary, no hardware adapter) say why in the folder's summary and the script goes on; it fails only
 #   when a result is wrong (a parity test fails, a bench row mismatches).
 # Contributing a result: docs/performance.md ("Contribute a GPU row").
@@ -55,8 +56,9 @@ run adapters "$NINA" adapters --json > /dev/null
 say ""
 
 # 2. Every adapter and path, every NinA preset and FLOWER preset, checked against burn-ndarray.
-secs=1.0; [ -n "$QUICK" ] && secs=0.2
-if run bench "$NINA" bench --seconds "$secs" --json "$OUT/bench.json" --svg "$OUT/bench.svg"; then
+secs=1.0; batch=1,64; models=nina-mlp,nina-transformer,flower-31m,flower-330m
+[ -n "$QUICK" ] && { secs=0.2; batch=1; models=nina-mlp,flower-31m; }
+if run bench "$NINA" bench --models "$models" --seconds "$secs" --batch "$batch" --json "$OUT/bench.json" --svg "$OUT/bench.svg"; then
   say "bench: $OUT/bench.json ($(grep -c '"status": "ok"' "$OUT/bench.json") records ok)"
 else
   say "bench: FAILED (see $OUT/bench.log)"; fail=1
@@ -68,7 +70,7 @@ fi
 for m in "$MODELS"/lasa-mlp.safetensors "$MODELS"/mt10-mlp.safetensors "$MODELS"/mt10-transformer.safetensors; do
   [ -e "$m" ] || continue
   b=$(basename "$m" .safetensors)
-  run "bench-$b" "$NINA" bench --model "$m" --paths cpu,wgsl --seconds "$secs" --json "$OUT/bench-$b.json" || fail=1
+  run "bench-$b" "$NINA" bench --model "$m" --paths cpu,wgsl --seconds "$secs" --batch "$batch" --json "$OUT/bench-$b.json" || fail=1
 done
 "$NINA" bench --merge "$OUT"/bench*.json > "$OUT/bench-table.md" 2> /dev/null && say "table: $OUT/bench-table.md"
 
