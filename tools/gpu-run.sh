@@ -3,24 +3,27 @@
 # against the reference), the WGSL parity tests on the real adapter, and the CUDA training throughput of
 # both NinA kinds at the paper's size, all written to one folder with a description of the machine.
 #
-#     bash tools/gpu-run.sh [--pack DIR | --bin DIR] [--out DIR] [--quick]
+#     bash tools/gpu-run.sh [--pack DIR | --bin DIR] [--out DIR] [--quick] [--adapter FILTER]
 #
 # --pack DIR: a folder made by tools/gpu-pack.sh (binaries, models, fixtures; for machines with no package
 #   registry); --bin DIR: a folder with `nina` (and optionally `nina-train`, `wgsl-tests`), default
 #   target/release. --quick: a smoke run for software adapters (0.2 s budgets, batch 1, presets nina-mlp and
-#   flower-31m only: the full preset list on lavapipe's burn paths ran past 17 minutes). Steps that cannot run (no CUDA, no test
+#   flower-31m only: the full preset list on lavapipe's burn paths ran past 17 minutes). --adapter: only
+#   adapters matching FILTER (as `nina bench --adapter`; e.g. Vulkan, to leave out a GL adapter: Mesa's
+#   llvmpipe GL panicked in wgpu-hal here with "Could not lock adapter context"). Steps that cannot run (no CUDA, no test
 #   binary, no hardware adapter) say why in the folder's summary and the script goes on; it fails only
 #   when a result is wrong (a parity test fails, a bench row mismatches).
 # Contributing a result: docs/performance.md ("Contribute a GPU row").
 set -uo pipefail
 cd "$(dirname "$0")/.."
-BIN=target/release; OUT=""; QUICK=""; PACK=""
+BIN=target/release; OUT=""; QUICK=""; PACK=""; ADAPTER=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --pack) PACK="$2"; BIN="$2/bin"; shift 2 ;;
     --bin) BIN="$2"; shift 2 ;;
     --out) OUT="$2"; shift 2 ;;
     --quick) QUICK=1; shift ;;
+    --adapter) ADAPTER=(--adapter "$2"); shift 2 ;;
     *) echo "unknown argument $1"; exit 2 ;;
   esac
 done
@@ -58,7 +61,7 @@ say ""
 # 2. Every adapter and path, every NinA preset and FLOWER preset, checked against burn-ndarray.
 secs=1.0; batch=1,64; models=nina-mlp,nina-transformer,flower-31m,flower-330m
 [ -n "$QUICK" ] && { secs=0.2; batch=1; models=nina-mlp,flower-31m; }
-if run bench "$NINA" bench --models "$models" --seconds "$secs" --batch "$batch" --json "$OUT/bench.json" --svg "$OUT/bench.svg"; then
+if run bench "$NINA" bench "${ADAPTER[@]}" --models "$models" --seconds "$secs" --batch "$batch" --json "$OUT/bench.json" --svg "$OUT/bench.svg"; then
   say "bench: $OUT/bench.json ($(grep -c '"status": "ok"' "$OUT/bench.json") records ok)"
 else
   say "bench: FAILED (see $OUT/bench.log)"; fail=1
@@ -70,7 +73,7 @@ fi
 for m in "$MODELS"/lasa-mlp.safetensors "$MODELS"/mt10-mlp.safetensors "$MODELS"/mt10-transformer.safetensors; do
   [ -e "$m" ] || continue
   b=$(basename "$m" .safetensors)
-  run "bench-$b" "$NINA" bench --model "$m" --paths cpu,wgsl --seconds "$secs" --batch "$batch" --json "$OUT/bench-$b.json" || fail=1
+  run "bench-$b" "$NINA" bench "${ADAPTER[@]}" --model "$m" --paths cpu,wgsl --seconds "$secs" --batch "$batch" --json "$OUT/bench-$b.json" || fail=1
 done
 "$NINA" bench --merge "$OUT"/bench*.json > "$OUT/bench-table.md" 2> /dev/null && say "table: $OUT/bench-table.md"
 
@@ -80,7 +83,7 @@ if [ -x "$BIN/wgsl-tests" ]; then
   if NINA_REQUIRE_ADAPTER=1 NINA_FIXTURES="$FIXTURES" run wgsl-parity "$BIN/wgsl-tests" --test-threads 1 --nocapture \
       fused_wgsl_matches_reference_and_cpu_on_every_fixture outputs_stay_finite_at_extreme_inputs \
       probe_round_trip_is_exact burn_wgpu_matches_reference; then
-    say "wgsl parity: passed ($(grep -c ' ok$' "$OUT/wgsl-parity.log") tests; $OUT/wgsl-parity.log)"
+    say "wgsl parity: passed ($(grep -o 'test result: ok. [0-9]* passed' "$OUT/wgsl-parity.log"); $OUT/wgsl-parity.log)"
   else
     say "wgsl parity: FAILED ($OUT/wgsl-parity.log)"; fail=1
   fi
@@ -99,12 +102,22 @@ else
 fi
 
 # 4. CUDA training throughput, both NinA kinds at the paper's size.
-if [ -x "$BIN/nina-train" ]; then
+has_libcuda() {
+  ( (ldconfig -p || /sbin/ldconfig -p) 2> /dev/null | grep -q 'libcuda\.so' ) && return 0
+  for d in ${LD_LIBRARY_PATH//:/ } /usr/lib/x86_64-linux-gnu /usr/lib64 /usr/lib/wsl/lib; do
+    ls "$d"/libcuda.so* > /dev/null 2>&1 && return 0
+  done
+  return 1
+}
+if [ -x "$BIN/nina-train" ] && ! has_libcuda; then
+  # nina-train's CUDA backend (cudarc) panics without the driver library; say why instead.
+  say "cuda throughput: skipped (no libcuda.so from an NVIDIA driver on this machine)"
+elif [ -x "$BIN/nina-train" ]; then
   for kind in nina-mlp nina-transformer; do
     if run "cuda-$kind" "$BIN/nina-train" throughput --device cuda --kind "$kind" --size paper; then
       say "cuda $kind: $(tail -1 "$OUT/cuda-$kind.log")"
     else
-      say "cuda $kind: did not run ($(tail -1 "$OUT/cuda-$kind.log"))"
+      say "cuda $kind: did not run ($(grep -v XDG_RUNTIME_DIR "$OUT/cuda-$kind.log" | grep -m1 -E 'Unable|error|Error|panicked' | cut -c1-200))"
     fi
   done
 else

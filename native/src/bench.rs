@@ -578,16 +578,18 @@ fn merge(a: &Args) -> Result<()> {
         merged.adapters.extend(f.adapters.iter().cloned());
         merged.results.extend(f.results.iter().cloned());
     }
-    merged.machine.hostname = files
-        .iter()
-        .map(|f| f.machine.hostname.clone())
-        .collect::<Vec<_>>()
-        .join(" + ");
-    merged.machine.cpu = files
-        .iter()
-        .map(|f| f.machine.cpu.clone())
-        .collect::<Vec<_>>()
-        .join(" + ");
+    // One name per distinct machine (files from the same machine merge into one).
+    let distinct = |field: fn(&BenchFile) -> &String| {
+        let mut seen: Vec<&str> = Vec::new();
+        for f in &files {
+            if !seen.contains(&field(f).as_str()) {
+                seen.push(field(f));
+            }
+        }
+        seen.join(" + ")
+    };
+    merged.machine.hostname = distinct(|f| &f.machine.hostname);
+    merged.machine.cpu = distinct(|f| &f.machine.cpu);
     output(&merged, a)
 }
 
