@@ -104,7 +104,7 @@ fi
 # 4. CUDA training throughput, both NinA kinds at the paper's size.
 has_libcuda() {
   ( (ldconfig -p || /sbin/ldconfig -p) 2> /dev/null | grep -q 'libcuda\.so' ) && return 0
-  for d in ${LD_LIBRARY_PATH//:/ } /usr/lib/x86_64-linux-gnu /usr/lib64 /usr/lib/wsl/lib; do
+  for d in ${LD_LIBRARY_PATH:+${LD_LIBRARY_PATH//:/ }} /usr/lib/x86_64-linux-gnu /usr/lib64 /usr/lib/wsl/lib; do
     ls "$d"/libcuda.so* > /dev/null 2>&1 && return 0
   done
   return 1
