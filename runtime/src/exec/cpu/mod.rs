@@ -443,51 +443,37 @@ impl CpuExec {
     /// its dispatch order (portable kernels, one thread). Empty for the MLP backbone (its flow is one
     /// kernel: the whole call is its reference).
     pub fn trace_transformer(&self, h: &[f32], row: &[f32], inverse: bool) -> Vec<KernelTrace> {
-        let Steps::Trans(steps) = &self.plan.steps else {
+        if !matches!(self.plan.steps, Steps::Trans(_)) {
             return Vec::new();
-        };
-        let (f, n) = (self.plan.cfg.flat_dim(), self.plan.ctx_len);
-        let ctx = self.context_values(h);
-        let mut x = row.to_vec();
-        let mut ld = vec![0.0f64; 1];
-        let mut sc = Scratch::default();
-        let mut out = Vec::new();
-        let order: Vec<usize> = if inverse {
-            (0..steps.len()).rev().collect()
-        } else {
-            (0..steps.len()).collect()
-        };
-        for k in order {
-            let cx = &ctx[k * n..(k + 1) * n];
-            let mut snap = |s: Snapshot<'_>| {
-                out.push(KernelTrace {
-                    kernel: s.kernel,
-                    step: k,
-                    sub: s.sub,
-                    values: s.values.to_vec(),
-                    extra: s.extra.to_vec(),
-                })
-            };
-            if inverse {
-                steps[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut snap);
-            } else {
-                steps[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut snap);
-            }
         }
+        let mut out = Vec::new();
+        let ctx = self.context_values(h);
+        let mut snap = |k: usize, s: Snapshot<'_>| {
+            out.push(KernelTrace {
+                kernel: s.kernel,
+                step: k,
+                sub: s.sub,
+                values: s.values.to_vec(),
+                extra: s.extra.to_vec(),
+            })
+        };
+        self.step_by_step(&ctx, row, inverse, &mut snap, &mut |_, _, _| true);
         out
     }
 
-    /// Runs one row step by step (portable kernels, one thread) and says where a value first stopped
-    /// being finite: the conditioning, or flow step k of K. For error messages about a non-finite
-    /// result; `None` when the row stays finite here.
-    pub fn trace_nonfinite(&self, h: &[f32], row: &[f32], inverse: bool) -> Option<String> {
+    /// One row through the flow one step at a time (portable kernels, one thread), in sampling order
+    /// when `inverse`: Transformer steps report their kernels' snapshots to `snap(k, ..)`, and
+    /// `each(k, x, log_det)` after step k returns false to stop there. The traces' one walk.
+    fn step_by_step(
+        &self,
+        ctx: &[f32],
+        row: &[f32],
+        inverse: bool,
+        snap: &mut dyn FnMut(usize, Snapshot<'_>),
+        each: &mut dyn FnMut(usize, &[f32], f64) -> bool,
+    ) {
         let plan = &self.plan;
         let (f, n) = (plan.cfg.flat_dim(), plan.ctx_len);
-        let (mut c, mut ctx) = (Vec::new(), Vec::new());
-        plan.context::<false>(h, &mut c, &mut ctx, None);
-        if ctx[..plan.nctx].iter().any(|v| !v.is_finite()) {
-            return Some("the conditioning (cond_proj(h) and each step's context term)".into());
-        }
         let mut x = row.to_vec();
         let mut ld = vec![0.0f64; 1];
         let mut sc = Scratch::default();
@@ -502,24 +488,47 @@ impl CpuExec {
         };
         for k in order {
             let cx = &ctx[k * n..(k + 1) * n];
+            let mut sn = |s: Snapshot<'_>| snap(k, s);
             match (&plan.steps, inverse) {
                 (Steps::Mlp(s), true) => s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc),
                 (Steps::Mlp(s), false) => s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc),
                 (Steps::Trans(s), true) => {
-                    s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut |_| {})
+                    s[k].inverse::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut sn)
                 }
                 (Steps::Trans(s), false) => {
-                    s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut |_| {})
+                    s[k].forward::<false>(&mut x, f, 1, cx, &mut ld, &mut sc, None, &mut sn)
                 }
             }
-            if x[..f].iter().any(|v| !v.is_finite()) || !ld[0].is_finite() {
-                return Some(format!(
+            if !each(k, &x[..f], ld[0]) {
+                return;
+            }
+        }
+    }
+
+    /// Runs one row step by step (portable kernels, one thread) and says where a value first stopped
+    /// being finite: the conditioning, or flow step k of K. For error messages about a non-finite
+    /// result; `None` when the row stays finite here.
+    pub fn trace_nonfinite(&self, h: &[f32], row: &[f32], inverse: bool) -> Option<String> {
+        let ctx = self.context_values(h);
+        if ctx.iter().any(|v| !v.is_finite()) {
+            return Some("the conditioning (cond_proj(h) and each step's context term)".into());
+        }
+        let k_all = match &self.plan.steps {
+            Steps::Mlp(s) => s.len(),
+            Steps::Trans(s) => s.len(),
+        };
+        let mut found = None;
+        self.step_by_step(&ctx, row, inverse, &mut |_, _| {}, &mut |k, x, ld| {
+            if x.iter().any(|v| !v.is_finite()) || !ld.is_finite() {
+                found = Some(format!(
                     "flow step {k} of {k_all} (0-based; sampling runs them from {} down to 0)",
                     k_all - 1
                 ));
+                return false;
             }
-        }
-        None
+            true
+        });
+        found
     }
 }
 
