@@ -424,7 +424,9 @@ async fn eight_clients_two_hundred_requests_each_nothing_lost_or_mixed() {
 
 /// A trained baseline (the shipped MetaWorld MSE head, `nina.kind` = mse) is served like a NinA model:
 /// metadata says its kind, `obs` requests go through its encoder, the chunks equal the runtime's own
-/// executor on the same file, and likelihood requests get an error reply naming the reason.
+/// executor on the same file, and likelihood requests get an error reply naming the reason. (The
+/// baseline executors are in the build with burn, which CI's test step has.)
+#[cfg(feature = "burn")]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn serves_a_trained_baseline_and_refuses_likelihoods() {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/mt10-mse.safetensors");
@@ -594,7 +596,10 @@ async fn http_get(url: &str, path: &str, headers: &[(&str, &str)]) -> (u16, Stri
         .unwrap()
         .to_string();
     let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
-    let mut req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n");
+    let mut req = format!("GET {path} HTTP/1.1\r\n");
+    if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("host")) {
+        req += &format!("Host: {addr}\r\n");
+    }
     for (k, v) in headers {
         req += &format!("{k}: {v}\r\n");
     }
@@ -910,7 +915,16 @@ async fn protocol_violations_close_with_1002() {
 /// call runs on, and 200 again once it is done.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_watchdog_answers_and_health_turns_503() {
-    let srv = start(&["--max-compute-ms", "50", "--max-result-bytes", "100000000"]);
+    // A per-chunk cost far below the real one makes the prediction wrong, so the call really runs
+    // past the limit (without it the request is refused up front: the next test).
+    let srv = start(&[
+        "--max-compute-ms",
+        "50",
+        "--max-result-bytes",
+        "100000000",
+        "--row-cost-us",
+        "0.000001",
+    ]);
     let mut ws = connect(&srv.url).await;
     let h: Vec<f32> = (0..64).flat_map(|i| h_for(i)).collect();
     let slow = frame(vec![
@@ -1021,5 +1035,417 @@ async fn compact_replies_and_pipelined_requests() {
             other => panic!("{other:?}"),
         };
         assert_eq!(get(&r, "id").as_u64(), Some(100 + i), "{r}");
+    }
+}
+
+/// The address of a server's --health-addr listener, from its listening line.
+fn start_with_health(extra: &[&str]) -> (Server, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
+        .args([
+            "serve",
+            "--model",
+            model_path().to_str().unwrap(),
+            "--backend",
+            "cpu",
+        ])
+        .args(["--port", "0", "--health-addr", "127.0.0.1:0"])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let addr = line
+        .split("ws://")
+        .nth(1)
+        .and_then(|s| s.split('/').next())
+        .unwrap();
+    let health = line
+        .split(", and http://")
+        .nth(1)
+        .and_then(|s| s.split('/').next())
+        .unwrap_or_else(|| panic!("no health address in {line}"))
+        .to_string();
+    let srv = Server {
+        child,
+        url: format!("ws://{addr}/ws"),
+        _stdout: out,
+    };
+    (srv, health)
+}
+
+async fn health_json(url: &str) -> serde_json::Value {
+    let (code, body) = http_get(url, "/health", &[]).await;
+    assert!(code == 200 || code == 503, "{code}: {body}");
+    serde_json::from_str(&body).unwrap()
+}
+
+async fn next_reply(ws: &mut Ws) -> Value {
+    loop {
+        match tokio::time::timeout(Duration::from_secs(60), ws.next())
+            .await
+            .expect("reply in time")
+        {
+            Some(Ok(Message::Binary(b))) => return rmpv::decode::read_value(&mut &b[..]).unwrap(),
+            Some(Ok(_)) => continue,
+            other => panic!("connection ended: {other:?}"),
+        }
+    }
+}
+
+/// A request predicted (from the per-chunk time the server measured at start) to run past
+/// --max-compute-ms is refused up front naming its predicted time; the model thread never starts it,
+/// so /health stays 200 and the next request is served at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn work_predicted_past_the_compute_limit_is_refused_up_front() {
+    let srv = start(&["--max-compute-ms", "50", "--max-result-bytes", "100000000"]);
+    let mut ws = connect(&srv.url).await;
+    let h: Vec<f32> = (0..64).flat_map(h_for).collect();
+    let slow = frame(vec![
+        ("type", Value::from("infer")),
+        ("h", h_value(&h)),
+        ("batch", Value::from(64u64)),
+        ("num_samples", Value::from(256u64)),
+    ]);
+    let t0 = std::time::Instant::now();
+    let r = call(&mut ws, slow).await;
+    let e = get(&r, "error").as_str().unwrap_or_default().to_string();
+    assert!(
+        e.contains("16384 chunks")
+            && e.contains("predicted to take")
+            && e.contains("compute limit of 50 ms"),
+        "{r}"
+    );
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    let hv = health_json(&srv.url).await;
+    assert_eq!(hv["status"], "ok", "{hv}");
+    assert_eq!(hv["model_thread"]["calls"], 0, "{hv}");
+    let r = call(&mut ws, infer(2, &h_for(2), Some(3))).await;
+    assert_eq!(floats(get(&r, "actions")), local(3, &h_for(2)), "{r}");
+}
+
+/// One neighbour pipelining requests at the size limits, past its share of the memory budget,
+/// gets error replies naming the budget; a well-behaved client on another connection meanwhile gets
+/// every seeded reply right, and what the neighbour held is given back when it leaves.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_neighbour_at_the_size_limits_cannot_fail_another_client() {
+    let srv = start(&["--max-memory-bytes", "33554432", "--max-in-flight", "8"]);
+    let mut bad = connect(&srv.url).await;
+    let big = |i: u64| {
+        frame(vec![
+            ("type", Value::from("infer")),
+            ("id", Value::from(i)),
+            ("h", h_value(&(0..4).flat_map(|j| h_for(i + j)).collect::<Vec<_>>())),
+            ("batch", Value::from(4u64)),
+            ("num_samples", Value::from(3500u64)),
+        ])
+    };
+    for i in 0..8 {
+        bad.send(big(i)).await.unwrap();
+    }
+    let mut good = connect(&srv.url).await;
+    for i in 0..20u64 {
+        let r = call(&mut good, infer(i, &h_for(i), Some(i))).await;
+        assert_eq!(floats(get(&r, "actions")), local(i, &h_for(i)), "{r}");
+    }
+    let mut refused = 0;
+    for _ in 0..8 {
+        let r = next_reply(&mut bad).await;
+        if let Some(e) = get(&r, "error").as_str() {
+            assert!(e.contains("--max-memory-bytes"), "{r}");
+            refused += 1;
+        }
+    }
+    assert!(refused >= 1, "no request was refused for the budget");
+    drop(bad);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let hv = health_json(&srv.url).await;
+    assert!(
+        hv["memory"]["refused_requests"].as_u64().unwrap() >= 1,
+        "{hv}"
+    );
+    assert!(
+        hv["memory"]["held_bytes"].as_u64().unwrap() < 1 << 20,
+        "{hv}"
+    );
+}
+
+/// Requests of a client that left are dropped unrun: the model thread does not spend its time on
+/// replies nobody will read, and /health counts them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn work_of_clients_that_left_is_not_computed() {
+    let srv = start(&["--max-result-bytes", "100000000", "--max-batch", "1"]);
+    let mut ws = connect(&srv.url).await;
+    for i in 0..8u64 {
+        let m = frame(vec![
+            ("type", Value::from("infer")),
+            ("h", h_value(&h_for(i))),
+            ("num_samples", Value::from(2000u64)),
+        ]);
+        ws.send(m).await.unwrap();
+    }
+    drop(ws);
+    let t0 = std::time::Instant::now();
+    let hv = loop {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let hv = health_json(&srv.url).await;
+        if hv["model_thread"]["queued"] == 0 && hv["model_thread"]["busy_for_s"].is_null() {
+            break hv;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{hv}");
+    };
+    let calls = hv["model_thread"]["calls"].as_u64().unwrap();
+    let cancelled = hv["model_thread"]["cancelled"].as_u64().unwrap();
+    assert!(cancelled >= 1 && calls < 8, "{hv}");
+    let mut ws = connect(&srv.url).await;
+    let r = call(&mut ws, infer(1, &h_for(1), Some(4))).await;
+    assert_eq!(floats(get(&r, "actions")), local(4, &h_for(1)), "{r}");
+}
+
+/// Messages sent in continuation fragments with pings between them stay counted against the
+/// server's partial-frame budget (a ping no longer resets a connection's count): two connections
+/// each holding 3 MiB of fragments cannot both stay under a 4 MiB budget; one is closed with 1013.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fragments_around_pings_stay_counted() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let srv = start(&[
+        "--max-pending-bytes",
+        "4194304",
+        "--max-frame-bytes",
+        "4194304",
+    ]);
+    let addr = srv
+        .url
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let frame_of = |first: u8, body: &[u8]| {
+        let mut f = vec![first, 0x80 | 127];
+        f.extend_from_slice(&(body.len() as u64).to_be_bytes());
+        f.extend_from_slice(&[0, 0, 0, 0]); // a zero mask: the payload goes as is
+        f.extend_from_slice(body);
+        f
+    };
+    let part = vec![0x5au8; 512 << 10];
+    let ping = [0x89u8, 0x80, 0, 0, 0, 0];
+    let mut socks = Vec::new();
+    for _ in 0..2 {
+        let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+        let hs = format!(
+            "GET /ws HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n"
+        );
+        s.write_all(hs.as_bytes()).await.unwrap();
+        let mut buf = [0u8; 1024];
+        let n = s.read(&mut buf).await.unwrap();
+        assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 101"));
+        for i in 0..6 {
+            // Binary without FIN first, then continuations without FIN, a ping after each.
+            let f = frame_of(if i == 0 { 0x02 } else { 0x00 }, &part);
+            if s.write_all(&f).await.is_err() || s.write_all(&ping).await.is_err() {
+                break;
+            }
+        }
+        socks.push(s);
+    }
+    let mut codes = Vec::new();
+    for s in &mut socks {
+        let mut seen = Vec::new();
+        let _ = tokio::time::timeout(Duration::from_secs(2), async {
+            let mut b = [0u8; 4096];
+            while let Ok(n) = s.read(&mut b).await {
+                if n == 0 {
+                    break;
+                }
+                seen.extend_from_slice(&b[..n]);
+            }
+        })
+        .await;
+        // Pongs (0x8a) may come first; find the close frame.
+        let mut i = 0;
+        while i + 1 < seen.len() {
+            let len = (seen[i + 1] & 0x7f) as usize;
+            if seen[i] == 0x88 && len >= 2 {
+                codes.push(u16::from_be_bytes([seen[i + 2], seen[i + 3]]));
+                break;
+            }
+            i += 2 + len;
+        }
+    }
+    assert_eq!(codes, vec![1013], "close codes of the two connections");
+    let hv = health_json(&srv.url).await;
+    assert!(
+        hv["connections"]["pending_frame_bytes"].as_u64().unwrap() <= 4 << 20,
+        "{hv}"
+    );
+}
+
+/// --health-addr answers while every slot and overflow slot of the main address is held by silent
+/// sockets.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_answers_on_its_own_address_whatever_the_peers_do() {
+    let (srv, health) = start_with_health(&["--max-connections", "2", "--handshake-timeout", "5"]);
+    let addr = srv
+        .url
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .unwrap()
+        .to_string();
+    let mut silent = Vec::new();
+    for _ in 0..80 {
+        silent.push(tokio::net::TcpStream::connect(&addr).await.unwrap());
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (code, body) = http_get(&format!("ws://{health}/ws"), "/health", &[]).await;
+    assert_eq!(code, 200, "{body}");
+    let hv: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(hv["connections"]["open"], 2, "{hv}");
+    assert!(hv["memory"]["budget_bytes"].as_u64().unwrap() > 0, "{hv}");
+    let (code, _) = http_get(&format!("ws://{health}/ws"), "/ws", &ws_headers(&[])).await;
+    assert_eq!(code, 404, "the health address serves nothing else");
+}
+
+/// Access without surprises: an empty token, `null` or `*` as an --allow-origin are refused at
+/// start; --allow-unsafe-origin admits them with a warning; a Host the server does not answer to is
+/// refused (DNS rebinding); the Bearer scheme is case-insensitive; a long `id` is not echoed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn access_control_without_surprises() {
+    let model = model_path();
+    let refused = |args: &[&str], env: Option<(&str, &str)>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_nina"));
+        c.args([
+            "serve",
+            "--model",
+            model.to_str().unwrap(),
+            "--port",
+            "0",
+            "--backend",
+            "cpu",
+        ])
+        .args(args)
+        .env_remove("NINA_TOKEN");
+        if let Some((k, v)) = env {
+            c.env(k, v);
+        }
+        let out = c.output().unwrap();
+        assert_eq!(out.status.code(), Some(1), "{args:?} started");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let e = refused(&["--token", ""], None);
+    assert!(e.contains("token is empty"), "{e}");
+    let e = refused(&[], Some(("NINA_TOKEN", "")));
+    assert!(e.contains("token is empty"), "{e}");
+    let e = refused(&["--allow-origin", "null"], None);
+    assert!(e.contains("--allow-unsafe-origin 'null'"), "{e}");
+    let e = refused(&["--allow-origin", "*"], None);
+    assert!(e.contains("every web site"), "{e}");
+
+    let srv = start(&[
+        "--allow-unsafe-origin",
+        "null",
+        "--allow-host",
+        "policy.lab",
+    ]);
+    let (code, _) = http_get(&srv.url, "/ws", &ws_headers(&[("Origin", "null")])).await;
+    assert_eq!(code, 101);
+    let (code, body) = http_get(&srv.url, "/health", &[("Host", "rebind.evil.example")]).await;
+    assert_eq!(code, 403, "{body}");
+    assert!(
+        body.contains("host `rebind.evil.example`") && body.contains("--allow-host"),
+        "{body}"
+    );
+    for host in ["policy.lab:8765", "localhost", "[::1]:9"] {
+        let (code, body) = http_get(&srv.url, "/health", &[("Host", host)]).await;
+        assert_eq!(code, 200, "{host}: {body}");
+    }
+    let mut ws = connect(&srv.url).await;
+    let long_id = "x".repeat(1000);
+    let r = call(
+        &mut ws,
+        frame(vec![
+            ("type", Value::from("metadata")),
+            ("id", Value::from(long_id.as_str())),
+        ]),
+    )
+    .await;
+    assert!(
+        get(&r, "error")
+            .as_str()
+            .unwrap_or_default()
+            .contains("field `id`"),
+        "{r}"
+    );
+    assert!(get(&r, "id").is_nil());
+    drop(srv);
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
+        .args([
+            "serve",
+            "--model",
+            model.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--port",
+            "0",
+        ])
+        .env("NINA_TOKEN", "s3cret-token")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let addr = line
+        .split("ws://")
+        .nth(1)
+        .and_then(|s| s.split('/').next())
+        .unwrap()
+        .to_string();
+    let srv = Server {
+        child,
+        url: format!("ws://{addr}/ws"),
+        _stdout: out,
+    };
+    for auth in [
+        "bearer s3cret-token",
+        "BEARER s3cret-token",
+        "Bearer s3cret-token",
+    ] {
+        let (code, body) = http_get(&srv.url, "/ws", &ws_headers(&[("Authorization", auth)])).await;
+        assert_eq!(code, 101, "{auth}: {body}");
+    }
+}
+
+/// Every numeric flag of `nina serve` has a range: a value outside it is one `error:` line naming
+/// the flag, exit code 1, before anything is loaded.
+#[test]
+fn serve_flags_out_of_range_are_one_error_line() {
+    for (flag, value) in [
+        ("--idle-timeout", "1e20"),
+        ("--idle-timeout", "nan"),
+        ("--handshake-timeout", "1e20"),
+        ("--handshake-timeout", "-1"),
+        ("--max-connections", "18446744073709551615"),
+        ("--max-frame-bytes", "0"),
+        ("--batch-window-us", "100000000000"),
+        ("--max-compute-ms", "0"),
+        ("--max-memory-bytes", "1"),
+        ("--row-cost-us", "inf"),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_nina"))
+            .args(["serve", "--model", "no-such-model.safetensors", flag, value])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert_eq!(out.status.code(), Some(1), "{flag} {value}: {err}");
+        assert_eq!(lines.len(), 1, "{flag} {value}: {err}");
+        assert!(
+            lines[0].starts_with("error:") && lines[0].contains(flag),
+            "{flag} {value}: {err}"
+        );
     }
 }

@@ -2,25 +2,44 @@
 //! connection's own stream) in arrival order, up to `--max-in-flight` of them are at the model thread
 //! at once, and replies go back in request order. An idle connection is closed; a protocol violation
 //! closes it with 1002, an oversized frame with 1009, an exhausted partial-frame budget with 1013.
+//!
+//! What a request may cost others is bounded before it is decoded or run:
+//! - **memory**: a complete frame is charged to the server's budget (net.rs) with what decoding it
+//!   will allocate (`protocol::decoded_size`) before it is decoded, then with what its prepared inputs,
+//!   result and encoded reply will hold before it is prepared; the charge is given back once its
+//!   reply is written. A request that does not fit gets an error reply naming the budget;
+//! - **time**: a request predicted to run past `--max-compute-ms` on its own is refused naming its
+//!   predicted time; a request only fails for the compute limit if the model thread is stuck;
+//! - **cancelled work**: when the peer goes (close, end of stream, error), its queued requests are
+//!   dropped unrun (the model thread skips jobs whose reply channel is closed).
 
-use super::protocol::{self, Floats, Frame};
+use super::protocol::{self, Floats, Frame, Parsed};
 use super::{net, worker, Shared};
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use futures_util::stream::FuturesOrdered;
 use futures_util::{SinkExt, StreamExt};
+use nina_runtime::policy::Work;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rmpv::Value;
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
-type Reply = Pin<Box<dyn Future<Output = Vec<u8>> + Send>>;
+/// A reply's bytes and the budget it holds until they are written.
+type Reply = Pin<Box<dyn Future<Output = (Vec<u8>, Option<net::Charge>)> + Send>>;
+
+/// Connection ids for the model thread's turns.
+static NEXT_CONN: AtomicU64 = AtomicU64::new(1);
+
+/// Frames larger than this are decoded on a blocking thread, so the async threads keep answering.
+const LARGE_FRAME: usize = 64 << 10;
 
 pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
+    let id = NEXT_CONN.fetch_add(1, Ordering::Relaxed);
     let (mut tx, mut rx) = socket.split();
     // The connection's own noise stream; `reset` restarts it.
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -35,12 +54,14 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
     loop {
         tokio::select! {
             biased;
-            Some(reply) = inflight.next(), if !inflight.is_empty() => {
+            Some((reply, charge)) = inflight.next(), if !inflight.is_empty() => {
                 s.served.fetch_add(1, Ordering::Relaxed);
-                // A peer that stops reading is dropped once its replies cannot go out.
-                match tokio::time::timeout(SEND_TIMEOUT, tx.send(Message::Binary(reply.into()))).await {
-                    Ok(Ok(())) => {}
-                    _ => return,
+                // A peer that stops reading is dropped once its replies cannot go out; until then it
+                // is not read from (slowed), and what its replies hold stays charged to it.
+                let sent = tokio::time::timeout(SEND_TIMEOUT, tx.send(Message::Binary(reply.into()))).await;
+                drop(charge);
+                if !matches!(sent, Ok(Ok(()))) {
+                    return;
                 }
             }
             msg = tokio::time::timeout(idle, rx.next()), if inflight.len() < s.opts.max_in_flight => {
@@ -51,45 +72,44 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
                         return;
                     }
                     Err(_) => continue,
-                    Ok(None) => break,
+                    // The peer has gone: what it queued is dropped unrun (cancelled work).
+                    Ok(None) => return,
                     Ok(Some(m)) => m,
                 };
-                conn.share.release();
                 match msg {
                     Ok(Message::Binary(b)) => {
+                        conn.share.release();
                         let t0 = Instant::now();
-                        let p = protocol::parse(&b, s.rules.limits.max_obs, s.opts.floats);
-                        drop(b);
-                        let reply = match p.frame {
-                            Ok(Frame::Work(req)) if large(&s, &req) => {
-                                // Drawing noise for a large request is CPU work: off the async
-                                // threads, still in arrival order (this loop waits for it).
-                                let (s2, id, floats) = (s.clone(), p.id, p.floats);
-                                let mut r = rng.clone();
-                                let done = tokio::task::spawn_blocking(move || {
-                                    let reply = handle(&s2, id, floats, Frame::Work(req), &mut r, t0);
-                                    (reply, r)
-                                })
-                                .await;
-                                match done {
-                                    Ok((reply, r)) => {
-                                        rng = r;
-                                        reply
-                                    }
-                                    Err(_) => ready(protocol::error(Value::Nil, "preparing the request failed")),
+                        let reply = if b.len() > LARGE_FRAME {
+                            let (s2, share) = (s.clone(), conn.share.clone());
+                            let r = rng.clone();
+                            let done = tokio::task::spawn_blocking(move || {
+                                let mut r = r;
+                                let reply = accept(&s2, &share, id, &b, &mut r, t0);
+                                (reply, r)
+                            })
+                            .await;
+                            match done {
+                                Ok((reply, r)) => {
+                                    rng = r;
+                                    reply
                                 }
+                                Err(_) => ready(protocol::error(Value::Nil, "preparing the request failed")),
                             }
-                            Ok(f) => handle(&s, p.id, p.floats, f, &mut rng, t0),
-                            Err(e) => ready(protocol::error(p.id, &e)),
+                        } else {
+                            accept(&s, &conn.share, id, &b, &mut rng, t0)
                         };
                         inflight.push_back(reply);
                     }
-                    Ok(Message::Text(_)) => inflight.push_back(ready(protocol::error(
-                        Value::Nil,
-                        "text frames are not accepted: send msgpack in binary frames",
-                    ))),
-                    Ok(Message::Close(_)) => break,
-                    Ok(_) => {}
+                    Ok(Message::Text(_)) => {
+                        conn.share.release();
+                        inflight.push_back(ready(protocol::error(
+                            Value::Nil,
+                            "text frames are not accepted: send msgpack in binary frames",
+                        )))
+                    }
+                    Ok(Message::Ping(p)) | Ok(Message::Pong(p)) => conn.share.release_control(p.len()),
+                    Ok(Message::Close(_)) => return,
                     Err(e) => {
                         let text = format!("{e}");
                         let code = if text.contains("server busy") {
@@ -106,42 +126,52 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
             }
         }
     }
-    // The peer closed: finish what it asked for (it may still read), then end.
-    while let Some(reply) = inflight.next().await {
-        if tx.send(Message::Binary(reply.into())).await.is_err() {
-            return;
-        }
-    }
 }
+
+/// Largest echoed `id`, encoded.
+pub const MAX_ID_BYTES: usize = 256;
 
 /// Values a request makes the server draw or send: past this much, its CPU work runs on a blocking
 /// thread so the async threads keep answering everyone else.
 const LARGE: usize = 1 << 16;
 
-fn large(s: &Shared, req: &nina_runtime::policy::Request<'_>) -> bool {
-    req.n_obs
-        .saturating_mul(req.n_samples)
-        .saturating_mul(s.rules.flat_dim())
-        > LARGE
-}
-
 fn ready(bytes: Vec<u8>) -> Reply {
-    Box::pin(std::future::ready(bytes))
+    Box::pin(std::future::ready((bytes, None)))
 }
 
-/// Prepares one request now (in arrival order, so the connection's noise stream is drawn in order)
-/// and returns the future of its reply.
-fn handle(
+/// Charges, decodes, checks and prepares one complete frame (in arrival order, so the connection's
+/// noise stream is drawn in order) and returns the future of its reply.
+fn accept(
     s: &Arc<Shared>,
-    id: Value,
-    floats: Floats,
-    frame: Frame,
+    share: &net::Share,
+    conn: u64,
+    bytes: &[u8],
     rng: &mut ChaCha8Rng,
     t0: Instant,
 ) -> Reply {
+    // What decoding will allocate, counted without allocating; charged before decoding.
+    let decoded = match protocol::decoded_size(bytes) {
+        Ok(n) => n,
+        Err(e) => return ready(protocol::error(Value::Nil, &e)),
+    };
+    let mut charge = match share.charge(bytes.len().saturating_add(decoded)) {
+        Ok(c) => c,
+        Err(e) => return ready(protocol::error(Value::Nil, &e)),
+    };
+    let Parsed { id, floats, frame } =
+        protocol::parse(bytes, s.rules.limits.max_obs, s.opts.floats);
+    if protocol::encoded_len(&id) > MAX_ID_BYTES {
+        return ready(protocol::error(
+            Value::Nil,
+            &format!(
+                "field `id`: at most {MAX_ID_BYTES} bytes (encoded) are echoed; send a shorter id"
+            ),
+        ));
+    }
     match frame {
-        Frame::Metadata => ready(super::metadata(s, &id)),
-        Frame::Reset { seed } => {
+        Err(e) => ready(protocol::error(id, &e)),
+        Ok(Frame::Metadata) => ready(super::metadata(s, &id)),
+        Ok(Frame::Reset { seed }) => {
             *rng = ChaCha8Rng::seed_from_u64(seed);
             ready(protocol::encode(vec![
                 ("type", Value::from("reset")),
@@ -149,73 +179,136 @@ fn handle(
                 ("ok", Value::Boolean(true)),
             ]))
         }
-        Frame::Work(req) => {
-            let infer = matches!(req.work, nina_runtime::policy::Work::Sample { .. });
+        Ok(Frame::Work(req)) => {
+            let fail = |id: Value, e: &str| ready(protocol::error(id, e));
             // A stuck model thread: refuse at once rather than queue behind it.
             if let Some(b) = s.state.busy_for().filter(|b| *b > s.opts.max_compute) {
-                return ready(protocol::error(
+                return fail(id, &stuck(s, b));
+            }
+            let f = s.rules.flat_dim();
+            let n = req.names;
+            // The limits first (they name the field), then the predicted time, then the memory.
+            let rows = match s
+                .rules
+                .limits
+                .check(req.n_obs, req.n_samples, f, n.batch, n.samples)
+            {
+                Ok(r) => r,
+                Err(e) => return fail(id, &e.to_string()),
+            };
+            let units = worker::Cost::units(req.n_obs, rows);
+            let predicted = s.cost.predict_ms(units);
+            let limit_ms = s.opts.max_compute.as_secs_f64() * 1e3;
+            if predicted > limit_ms {
+                return fail(
                     id,
                     &format!(
-                        "the model thread has been busy on one call for {:.1} s, past the compute limit of {} ms (--max-compute-ms); /health reports it",
-                        b.as_secs_f64(),
+                        "this request ({rows} chunks for {} observations) is predicted to take {predicted:.0} ms (at {:.2} us a chunk, measured on this server), past the compute limit of {} ms (--max-compute-ms); ask for fewer chunks per request",
+                        req.n_obs,
+                        s.cost.per_unit_us(),
                         s.opts.max_compute.as_millis()
                     ),
-                ));
+                );
             }
+            if let Err(e) = charge.resize(held_bytes(s, &req, rows)) {
+                return fail(id, &e);
+            }
+            let infer = matches!(req.work, Work::Sample { .. });
+            let big = rows.saturating_mul(f) > LARGE;
             // Every rule and limit, before any work: the policy layer's.
-            let prepared = match s.rules.prepare(req, rng) {
-                Ok(p) => p,
-                Err(e) => return ready(protocol::error(id, &e.to_string())),
+            let prepared = if big && tokio::runtime::Handle::try_current().is_ok() {
+                // Drawing noise for a large request is CPU work: off the async threads.
+                tokio::task::block_in_place(|| s.rules.prepare(req, rng))
+            } else {
+                s.rules.prepare(req, rng)
+            };
+            let prepared = match prepared {
+                Ok(p) => p.into_owned(),
+                Err(e) => return fail(id, &e.to_string()),
             };
             let s = s.clone();
+            let floats_form = floats;
             Box::pin(async move {
                 let (tx, rx) = oneshot::channel();
                 let job = worker::Job {
                     prepared,
+                    units,
                     enqueued: Instant::now(),
                     reply: tx,
                 };
-                match submit(&s, job, rx).await {
+                let bytes = match submit(&s, conn, job, rx).await {
                     Ok(done) if done.out.values.len() > LARGE => {
                         let s2 = s.clone();
                         let id2 = id.clone();
                         tokio::task::spawn_blocking(move || {
-                            reply(&s2, id2, floats, infer, t0, &done)
+                            reply(&s2, id2, floats_form, infer, t0, &done)
                         })
                         .await
                         .unwrap_or_else(|_| protocol::error(id, "encoding the reply failed"))
                     }
-                    Ok(done) => reply(&s, id, floats, infer, t0, &done),
+                    Ok(done) => reply(&s, id, floats_form, infer, t0, &done),
                     Err(e) => protocol::error(id, &e),
-                }
+                };
+                (bytes, Some(charge))
             })
         }
     }
 }
 
+/// What a request of `rows` chunks holds from its preparation until its reply is written: its h and
+/// inputs (twice: the connection's copy and the batch's merged copy), and its result four times (the
+/// executor's, the split part, the finished output, the encoded reply), each at 4 bytes a value.
+fn held_bytes(s: &Shared, req: &nina_runtime::policy::Request<'_>, rows: usize) -> usize {
+    let f = s.rules.flat_dim();
+    let h = req.n_obs.saturating_mul(s.rules.shape.vlm_dim);
+    let input = rows.saturating_mul(f);
+    let result = rows.saturating_mul(f.saturating_add(1));
+    h.saturating_add(input)
+        .saturating_mul(2)
+        .saturating_add(result.saturating_mul(4))
+        .saturating_mul(4)
+        .saturating_add(1024)
+}
+
+fn stuck(s: &Shared, b: Duration) -> String {
+    format!(
+        "the model thread has been busy on one call for {:.1} s, past the compute limit of {} ms (--max-compute-ms); /health reports it",
+        b.as_secs_f64(),
+        s.opts.max_compute.as_millis()
+    )
+}
+
+/// Queues a job in this connection's turn and waits for it. The wait has no deadline of its own (a
+/// request waits its turn, however busy others keep the server): it fails only when the model thread
+/// has been on one call past the compute limit, or has stopped.
 async fn submit(
     s: &Shared,
+    conn: u64,
     job: worker::Job,
-    rx: oneshot::Receiver<Result<worker::Done, String>>,
+    mut rx: oneshot::Receiver<Result<worker::Done, String>>,
 ) -> Result<worker::Done, String> {
-    s.jobs
-        .send(job)
-        .await
-        .map_err(|_| "the model thread has stopped".to_string())?;
-    let limit = s.opts.max_compute;
-    match tokio::time::timeout(limit, rx).await {
-        Ok(r) => r.map_err(|_| "the model thread dropped the request".to_string())?,
-        Err(_) => Err(format!(
-            "the request did not finish within the compute limit of {} ms (--max-compute-ms){}",
-            limit.as_millis(),
-            match s.state.busy_for() {
-                Some(b) => format!(
-                    "; the model thread has been on its current call for {:.1} s",
-                    b.as_secs_f64()
-                ),
-                None => String::new(),
+    if s.queue.push(conn, job).is_err() {
+        return Err("the model thread has stopped".to_string());
+    }
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    loop {
+        tokio::select! {
+            r = &mut rx => {
+                return r.map_err(|_| "the model thread dropped the request".to_string())?;
             }
-        )),
+            _ = tick.tick() => {
+                if let Some(b) = s.state.busy_for().filter(|b| *b > s.opts.max_compute) {
+                    return Err(format!(
+                        "the request did not finish within the compute limit of {} ms (--max-compute-ms): {}",
+                        s.opts.max_compute.as_millis(),
+                        stuck(s, b)
+                    ));
+                }
+                if !s.state.alive() {
+                    return Err("the model thread has stopped".to_string());
+                }
+            }
+        }
     }
 }
 

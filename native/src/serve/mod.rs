@@ -4,10 +4,15 @@
 //! the connection stays open.
 //!
 //! Who may connect: a request with a browser `Origin` is refused unless the origin was allowed
-//! (`--allow-origin`), and with a token set (`--token` or `NINA_TOKEN`) every request must carry it.
-//! What one peer may hold is bounded (net.rs: connections, handshake time, partially received bytes;
-//! conn.rs: idle time, requests in flight); a call that runs past `--max-compute-ms` gets an error
-//! reply and turns `/health` to 503.
+//! (`--allow-origin`), a request naming a `Host` the server does not answer to is refused (DNS
+//! rebinding), and with a token set (`--token` or `NINA_TOKEN`) every request must carry it.
+//!
+//! No client can make another's request fail or wait past its own cost: one memory budget for the
+//! whole server (net.rs: partial frames, decoded and prepared requests, replies not yet written),
+//! requests taken from connections in turn into batches predicted to fit the compute limit, and
+//! work of peers that left dropped unrun (worker.rs, conn.rs). A call that still runs past
+//! `--max-compute-ms` turns `/health` to 503; `/health` answers past the connection limit, and on
+//! `--health-addr` whatever the main address is doing.
 
 mod conn;
 mod net;
@@ -29,7 +34,33 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::sync::{mpsc, Semaphore};
+use tokio::sync::Semaphore;
+
+/// `--x SECONDS` as a finite number of seconds in `[lo, hi]`.
+fn seconds(
+    lo: f64,
+    hi: f64,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |v: &str| {
+        let x: f64 = v
+            .trim()
+            .parse()
+            .map_err(|_| format!("`{v}` is not a number of seconds"))?;
+        if x.is_finite() && (lo..=hi).contains(&x) {
+            Ok(x)
+        } else {
+            Err(format!("{v} is outside {lo}..={hi} seconds"))
+        }
+    }
+}
+
+/// A count or size in `lo..=hi`.
+fn count(lo: u64, hi: u64) -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::<usize>::new().range(lo..=hi)
+}
+
+const MIB: u64 = 1 << 20;
+const GIB: u64 = 1 << 30;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -50,54 +81,78 @@ pub struct Args {
     port: u16,
     /// A web origin allowed to connect (e.g. http://localhost:8780); repeatable. Requests with any
     /// other browser `Origin` are refused (403); clients that send no Origin (robots, Python) are not
-    /// affected.
+    /// affected. `null` and `*` are refused here: see --allow-unsafe-origin.
     #[arg(long = "allow-origin")]
     allow_origins: Vec<String>,
+    /// `null` (every sandboxed iframe and file:// page, whatever its site) or `*` (every site):
+    /// admitted only when spelled out here, with a warning at start.
+    #[arg(long = "allow-unsafe-origin", value_parser = ["null", "*"])]
+    unsafe_origins: Vec<String>,
+    /// A host name the server answers to besides loopback names and IP addresses (the `Host`
+    /// header is checked, so a DNS-rebinding page gets nothing); repeatable.
+    #[arg(long = "allow-host")]
+    allow_hosts: Vec<String>,
     /// A shared secret every request must carry (`Authorization: Bearer TOKEN`, or `?token=TOKEN`
     /// where a browser cannot set headers). Prefer the NINA_TOKEN environment variable, which stays
-    /// out of process lists.
+    /// out of process lists. An empty token is refused.
     #[arg(long, env = "NINA_TOKEN", hide_env_values = true)]
     token: Option<String>,
     /// Largest accepted WebSocket frame; larger ones close the connection (code 1009).
-    #[arg(long, default_value_t = 8 << 20)]
+    #[arg(long, default_value_t = 8 << 20, value_parser = count(1024, GIB))]
     max_frame_bytes: usize,
     /// Most open connections (idle TCP sockets included); past it a connection gets a 503.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, value_parser = count(1, 65536))]
     max_connections: usize,
     /// Seconds a peer has to send its HTTP request (the WebSocket handshake) after connecting.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = seconds(0.01, 3600.0))]
     handshake_timeout: f64,
     /// Seconds without a message after which a WebSocket is closed (code 1000).
-    #[arg(long, default_value_t = 300.0)]
+    #[arg(long, default_value_t = 300.0, value_parser = seconds(0.01, 604800.0))]
     idle_timeout: f64,
     /// Requests one connection may have at the model thread at once (more are read as replies go out).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = count(1, 1024))]
     max_in_flight: usize,
-    /// Bytes all connections together may hold in partially received frames; a read past it closes
-    /// that connection (code 1013).
-    #[arg(long, default_value_t = 64 << 20)]
+    /// The server's memory budget: bytes all connections together may make it hold (partially
+    /// received frames, requests from their complete frame until their reply is written). A request
+    /// past it gets an error reply naming it; one connection may hold a quarter of it, and a small
+    /// reserve on top keeps small requests served while large ones fill it.
+    #[arg(long, default_value_t = 512 << 20, value_parser = count(16 * MIB, 1 << 40))]
+    max_memory_bytes: usize,
+    /// Bytes all connections together may hold in partially received frames (part of
+    /// --max-memory-bytes, and at most that; at least --max-frame-bytes); a read past it closes that
+    /// connection (code 1013).
+    #[arg(long, default_value_t = 64 << 20, value_parser = count(1024, 1 << 40))]
     max_pending_bytes: usize,
-    /// Milliseconds a request may wait for its executor call; past it the request gets an error
-    /// reply and, while the call runs on, /health answers 503.
-    #[arg(long, default_value_t = 10_000)]
+    /// Milliseconds one executor call may take. A request predicted to take longer is refused up
+    /// front; batches are merged only while predicted to take a quarter of it; a call that runs
+    /// past it anyway fails its requests and turns /health to 503 while it runs on.
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..=3_600_000))]
     max_compute_ms: u64,
+    /// The predicted cost of one chunk, in microseconds; by default measured at start-up on this
+    /// model and backend and kept up to date from every call.
+    #[arg(long, value_parser = seconds(1e-6, 1e6))]
+    row_cost_us: Option<f64>,
     /// Most requests run in one executor call.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = count(1, 4096))]
     max_batch: usize,
     /// Most chunks (observations x samples) one request may ask for.
-    #[arg(long, default_value_t = Limits::default().max_rows)]
+    #[arg(long, default_value_t = Limits::default().max_rows, value_parser = count(1, 1 << 32))]
     max_rows: usize,
     /// Largest result of one request, in bytes of f32 (actions plus log p); the default keeps a
     /// reply well under the default frame limit.
-    #[arg(long, default_value_t = Limits::default().max_result_bytes)]
+    #[arg(long, default_value_t = Limits::default().max_result_bytes, value_parser = count(1024, GIB))]
     max_result_bytes: usize,
     /// How replies carry float arrays unless a request says (`protocol`: 1 or 2): `bin` (f32 bytes
     /// with a shape, protocol 2) or `arrays` (msgpack arrays, protocol 1, for clients before 2).
     #[arg(long, default_value = "bin", value_parser = ["bin", "arrays"])]
     reply_floats: String,
     /// Microseconds to wait for more requests after the first of a batch (0: only what is queued).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=100_000))]
     batch_window_us: u64,
+    /// A second address (HOST:PORT) that serves only /health, with its own connection slots, so
+    /// monitoring reaches the server whatever the peers of the main address are doing.
+    #[arg(long)]
+    health_addr: Option<std::net::SocketAddr>,
 }
 
 /// The options the connections read.
@@ -111,17 +166,30 @@ pub struct Opts {
 /// Who may connect.
 struct Access {
     origins: Vec<String>,
+    /// `*` was given with --allow-unsafe-origin.
+    any_origin: bool,
+    hosts: Vec<String>,
     token: Option<String>,
 }
 
 impl Access {
     fn check(&self, headers: &HeaderMap, query: &HashMap<String, String>) -> Result<(), Response> {
+        if let Some(host) = headers.get("host") {
+            let h = host.to_str().unwrap_or("");
+            if !self.host_ok(h) {
+                let msg = format!(
+                    "host `{h}` is not a name this server answers to (loopback names and IP addresses are; add others with --allow-host)"
+                );
+                return Err((StatusCode::FORBIDDEN, msg).into_response());
+            }
+        }
         if let Some(origin) = headers.get("origin") {
             let o = origin.to_str().unwrap_or("").trim_end_matches('/');
-            if !self
-                .origins
-                .iter()
-                .any(|a| a.trim_end_matches('/').eq_ignore_ascii_case(o))
+            if !self.any_origin
+                && !self
+                    .origins
+                    .iter()
+                    .any(|a| a.trim_end_matches('/').eq_ignore_ascii_case(o))
             {
                 let msg = format!(
                     "origin `{o}` is not allowed: a web page may connect only from an origin given with --allow-origin"
@@ -130,10 +198,13 @@ impl Access {
             }
         }
         if let Some(want) = &self.token {
+            // RFC 7235: the scheme is case-insensitive.
             let bearer = headers
                 .get("authorization")
                 .and_then(|v| v.to_str().ok())
-                .and_then(|v| v.strip_prefix("Bearer "));
+                .and_then(|v| v.trim().split_once(' '))
+                .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+                .map(|(_, t)| t.trim());
             let given = bearer.or(query.get("token").map(String::as_str));
             let ok = given.is_some_and(|g| {
                 use subtle::ConstantTimeEq;
@@ -150,6 +221,33 @@ impl Access {
         }
         Ok(())
     }
+
+    /// IP literals (a rebinding attack needs a name), loopback names, and --allow-host names.
+    fn host_ok(&self, host: &str) -> bool {
+        let name = match host.strip_prefix('[') {
+            Some(rest) => {
+                return rest
+                    .split(']')
+                    .next()
+                    .is_some_and(|ip| ip.parse::<std::net::Ipv6Addr>().is_ok())
+            }
+            None => host.rsplit_once(':').map_or(host, |(n, port)| {
+                if port.chars().all(|c| c.is_ascii_digit()) {
+                    n
+                } else {
+                    host
+                }
+            }),
+        };
+        let name = name.trim_end_matches('.');
+        name.parse::<std::net::Ipv4Addr>().is_ok()
+            || name.eq_ignore_ascii_case("localhost")
+            || name.to_ascii_lowercase().ends_with(".localhost")
+            || self
+                .hosts
+                .iter()
+                .any(|a| a.trim_end_matches('.').eq_ignore_ascii_case(name))
+    }
 }
 
 pub struct Shared {
@@ -159,7 +257,9 @@ pub struct Shared {
     name: String,
     backend: String,
     adapter: Option<String>,
-    jobs: mpsc::Sender<worker::Job>,
+    queue: Arc<worker::Queue>,
+    cost: Arc<worker::Cost>,
+    batch_budget: Duration,
     max_frame: usize,
     served: AtomicU64,
     state: Arc<worker::State>,
@@ -171,7 +271,43 @@ pub struct Shared {
     max_connections: usize,
 }
 
+/// The access rules the flags ask for, or what is wrong with them.
+fn access(a: &Args) -> Result<Access> {
+    let env_empty = std::env::var_os("NINA_TOKEN").is_some_and(|v| v.is_empty());
+    anyhow::ensure!(
+        !(env_empty && a.token.is_none()) && a.token.as_deref() != Some(""),
+        "--token / NINA_TOKEN: the token is empty, which would run an open server; give a secret, or unset NINA_TOKEN for a server without one"
+    );
+    for o in &a.allow_origins {
+        let t = o.trim();
+        anyhow::ensure!(
+            t != "*" && !t.eq_ignore_ascii_case("null"),
+            "--allow-origin {t}: `{t}` admits {}; if that is meant, say --allow-unsafe-origin '{t}'",
+            if t == "*" { "every web site" } else { "every sandboxed iframe and file:// page, of any site" }
+        );
+    }
+    for o in &a.unsafe_origins {
+        eprintln!(
+            "warning: --allow-unsafe-origin {o}: {} may connect",
+            if o == "*" {
+                "every web site"
+            } else {
+                "every sandboxed iframe and file:// page (origin `null`), of any site"
+            }
+        );
+    }
+    let mut origins = a.allow_origins.clone();
+    origins.extend(a.unsafe_origins.iter().filter(|o| *o == "null").cloned());
+    Ok(Access {
+        origins,
+        any_origin: a.unsafe_origins.iter().any(|o| o == "*"),
+        hosts: a.allow_hosts.clone(),
+        token: a.token.clone(),
+    })
+}
+
 pub fn run(a: Args) -> Result<()> {
+    let access = access(&a)?;
     let backend = crate::load::backend(&a.backend)?;
     let mut policy =
         crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
@@ -186,26 +322,31 @@ pub fn run(a: Args) -> Result<()> {
     let info = policy.backend().clone();
     let rules = policy.rules().clone();
     let about = policy.info().clone();
-    let state = worker::State::new();
-    let (tx, rx) = mpsc::channel(1024);
-    let opt = worker::Options {
-        max_batch: a.max_batch.max(1),
-        window: Duration::from_micros(a.batch_window_us),
+    // The cost model: given, or measured here on this model and backend (64 chunks, best of 3).
+    let per_unit = match a.row_cost_us {
+        Some(us) => us,
+        None => worker::measure(&mut policy, 64)
+            .context("measuring the cost of a call (pass --row-cost-us to skip)")?,
     };
-    let worker_state = state.clone();
+    let cost = worker::Cost::new(per_unit, a.row_cost_us.is_some());
+    let state = worker::State::new();
+    let queue = worker::Queue::new();
+    let max_compute = Duration::from_millis(a.max_compute_ms);
+    let opt = worker::Options {
+        max_batch: a.max_batch,
+        window: Duration::from_micros(a.batch_window_us),
+        batch_budget: max_compute / 4,
+    };
+    let (worker_state, worker_queue, worker_cost) = (state.clone(), queue.clone(), cost.clone());
     let worker = std::thread::Builder::new()
         .name("nina-model".into())
-        .spawn(move || worker::run(policy, rx, opt, worker_state))
+        .spawn(move || worker::run(policy, worker_queue, opt, worker_state, worker_cost))
         .context("starting the model thread")?;
-    let secs = |v: f64, flag: &str| -> Result<Duration> {
-        anyhow::ensure!(
-            v.is_finite() && v > 0.0,
-            "{flag}: must be a positive number of seconds, got {v}"
-        );
-        Ok(Duration::from_secs_f64(v))
-    };
-    let budget = net::Budget::new(a.max_pending_bytes.max(a.max_frame_bytes));
-    let slots = Arc::new(Semaphore::new(a.max_connections.max(1)));
+    let budget = net::Budget::new(
+        a.max_memory_bytes,
+        a.max_pending_bytes.max(a.max_frame_bytes),
+    );
+    let slots = Arc::new(Semaphore::new(a.max_connections));
     let shared = Arc::new(Shared {
         name: std::path::Path::new(&a.model)
             .file_name()
@@ -214,30 +355,29 @@ pub fn run(a: Args) -> Result<()> {
         adapter: info.adapter.as_ref().map(|x| x.to_string()),
         rules,
         info: about,
-        jobs: tx,
+        queue,
+        cost,
+        batch_budget: max_compute / 4,
         max_frame: a.max_frame_bytes,
         served: AtomicU64::new(0),
         state,
         opts: Opts {
-            idle: secs(a.idle_timeout, "--idle-timeout")?,
-            max_in_flight: a.max_in_flight.max(1),
-            max_compute: Duration::from_millis(a.max_compute_ms.max(1)),
+            idle: Duration::from_secs_f64(a.idle_timeout),
+            max_in_flight: a.max_in_flight,
+            max_compute,
             floats: if a.reply_floats == "arrays" {
                 Floats::Arrays
             } else {
                 Floats::Bin
             },
         },
-        access: Access {
-            origins: a.allow_origins.clone(),
-            token: a.token.clone().filter(|t| !t.is_empty()),
-        },
+        access,
         counters: Arc::new(net::Counters::default()),
         budget: budget.clone(),
         slots: slots.clone(),
-        max_connections: a.max_connections.max(1),
+        max_connections: a.max_connections,
     });
-    let handshake = secs(a.handshake_timeout, "--handshake-timeout")?;
+    let handshake = Duration::from_secs_f64(a.handshake_timeout);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .worker_threads(2)
@@ -257,11 +397,39 @@ pub fn run(a: Args) -> Result<()> {
                 "warning: nina serve listens on {addr}, beyond this machine, with no token: anyone who can reach it can drive the policy; set NINA_TOKEN (or --token)"
             );
         }
+        let health_only = |what: &'static str| {
+            Router::new()
+                .route("/health", get(health))
+                .fallback(move || async move { (StatusCode::NOT_FOUND, what) })
+                .with_state(shared.clone())
+        };
+        let health_listener = match a.health_addr {
+            Some(h) => Some(
+                tokio::net::TcpListener::bind(h)
+                    .await
+                    .with_context(|| format!("binding --health-addr {h}"))?,
+            ),
+            None => None,
+        };
         // One line a launcher can parse for the address; a closed stdout must not stop the server.
         use std::io::Write;
         let mut out = std::io::stdout();
-        let _ = writeln!(out, "nina serve: listening on ws://{addr}/ws (health: http://{addr}/health); model {} on {}", shared.name, shared.backend);
+        let health_at = match &health_listener {
+            Some(l) => format!(", and http://{}/health", l.local_addr()?),
+            None => String::new(),
+        };
+        let _ = writeln!(out, "nina serve: listening on ws://{addr}/ws (health: http://{addr}/health{health_at}); model {} on {}; {:.2} us a chunk", shared.name, shared.backend, per_unit);
         let _ = out.flush();
+        if let Some(l) = health_listener {
+            // Its own slots and budget: the main address's peers cannot fill them.
+            let limits = net::Limits {
+                max_connections: 32,
+                handshake: handshake.min(Duration::from_secs(2)),
+                budget: net::Budget::new(16 << 20, 1 << 20),
+            };
+            let app = health_only("this address serves only /health");
+            tokio::spawn(net::serve(l, app.clone(), app, limits, Arc::new(net::Counters::default()), Arc::new(Semaphore::new(32)), std::future::pending()));
+        }
         let limits = net::Limits {
             max_connections: shared.max_connections,
             handshake,
@@ -289,7 +457,7 @@ pub fn run(a: Args) -> Result<()> {
 }
 
 /// The model thread's state: 200 while it answers, 503 when it is stuck on one call past the compute
-/// limit or gone.
+/// limit or gone; with the budgets' use.
 async fn health(
     headers: HeaderMap,
     Query(q): Query<HashMap<String, String>>,
@@ -325,13 +493,24 @@ async fn health(
             "last_success_s_ago": s.state.since_success().map(|d| d.as_secs_f64()),
             "calls": s.state.calls.load(Ordering::Relaxed),
             "compute_limit_ms": s.opts.max_compute.as_millis() as u64,
+            "queued": s.queue.len(),
+            "cancelled": s.state.cancelled.load(Ordering::Relaxed),
+            "chunk_cost_us": s.cost.per_unit_us(),
+            "batch_budget_ms": s.batch_budget.as_millis() as u64,
+        },
+        "memory": {
+            "held_bytes": s.budget.held(),
+            "budget_bytes": s.budget.limit,
+            "reserve_bytes": s.budget.reserve(),
+            "per_connection_bytes": s.budget.per_connection,
+            "refused_requests": s.budget.refused.load(Ordering::Relaxed),
         },
         "connections": {
             "open": s.max_connections - s.slots.available_permits(),
             "limit": s.max_connections,
             "refused": s.counters.refused_connections.load(Ordering::Relaxed),
-            "pending_frame_bytes": s.budget.held(),
-            "pending_frame_budget": s.budget.limit,
+            "pending_frame_bytes": s.budget.pending(),
+            "pending_frame_budget": s.budget.pending_limit,
         },
     });
     (code, Json(body)).into_response()
@@ -366,7 +545,9 @@ fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
         "max_frame_bytes": s.max_frame,
         "limits": {"max_obs": s.rules.limits.max_obs, "max_samples": s.rules.limits.max_samples,
                    "max_rows": s.rules.limits.max_rows, "max_result_bytes": s.rules.limits.max_result_bytes,
-                   "max_in_flight": s.opts.max_in_flight, "max_compute_ms": s.opts.max_compute.as_millis() as u64},
+                   "max_in_flight": s.opts.max_in_flight, "max_compute_ms": s.opts.max_compute.as_millis() as u64,
+                   "max_memory_bytes": s.budget.limit, "max_id_bytes": conn::MAX_ID_BYTES,
+                   "chunk_cost_us": s.cost.per_unit_us()},
         "protocol": 2,
     });
     let mut m = vec![("type", Value::from("metadata")), ("id", id.clone())];

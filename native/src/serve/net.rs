@@ -23,37 +23,177 @@ use tokio::io::{AsyncRead, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-/// Bytes read from peers but not yet part of a finished message, over all connections.
+/// The server's one memory budget, shared by every connection: bytes read from peers but not yet
+/// part of a finished message (`pending`, with its own sub-limit), and everything a request makes the
+/// server hold from the moment its frame is complete until its reply is written (the frame, its
+/// decoded form, the prepared inputs, the result and the encoded reply; see `Charge`).
+///
+/// A small part (`RESERVE`) is kept for small requests from connections that hold little, so that
+/// peers filling the budget with large work cannot make a well-behaved client's small request fail.
 pub struct Budget {
+    /// Bytes all requests and partial frames together may hold (`--max-memory-bytes`).
     pub limit: usize,
+    /// Bytes partial frames may hold (`--max-pending-bytes`), within `limit`.
+    pub pending_limit: usize,
+    /// Bytes one connection's requests may hold (a quarter of `limit`).
+    pub per_connection: usize,
     held: AtomicUsize,
+    pending: AtomicUsize,
+    /// Requests refused for the budget, for `/health`.
+    pub refused: AtomicUsize,
 }
 
+/// A request at most this large may use the reserve.
+pub const SMALL: usize = 256 << 10;
+/// What one connection may hold in the reserve.
+pub const SMALL_PER_CONNECTION: usize = 4 * SMALL;
+
 impl Budget {
-    pub fn new(limit: usize) -> Arc<Self> {
+    pub fn new(limit: usize, pending_limit: usize) -> Arc<Self> {
         Arc::new(Budget {
             limit,
+            pending_limit: pending_limit.min(limit),
+            per_connection: (limit / 4).max(SMALL),
             held: AtomicUsize::new(0),
+            pending: AtomicUsize::new(0),
+            refused: AtomicUsize::new(0),
         })
     }
 
+    /// The reserve for small requests, on top of `limit`.
+    pub fn reserve(&self) -> usize {
+        (self.limit / 8).max(SMALL_PER_CONNECTION)
+    }
+
+    /// Bytes held now (requests and partial frames).
     pub fn held(&self) -> usize {
         self.held.load(Ordering::Relaxed)
     }
+
+    /// Bytes held in partial frames now.
+    pub fn pending(&self) -> usize {
+        self.pending.load(Ordering::Relaxed)
+    }
+
+    /// Takes `n` bytes for a connection that holds `mine` already, or says why not.
+    fn take(&self, n: usize, mine: usize) -> Result<(), String> {
+        let fits_own = mine.saturating_add(n) <= self.per_connection;
+        let mut cur = self.held.load(Ordering::Relaxed);
+        loop {
+            let next = cur.saturating_add(n);
+            let ok = (fits_own && next <= self.limit)
+                || (n <= SMALL
+                    && mine.saturating_add(n) <= SMALL_PER_CONNECTION
+                    && next <= self.limit + self.reserve());
+            if !ok {
+                self.refused.fetch_add(1, Ordering::Relaxed);
+                return Err(if fits_own {
+                    format!(
+                        "server busy: this request needs {n} bytes and the server's memory budget of {} bytes (--max-memory-bytes) holds {cur}; retry later",
+                        self.limit
+                    )
+                } else {
+                    format!(
+                        "this request needs {n} bytes and this connection already holds {mine}, past its share of {} bytes (a quarter of --max-memory-bytes); read the replies of earlier requests first",
+                        self.per_connection
+                    )
+                });
+            }
+            match self
+                .held
+                .compare_exchange_weak(cur, next, Ordering::Relaxed, Ordering::Relaxed)
+            {
+                Ok(_) => return Ok(()),
+                Err(c) => cur = c,
+            }
+        }
+    }
+
+    fn give(&self, n: usize) {
+        self.held.fetch_sub(n, Ordering::Relaxed);
+    }
 }
 
-/// One connection's share of the budget: what it has read since its last complete message.
+/// One connection's share of the budget: what it has read since its last complete message, and
+/// what its requests hold.
 #[derive(Clone)]
 pub struct Share {
     budget: Arc<Budget>,
     mine: Arc<AtomicUsize>,
+    requests: Arc<AtomicUsize>,
 }
 
 impl Share {
-    /// A message completed: what it held is released.
+    pub fn new(budget: Arc<Budget>) -> Self {
+        Share {
+            budget,
+            mine: Arc::new(AtomicUsize::new(0)),
+            requests: Arc::new(AtomicUsize::new(0)),
+        }
+    }
+
+    /// A data message completed: what its frames held is released (the message itself is charged
+    /// next, through `charge`).
     pub fn release(&self) {
         let n = self.mine.swap(0, Ordering::Relaxed);
-        self.budget.held.fetch_sub(n, Ordering::Relaxed);
+        self.budget.pending.fetch_sub(n, Ordering::Relaxed);
+        self.budget.give(n);
+    }
+
+    /// A control frame (ping, pong) of `payload` bytes arrived: only its own bytes are released, so
+    /// the fragments of a message it interrupts stay counted.
+    pub fn release_control(&self, payload: usize) {
+        // A client frame's header: 2 bytes, 4 of mask; control payloads are at most 125 bytes.
+        let frame = payload + 6;
+        let n = self
+            .mine
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |m| {
+                Some(m - m.min(frame))
+            })
+            .map_or(0, |m| m.min(frame));
+        self.budget.pending.fetch_sub(n, Ordering::Relaxed);
+        self.budget.give(n);
+    }
+
+    /// Charges `n` bytes to this connection's requests; released when the `Charge` drops.
+    pub fn charge(&self, n: usize) -> Result<Charge, String> {
+        self.budget.take(n, self.requests.load(Ordering::Relaxed))?;
+        self.requests.fetch_add(n, Ordering::Relaxed);
+        Ok(Charge {
+            share: self.clone(),
+            n,
+        })
+    }
+}
+
+/// Bytes a request holds against the budget, given back when it drops (after its reply is written,
+/// or when the request is refused or cancelled).
+pub struct Charge {
+    share: Share,
+    n: usize,
+}
+
+impl Charge {
+    /// Changes the charge to `n` bytes (more: only if the budget allows).
+    pub fn resize(&mut self, n: usize) -> Result<(), String> {
+        if n > self.n {
+            let more = self.share.charge(n - self.n)?;
+            self.n += more.n;
+            std::mem::forget(more);
+        } else {
+            let less = self.n - n;
+            self.share.requests.fetch_sub(less, Ordering::Relaxed);
+            self.share.budget.give(less);
+            self.n = n;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Charge {
+    fn drop(&mut self) {
+        self.share.requests.fetch_sub(self.n, Ordering::Relaxed);
+        self.share.budget.give(self.n);
     }
 }
 
@@ -75,11 +215,12 @@ impl AsyncRead for Budgeted {
         if n > 0 {
             let s = &self.share;
             s.mine.fetch_add(n, Ordering::Relaxed);
+            let pending = s.budget.pending.fetch_add(n, Ordering::Relaxed) + n;
             let total = s.budget.held.fetch_add(n, Ordering::Relaxed) + n;
-            if total > s.budget.limit {
+            if pending > s.budget.pending_limit || total > s.budget.limit + s.budget.reserve() {
                 return Poll::Ready(Err(io::Error::other(format!(
-                    "server busy: partially received frames hold {total} bytes, over the budget of {} (--max-pending-bytes)",
-                    s.budget.limit
+                    "server busy: partially received frames hold {pending} bytes (budget {}, --max-pending-bytes) and the server {total} (budget {}, --max-memory-bytes)",
+                    s.budget.pending_limit, s.budget.limit
                 ))));
             }
         }
@@ -181,10 +322,7 @@ pub async fn serve(
             }
             continue;
         };
-        let share = Share {
-            budget: limits.budget.clone(),
-            mine: Arc::new(AtomicUsize::new(0)),
-        };
+        let share = Share::new(limits.budget.clone());
         let conn = Conn {
             share: share.clone(),
             slot: Arc::new(slot),

@@ -270,6 +270,127 @@ pub fn parse(bytes: &[u8], max_obs: usize, default: Floats) -> Parsed {
     }
 }
 
+/// Most nesting a request may have (a request is a map of flat fields: 2 levels are used).
+const MAX_DEPTH: usize = 16;
+
+/// The bytes decoding `bytes` into a value tree will allocate (each value's node, strings and bytes,
+/// with a quarter more for the request built from it), counted by walking the msgpack markers
+/// without allocating anything: what the server charges to its memory budget before decoding. Fails
+/// on a truncated frame, a length that claims more than the frame holds, or too deep nesting.
+pub fn decoded_size(bytes: &[u8]) -> Result<usize, String> {
+    struct Walk<'a> {
+        b: &'a [u8],
+        at: usize,
+        nodes: usize,
+        payload: usize,
+    }
+    impl Walk<'_> {
+        fn take(&mut self, n: usize) -> Result<&[u8], String> {
+            let end = self.at.checked_add(n).filter(|&e| e <= self.b.len()).ok_or_else(|| {
+                format!(
+                    "malformed msgpack: a length at byte {} claims {n} bytes, past the end of the {}-byte frame",
+                    self.at,
+                    self.b.len()
+                )
+            })?;
+            let s = &self.b[self.at..end];
+            self.at = end;
+            Ok(s)
+        }
+        fn uint(&mut self, n: usize) -> Result<usize, String> {
+            let s = self.take(n)?;
+            Ok(s.iter().fold(0usize, |a, &x| {
+                a.saturating_mul(256).saturating_add(x as usize)
+            }))
+        }
+        fn bytes(&mut self, n: usize) -> Result<(), String> {
+            self.take(n)?;
+            self.payload = self.payload.saturating_add(n);
+            Ok(())
+        }
+        fn items(&mut self, n: usize, depth: usize) -> Result<(), String> {
+            // Every item takes at least one byte: a count past what is left is a lie.
+            if n > self.b.len() - self.at {
+                return Err(format!(
+                    "malformed msgpack: a container at byte {} claims {n} items, more than the {} bytes left",
+                    self.at,
+                    self.b.len() - self.at
+                ));
+            }
+            for _ in 0..n {
+                self.value(depth + 1)?;
+            }
+            Ok(())
+        }
+        fn value(&mut self, depth: usize) -> Result<(), String> {
+            if depth > MAX_DEPTH {
+                return Err(format!(
+                    "malformed request: nested deeper than {MAX_DEPTH} levels"
+                ));
+            }
+            self.nodes += 1;
+            let m = self.take(1)?[0];
+            match m {
+                0x00..=0x7f | 0xe0..=0xff | 0xc0 | 0xc2 | 0xc3 => Ok(()),
+                0x80..=0x8f => self.items(2 * (m & 0x0f) as usize, depth),
+                0x90..=0x9f => self.items((m & 0x0f) as usize, depth),
+                0xa0..=0xbf => self.bytes((m & 0x1f) as usize),
+                0xc4 | 0xd9 => {
+                    let n = self.uint(1)?;
+                    self.bytes(n)
+                }
+                0xc5 | 0xda => {
+                    let n = self.uint(2)?;
+                    self.bytes(n)
+                }
+                0xc6 | 0xdb => {
+                    let n = self.uint(4)?;
+                    self.bytes(n)
+                }
+                0xc7 | 0xc8 | 0xc9 => {
+                    let n = self.uint(1 << (m - 0xc7))?;
+                    self.bytes(n.saturating_add(1))
+                }
+                0xca | 0xcb => self.take(4 << (m - 0xca)).map(drop),
+                0xcc..=0xcf => self.take(1 << (m - 0xcc)).map(drop),
+                0xd0..=0xd3 => self.take(1 << (m - 0xd0)).map(drop),
+                0xd4..=0xd8 => self.bytes((1usize << (m - 0xd4)) + 1),
+                0xdc | 0xdd => {
+                    let n = self.uint(2 << (m - 0xdc))?;
+                    self.items(n, depth)
+                }
+                0xde | 0xdf => {
+                    let n = self.uint(2 << (m - 0xde))?;
+                    self.items(n.saturating_mul(2), depth)
+                }
+                0xc1 => Err(format!(
+                    "malformed msgpack: reserved byte 0xc1 at byte {}",
+                    self.at - 1
+                )),
+            }
+        }
+    }
+    let mut w = Walk {
+        b: bytes,
+        at: 0,
+        nodes: 0,
+        payload: 0,
+    };
+    w.value(0)?;
+    let tree = w
+        .nodes
+        .saturating_mul(std::mem::size_of::<Value>())
+        .saturating_add(w.payload);
+    Ok(tree.saturating_add(tree / 4))
+}
+
+/// The encoded size of a value (for the bound on echoed ids).
+pub fn encoded_len(v: &Value) -> usize {
+    let mut out = Vec::new();
+    let _ = rmpv::encode::write_value(&mut out, v);
+    out.len()
+}
+
 /// A float array in the reply form asked for.
 pub fn f32s(v: &[f32], form: Floats) -> Value {
     match form {
@@ -383,6 +504,32 @@ mod tests {
     use super::*;
     use nina_runtime::{FlowConfig, PolicyKind, Rules};
     use rand::{RngExt, SeedableRng};
+
+    /// The pre-decoding size count agrees with what decoding holds, and refuses lengths that lie.
+    #[test]
+    fn decoded_size_counts_without_decoding() {
+        for f in sample_frames() {
+            let n = decoded_size(&f).unwrap();
+            assert!(n >= f.len(), "{n} < {}", f.len());
+        }
+        // 10000 fixints: 1 byte each on the wire, one value node each in the tree.
+        let arr = encode(vec![(
+            "obs",
+            Value::Array((0..10000).map(|_| Value::from(1)).collect()),
+        )]);
+        let n = decoded_size(&arr).unwrap();
+        assert!(n >= 10000 * std::mem::size_of::<Value>(), "{n}");
+        // An array32 header claiming 4 billion items in a 10-byte frame.
+        let lie = [0x81, 0xa1, b'h', 0xdd, 0xff, 0xff, 0xff, 0xff, 0x01, 0x02];
+        assert!(decoded_size(&lie)
+            .unwrap_err()
+            .contains("claims 4294967295 items"));
+        let bin = [0x81, 0xa1, b'h', 0xc6, 0x7f, 0xff, 0xff, 0xff];
+        assert!(decoded_size(&bin).unwrap_err().contains("past the end"));
+        let mut deep = vec![0x91u8; 40];
+        deep.push(0xc0);
+        assert!(decoded_size(&deep).unwrap_err().contains("nested deeper"));
+    }
 
     /// A fixed-seed fuzzing pass over the parser and the policy layer's checks behind it (the
     /// coverage-guided one is fuzz/fuzz_targets/request.rs): mutated frames never panic.

@@ -1,13 +1,24 @@
-//! The model thread: one policy, fed by a queue of requests the connections have already prepared
-//! (validated, encoded, noise drawn: `Rules::prepare`). Requests that arrive together, from any
-//! clients, run as one batch through `Policy::execute_batch`; each gets its own finished result.
+//! The model thread: one policy, fed by a fair queue of requests the connections have already
+//! prepared (validated, encoded, noise drawn: `Rules::prepare`). Requests that arrive together, from
+//! any clients, run as one batch through `Policy::execute_batch`; each gets its own finished result.
+//!
+//! Isolation between clients:
+//! - **Turns.** The queue keeps one line per connection and a batch takes one request from each line
+//!   in turn, so a client with many requests in flight cannot starve one with few.
+//! - **Batches that fit the watchdog.** Each job carries its predicted cost (rows plus observations,
+//!   times a per-row time measured at start-up and kept up to date from every call: `Cost`). A batch
+//!   grows only while its predicted time stays within a quarter of `--max-compute-ms`; a job that
+//!   alone is predicted past the limit never gets here (the connection refuses it, naming the cost).
+//! - **Cancelled work.** A job whose connection has gone (its reply channel is closed) is dropped
+//!   when its turn comes, without computing it.
 
 use nina_runtime::policy::{Output, Prepared};
 use nina_runtime::Policy;
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::oneshot;
 
 /// What the model thread is doing, for `/health` and the watchdog.
 pub struct State {
@@ -15,6 +26,8 @@ pub struct State {
     busy_since: Mutex<Option<Instant>>,
     last_success: Mutex<Option<Instant>>,
     pub calls: AtomicU64,
+    /// Jobs dropped unrun because their connection had gone.
+    pub cancelled: AtomicU64,
     alive: AtomicBool,
 }
 
@@ -25,6 +38,7 @@ impl State {
             busy_since: Mutex::new(None),
             last_success: Mutex::new(None),
             calls: AtomicU64::new(0),
+            cancelled: AtomicU64::new(0),
             alive: AtomicBool::new(true),
         })
     }
@@ -62,18 +76,66 @@ impl State {
     }
 }
 
-/// Marks the model thread gone however it ends (a panic included).
-struct Alive(Arc<State>);
+/// Marks the model thread gone however it ends (a panic included), and fails what is queued.
+struct Alive(Arc<State>, Arc<Queue>);
 
 impl Drop for Alive {
     fn drop(&mut self) {
         self.0.alive.store(false, Ordering::Relaxed);
         self.0.set_busy(false);
+        self.1.close();
+    }
+}
+
+/// The predicted time of a call: `units` (rows plus observations) times a per-unit time, in
+/// microseconds as f64 bits so connections read it without a lock.
+pub struct Cost {
+    per_unit_us: AtomicU64,
+    /// Given by `--row-cost-us`: never updated from measurements.
+    fixed: bool,
+}
+
+impl Cost {
+    pub fn new(per_unit_us: f64, fixed: bool) -> Arc<Self> {
+        Arc::new(Cost {
+            per_unit_us: AtomicU64::new(per_unit_us.to_bits()),
+            fixed,
+        })
+    }
+
+    pub fn per_unit_us(&self) -> f64 {
+        f64::from_bits(self.per_unit_us.load(Ordering::Relaxed))
+    }
+
+    /// The units of a request of `n_obs` observations and `rows` chunks.
+    pub fn units(n_obs: usize, rows: usize) -> u64 {
+        (rows as u64).saturating_add(n_obs as u64)
+    }
+
+    /// Predicted milliseconds for `units`.
+    pub fn predict_ms(&self, units: u64) -> f64 {
+        units as f64 * self.per_unit_us() / 1e3
+    }
+
+    /// Folds in a measured call: `ms` for `units`. Small calls say more about fixed overheads than
+    /// per-row time, so only calls of 32 units or more count; the estimate moves a fifth of the way
+    /// down and half of the way up (a slower machine must be noticed fast).
+    fn observe(&self, units: u64, ms: f64) {
+        if self.fixed || units < 32 || !ms.is_finite() {
+            return;
+        }
+        let seen = ms * 1e3 / units as f64;
+        let old = self.per_unit_us();
+        let w = if seen > old { 0.5 } else { 0.2 };
+        let new = old + w * (seen - old);
+        self.per_unit_us.store(new.to_bits(), Ordering::Relaxed);
     }
 }
 
 pub struct Job {
     pub prepared: Prepared<'static>,
+    /// Rows plus observations (`Cost::units`).
+    pub units: u64,
     pub enqueued: Instant,
     pub reply: oneshot::Sender<Result<Done, String>>,
 }
@@ -90,23 +152,166 @@ pub struct Options {
     pub max_batch: usize,
     /// Extra time to wait for more jobs after the first (0: take what is already queued).
     pub window: Duration,
+    /// A batch grows only while its predicted time stays within this.
+    pub batch_budget: Duration,
 }
 
-/// Runs until every sender is dropped.
-pub fn run(mut policy: Policy, mut rx: mpsc::Receiver<Job>, opt: Options, state: Arc<State>) {
-    let _alive = Alive(state.clone());
-    while let Some(first) = rx.blocking_recv() {
-        let mut jobs = vec![first];
-        let deadline = Instant::now() + opt.window;
-        while jobs.len() < opt.max_batch {
-            match rx.try_recv() {
-                Ok(j) => jobs.push(j),
-                Err(_) if Instant::now() < deadline => {
-                    std::thread::sleep(Duration::from_micros(50))
-                }
-                Err(_) => break,
-            }
+/// One line of jobs per connection, served in turn.
+pub struct Queue {
+    inner: Mutex<Lines>,
+    ready: Condvar,
+}
+
+#[derive(Default)]
+struct Lines {
+    lines: VecDeque<(u64, VecDeque<Job>)>,
+    jobs: usize,
+    closed: bool,
+}
+
+impl Queue {
+    pub fn new() -> Arc<Self> {
+        Arc::new(Queue {
+            inner: Mutex::new(Lines::default()),
+            ready: Condvar::new(),
+        })
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Lines> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Queues a job of connection `conn`; gives it back when the model thread has stopped.
+    pub fn push(&self, conn: u64, job: Job) -> Result<(), Job> {
+        let mut q = self.lock();
+        if q.closed {
+            return Err(job);
         }
+        match q.lines.iter_mut().find(|(c, _)| *c == conn) {
+            Some((_, line)) => line.push_back(job),
+            None => q.lines.push_back((conn, VecDeque::from([job]))),
+        }
+        q.jobs += 1;
+        drop(q);
+        self.ready.notify_one();
+        Ok(())
+    }
+
+    /// Jobs queued now.
+    pub fn len(&self) -> usize {
+        self.lock().jobs
+    }
+
+    pub fn close(&self) {
+        let mut q = self.lock();
+        q.closed = true;
+        q.lines.clear();
+        q.jobs = 0;
+        drop(q);
+        self.ready.notify_all();
+    }
+
+    /// The next batch: waits for a first job, then takes one job from each connection in turn while
+    /// the batch is predicted to fit `opt.batch_budget` (the first job always fits), skipping
+    /// cancelled ones. None once closed.
+    fn next_batch(&self, opt: &Options, cost: &Cost, state: &State) -> Option<Vec<Job>> {
+        let mut q = self.lock();
+        while q.jobs == 0 {
+            if q.closed {
+                return None;
+            }
+            q = self.ready.wait(q).unwrap_or_else(|p| p.into_inner());
+        }
+        let budget_ms = opt.batch_budget.as_secs_f64() * 1e3;
+        let deadline = Instant::now() + opt.window;
+        let mut batch: Vec<Job> = Vec::new();
+        let mut units = 0u64;
+        loop {
+            let full = take_turns(
+                &mut q,
+                &mut batch,
+                &mut units,
+                opt.max_batch,
+                budget_ms,
+                cost,
+                state,
+            );
+            let now = Instant::now();
+            if full || now >= deadline || q.closed {
+                break;
+            }
+            q = self
+                .ready
+                .wait_timeout(q, deadline - now)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+        drop(q);
+        Some(batch)
+    }
+}
+
+/// Takes jobs into `batch`, one per connection in turn; true when the batch can take no more.
+fn take_turns(
+    q: &mut Lines,
+    batch: &mut Vec<Job>,
+    units: &mut u64,
+    max_batch: usize,
+    budget_ms: f64,
+    cost: &Cost,
+    state: &State,
+) -> bool {
+    while batch.len() < max_batch {
+        let Some((conn, mut line)) = q.lines.pop_front() else {
+            return false;
+        };
+        while line.front().is_some_and(|j| j.reply.is_closed()) {
+            line.pop_front();
+            q.jobs -= 1;
+            state.cancelled.fetch_add(1, Ordering::Relaxed);
+        }
+        let Some(job) = line.front() else { continue };
+        let next = units.saturating_add(job.units);
+        if !batch.is_empty() && cost.predict_ms(next) > budget_ms {
+            // Its turn stays first for the next batch.
+            q.lines.push_front((conn, line));
+            return true;
+        }
+        *units = next;
+        batch.push(line.pop_front().expect("a front job"));
+        q.jobs -= 1;
+        if !line.is_empty() {
+            q.lines.push_back((conn, line));
+        }
+    }
+    true
+}
+
+/// Runs until the queue is closed.
+pub fn run(
+    mut policy: Policy,
+    queue: Arc<Queue>,
+    opt: Options,
+    state: Arc<State>,
+    cost: Arc<Cost>,
+) {
+    let _alive = Alive(state.clone(), queue.clone());
+    while let Some(jobs) = queue.next_batch(&opt, &cost, &state) {
+        // Jobs whose connection went while the batch was formed.
+        let jobs: Vec<Job> = jobs
+            .into_iter()
+            .filter(|j| {
+                let gone = j.reply.is_closed();
+                if gone {
+                    state.cancelled.fetch_add(1, Ordering::Relaxed);
+                }
+                !gone
+            })
+            .collect();
+        if jobs.is_empty() {
+            continue;
+        }
+        let units: u64 = jobs.iter().map(|j| j.units).sum();
         let started = Instant::now();
         let (prepared, replies): (Vec<_>, Vec<_>) = jobs
             .into_iter()
@@ -115,11 +320,13 @@ pub fn run(mut policy: Policy, mut rx: mpsc::Receiver<Job>, opt: Options, state:
         state.set_busy(true);
         let results = policy.execute_batch(&prepared);
         state.set_busy(false);
+        drop(prepared);
         state.calls.fetch_add(1, Ordering::Relaxed);
         if results.iter().any(|(r, _)| r.is_ok()) {
             state.succeeded();
         }
         let compute_ms = started.elapsed().as_secs_f64() * 1e3;
+        cost.observe(units, compute_ms);
         for ((result, batched_with), (reply, enqueued)) in results.into_iter().zip(replies) {
             let done = result
                 .map(|out| Done {
@@ -133,4 +340,29 @@ pub fn run(mut policy: Policy, mut rx: mpsc::Receiver<Job>, opt: Options, state:
             let _ = reply.send(done);
         }
     }
+}
+
+/// Measures the per-unit time of this policy on this machine: a few calls of `rows` chunks for one
+/// observation of zeros (the first one warms up), the fastest kept.
+pub fn measure(policy: &mut Policy, rows: usize) -> Option<f64> {
+    use nina_runtime::policy::{Noise, Request};
+    let rules = policy.rules().clone();
+    let req = || -> Request<'static> {
+        let h = vec![0.0f32; rules.shape.vlm_dim];
+        let r = Request::sample(h, 1, rows).with_noise(Noise::Seed(0));
+        match &rules.encoder {
+            Some(e) => r.with_obs(nina_runtime::policy::Observation::State {
+                states: vec![0.0f32; e.config.state_dim].into(),
+                tasks: vec![0usize].into(),
+            }),
+            None => r,
+        }
+    };
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let t = Instant::now();
+        policy.run(req()).ok()?;
+        best = best.min(t.elapsed().as_secs_f64() * 1e6);
+    }
+    Some(best / Cost::units(1, rows) as f64)
 }

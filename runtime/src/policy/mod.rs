@@ -27,7 +27,7 @@ pub use rules::{Direction, Output, PolicyKind, Prepared, Raw, Returns, Rules};
 
 use crate::config::FlowConfig;
 use crate::encoder::ObsEncoder;
-use crate::error::{NinaError, Result};
+use crate::error::Result;
 use crate::exec::{BackendInfo, ExecStats, Executor};
 use crate::model::NinaModel;
 use rand::SeedableRng;
@@ -234,8 +234,9 @@ impl Policy {
 
     /// Runs several prepared requests (from any clients) with as few executor calls as possible:
     /// requests with the same direction and samples per observation become one call with their
-    /// observations stacked. Each gets its own result (or the error of its group's call) in order,
-    /// with the number of requests its executor call served.
+    /// observations stacked. Each gets its own result in order, with the number of requests its
+    /// executor call served; when a merged call fails, its requests run again one by one, so each
+    /// gets the error of its own call only.
     pub fn execute_batch(&mut self, prepared: &[Prepared<'_>]) -> Vec<(Result<Output>, usize)> {
         let mut results: Vec<Option<(Result<Output>, usize)>> =
             (0..prepared.len()).map(|_| None).collect();
@@ -278,11 +279,11 @@ impl Policy {
                         results[i] = Some((self.finish(&prepared[i], part), count));
                     }
                 }
-                Err(e) => {
-                    let msg = e.to_string();
+                // A merged call that failed is run again one request at a time, so a request fails
+                // only for what it asked, never because another client's work was merged with it.
+                Err(_) => {
                     for &i in &group {
-                        let e = NinaError::backend(self.exec.info().path.as_str(), msg.clone());
-                        results[i] = Some((Err(e), count));
+                        results[i] = Some((self.execute(&prepared[i]), 1));
                     }
                 }
             }
