@@ -287,7 +287,7 @@ async fn submit(
     job: worker::Job,
     mut rx: oneshot::Receiver<Result<worker::Done, String>>,
 ) -> Result<worker::Done, String> {
-    if s.queue.push(conn, job).is_err() {
+    if !s.queue.push(conn, job) {
         return Err("the model thread has stopped".to_string());
     }
     let mut tick = tokio::time::interval(Duration::from_millis(20));

@@ -347,7 +347,7 @@ pub fn decoded_size(bytes: &[u8]) -> Result<usize, String> {
                     let n = self.uint(4)?;
                     self.bytes(n)
                 }
-                0xc7 | 0xc8 | 0xc9 => {
+                0xc7..=0xc9 => {
                     let n = self.uint(1 << (m - 0xc7))?;
                     self.bytes(n.saturating_add(1))
                 }

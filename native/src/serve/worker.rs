@@ -181,11 +181,11 @@ impl Queue {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Queues a job of connection `conn`; gives it back when the model thread has stopped.
-    pub fn push(&self, conn: u64, job: Job) -> Result<(), Job> {
+    /// Queues a job of connection `conn`; false when the model thread has stopped.
+    pub fn push(&self, conn: u64, job: Job) -> bool {
         let mut q = self.lock();
         if q.closed {
-            return Err(job);
+            return false;
         }
         match q.lines.iter_mut().find(|(c, _)| *c == conn) {
             Some((_, line)) => line.push_back(job),
@@ -194,7 +194,7 @@ impl Queue {
         q.jobs += 1;
         drop(q);
         self.ready.notify_one();
-        Ok(())
+        true
     }
 
     /// Jobs queued now.
