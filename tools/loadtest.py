@@ -18,7 +18,14 @@ Scenarios beside the load (each also checks that `/health` answers and the serve
 - `--idle-sockets N`: N TCP sockets that never speak (the handshake timeout and connection limit
   must turn them away while /health answers);
 - `--half-frames N`: N connections each holding a half-sent maximum-size frame (the partial-frame
-  budget must close them, RSS must stay bounded).
+  budget must close them, RSS must stay bounded);
+- `--hostile`: a hostile neighbour beside 8 well-behaved clients: two connections pipelining
+  requests at the size limits (reading their replies), one sending a message in 256 KiB continuation
+  fragments with a ping between each and never finishing it, one sending 8 large requests and
+  dropping the connection with them in flight, over and over. The well-behaved clients' replies are
+  checked bit for bit; the scenario fails on any error, lost or crossed reply, on a p99 past
+  2 x their p99 alone plus the longest call the server made meanwhile, and on server RSS past its
+  RSS before plus its memory budget (from /health).
 
 Needs msgpack and websockets (the MetaWorld smoke test's packages); no numpy.
 """
@@ -212,6 +219,96 @@ async def protocol_rtt(url, meta, samples, reps=50):
     return out
 
 
+def max_request(meta, i):
+    """An infer request at the size limits: as many chunks as --max-result-bytes allows."""
+    cfg, lim = meta["config"], meta["limits"]
+    flat = int(cfg["act_window_size"]) * int(cfg["action_dim"])
+    rows = min(int(lim["max_rows"]), int(lim["max_result_bytes"]) // (4 * (flat + 1)))
+    per = min(int(lim["max_samples"]), rows)
+    batch = max(1, rows // per)
+    key, vals, task = observation(meta, 7777, i)
+    m = {"type": "infer", "id": i, key: f32_bytes(vals * batch), "batch": batch, "num_samples": per}
+    if task is not None:
+        m["task"] = [task] * batch
+    return msgpack.packb(m, use_bin_type=True), batch * per
+
+
+async def hostile(url, meta, stop, stats):
+    """The hostile neighbour: pipelining at the size limits, fragments around pings, dropped work."""
+    host, port = url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)
+
+    async def pipeliner(k):
+        while not stop.is_set():
+            try:
+                async with ws_connect(url, max_size=256 << 20, compression=None, ping_interval=None) as ws:
+                    while not stop.is_set():
+                        for i in range(8):
+                            await ws.send(max_request(meta, k * 1000 + i)[0])
+                        for _ in range(8):
+                            rep = msgpack.unpackb(await asyncio.wait_for(ws.recv(), 120), raw=False)
+                            if rep.get("type") == "error":
+                                stats["refused"] = stats.get("refused", 0) + 1
+                                stats.setdefault("refusals", set()).add(rep["error"][:60])
+                            else:
+                                stats["served"] = stats.get("served", 0) + 1
+                                stats["max_compute_ms"] = max(stats.get("max_compute_ms", 0),
+                                                              rep["timing_ms"]["compute"])
+            except Exception as e:  # noqa: BLE001 - the neighbour keeps trying
+                stats.setdefault("pipeliner_errors", set()).add(type(e).__name__)
+                await asyncio.sleep(0.1)
+
+    async def fragmenter():
+        part = b"\x5a" * (256 << 10)
+        ping = bytes([0x89, 0x80, 0, 0, 0, 0])
+        while not stop.is_set():
+            try:
+                r, w = await asyncio.open_connection(host, int(port))
+                w.write(f"GET /ws HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                        f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n".encode())
+                await r.read(1024)
+                for i in range(24):
+                    if stop.is_set():
+                        break
+                    w.write(bytes([0x02 if i == 0 else 0x00, 0xFF]) + struct.pack(">Q", len(part))
+                            + b"\0\0\0\0" + part + ping)
+                    await asyncio.wait_for(w.drain(), 5)
+                    stats["fragments"] = stats.get("fragments", 0) + 1
+                await asyncio.sleep(0.5)
+                w.close()
+            except Exception:  # noqa: BLE001 - closed by the budget (1013), as it should be
+                stats["fragmenter_closed"] = stats.get("fragmenter_closed", 0) + 1
+                await asyncio.sleep(0.1)
+
+    async def dropper():
+        while not stop.is_set():
+            try:
+                async with ws_connect(url, max_size=256 << 20, compression=None, ping_interval=None) as ws:
+                    for i in range(8):
+                        await ws.send(max_request(meta, 5000 + i)[0])
+                    ws.transport.abort()
+                    stats["dropped"] = stats.get("dropped", 0) + 8
+            except Exception:  # noqa: BLE001 - the abort itself ends the context noisily
+                pass
+            await asyncio.sleep(0.3)
+
+    await asyncio.gather(pipeliner(1), pipeliner(2), fragmenter(), dropper())
+
+
+async def neighbour_run(url, meta, n_req, timeout):
+    stop = asyncio.Event()
+    stats = {}
+    task = asyncio.ensure_future(hostile(url, meta, stop, stats))
+    await asyncio.sleep(1.0)  # the neighbour first
+    r = await load(url, meta, 8, n_req, 1, timeout)
+    stop.set()
+    try:
+        await asyncio.wait_for(task, 30)
+    except asyncio.TimeoutError:
+        task.cancel()
+    stats = {k: sorted(v) if isinstance(v, set) else v for k, v in stats.items()}
+    return r, stats
+
+
 def raise_nofile(n):
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     want = min(hard, max(soft, n + 256))
@@ -269,6 +366,7 @@ def main():
     ap.add_argument("--storm", type=int, default=0)
     ap.add_argument("--idle-sockets", type=int, default=0)
     ap.add_argument("--half-frames", type=int, default=0)
+    ap.add_argument("--hostile", action="store_true", help="the hostile-neighbour scenario (see above)")
     ap.add_argument("--rss-bound-mb", type=float, default=0, help="fail if server RSS ever exceeds this")
     ap.add_argument("--settle", type=float, default=11.0,
                     help="seconds to wait for the server's handshake timeout (default 10 s) to drop idle sockets")
@@ -379,6 +477,8 @@ def scenarios(args, url, meta, proc):
         check("idle sockets (after the handshake timeout)", {"held": len(socks), "waited_s": args.settle})
         for s in socks:
             s.close()
+    if args.hostile:
+        out.append(neighbour(args, url, meta, proc))
     if args.half_frames:
         frame = 8 << 20
         socks = hold_sockets(url, args.half_frames, half_frame_bytes=frame)
@@ -387,6 +487,56 @@ def scenarios(args, url, meta, proc):
         for s in socks:
             s.close()
     return out
+
+
+def neighbour(args, url, meta, proc):
+    """8 well-behaved clients alone, then beside the hostile neighbour; RSS sampled throughout."""
+    n_req = max(20, args.requests)
+    alone = asyncio.run(load(url, meta, 8, n_req, 1, args.timeout))
+    code, h, _ = health(url)
+    budget_mb = (h["memory"]["budget_bytes"] + h["memory"]["reserve_bytes"]) / 2**20 if code == 200 else 0
+    rss0 = rss_kb(proc.pid) / 1024 if proc else None
+    peak = [rss0 or 0]
+    done = threading.Event()
+
+    def sample():
+        while not done.is_set():
+            if proc:
+                peak[0] = max(peak[0], (rss_kb(proc.pid) or 0) / 1024)
+            time.sleep(0.05)
+
+    t = threading.Thread(target=sample)
+    t.start()
+    near, stats = asyncio.run(neighbour_run(url, meta, n_req, args.timeout))
+    done.set()
+    t.join()
+    code, h, ms = health(url)
+    longest = stats.get("max_compute_ms", 0.0)
+    bound = 2 * alone["latency_ms"]["p99"] + longest
+    rec = {"scenario": "hostile neighbour", "alone": {k: alone[k] for k in ("latency_ms", "errors", "lost", "crossed", "throughput_per_s")},
+           "with_neighbour": {k: near[k] for k in ("latency_ms", "errors", "lost", "crossed", "throughput_per_s")},
+           "neighbour": stats, "p99_bound_ms": round(bound, 3), "longest_call_ms": round(longest, 3),
+           "server_rss_mb": {"before": rss0 and round(rss0, 1), "peak": round(peak[0], 1),
+                             "bound": rss0 and round(rss0 + budget_mb, 1)},
+           "health_after": code, "memory_after": h.get("memory") if isinstance(h, dict) else h,
+           "cancelled": h.get("model_thread", {}).get("cancelled") if isinstance(h, dict) else None}
+    problems = []
+    if near["errors"] or near["lost"] or near["crossed"]:
+        problems.append(f"well-behaved clients: errors {near['errors']}, lost {near['lost']}, crossed {near['crossed']}")
+    if near["latency_ms"]["p99"] > bound:
+        problems.append(f"p99 {near['latency_ms']['p99']} ms past the bound {bound:.1f} ms")
+    if proc and rss0 and peak[0] > rss0 + budget_mb:
+        problems.append(f"RSS peak {peak[0]:.0f} MB past {rss0:.0f} MB + the budget {budget_mb:.0f} MB")
+    if code != 200:
+        problems.append(f"/health answered {code} after")
+    if problems:
+        rec["failure"] = "hostile neighbour: " + "; ".join(problems)
+    a, w = alone["latency_ms"], near["latency_ms"]
+    print(f"  hostile neighbour: 8 clients x {n_req} alone p50 {a['p50']} p99 {a['p99']} ms, errors {alone['errors']}; "
+          f"with the neighbour p50 {w['p50']} p99 {w['p99']} ms (bound {bound:.1f}), errors {near['errors']}, lost "
+          f"{near['lost']}, crossed {near['crossed']}; RSS {rec['server_rss_mb']}; neighbour {stats}; /health {code}",
+          flush=True)
+    return rec
 
 
 if __name__ == "__main__":

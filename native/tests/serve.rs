@@ -1130,7 +1130,16 @@ async fn work_predicted_past_the_compute_limit_is_refused_up_front() {
 /// every seeded reply right, and what the neighbour held is given back when it leaves.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_neighbour_at_the_size_limits_cannot_fail_another_client() {
-    let srv = start(&["--max-memory-bytes", "33554432", "--max-in-flight", "8"]);
+    // The cost per chunk is pinned so that the requests are judged by memory alone on a loaded
+    // machine too.
+    let srv = start(&[
+        "--max-memory-bytes",
+        "33554432",
+        "--max-in-flight",
+        "8",
+        "--row-cost-us",
+        "1",
+    ]);
     let mut bad = connect(&srv.url).await;
     let big = |i: u64| {
         frame(vec![
