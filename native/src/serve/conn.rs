@@ -14,7 +14,7 @@
 //!   dropped unrun (the model thread skips jobs whose reply channel is closed).
 
 use super::protocol::{self, Floats, Frame, Parsed};
-use super::{net, worker, Shared};
+use super::{net, openpi, worker, Shared};
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use futures_util::stream::FuturesOrdered;
 use futures_util::{SinkExt, StreamExt};
@@ -29,8 +29,46 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
-/// A reply's bytes and the budget it holds until they are written.
-type Reply = Pin<Box<dyn Future<Output = (Vec<u8>, Option<net::Charge>)> + Send>>;
+/// Which protocol a connection speaks: nina's own (`/ws`) or openpi's (`/`, openpi.rs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Dialect {
+    Native,
+    Openpi,
+}
+
+/// A reply: a binary frame, or (openpi's errors) a text frame.
+pub enum Out {
+    Bin(Vec<u8>),
+    Text(String),
+}
+
+impl Out {
+    fn message(self) -> Message {
+        match self {
+            Out::Bin(b) => Message::Binary(b.into()),
+            Out::Text(t) => Message::Text(t.into()),
+        }
+    }
+}
+
+/// A reply and the budget it holds until it is written.
+type Reply = Pin<Box<dyn Future<Output = (Out, Option<net::Charge>)> + Send>>;
+
+/// How the reply to a request is written.
+#[derive(Clone, Copy)]
+enum Form {
+    Native(Floats),
+    Openpi(openpi::Shape),
+}
+
+impl Form {
+    fn error(self, id: Value, msg: &str) -> Out {
+        match self {
+            Form::Native(_) => Out::Bin(protocol::error(id, msg)),
+            Form::Openpi(_) => Out::Text(msg.to_string()),
+        }
+    }
+}
 
 /// Connection ids for the model thread's turns.
 static NEXT_CONN: AtomicU64 = AtomicU64::new(1);
@@ -38,9 +76,16 @@ static NEXT_CONN: AtomicU64 = AtomicU64::new(1);
 /// Frames larger than this are decoded on a blocking thread, so the async threads keep answering.
 const LARGE_FRAME: usize = 64 << 10;
 
-pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
+pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn, dialect: Dialect) {
     let id = NEXT_CONN.fetch_add(1, Ordering::Relaxed);
     let (mut tx, mut rx) = socket.split();
+    if dialect == Dialect::Openpi {
+        // openpi's client reads the server's metadata before anything else.
+        let meta = Message::Binary(super::openpi_metadata(&s).into());
+        if !matches!(tokio::time::timeout(SEND_TIMEOUT, tx.send(meta)).await, Ok(Ok(()))) {
+            return;
+        }
+    }
     // The connection's own noise stream; `reset` restarts it.
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut inflight: FuturesOrdered<Reply> = FuturesOrdered::new();
@@ -58,7 +103,7 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
                 s.served.fetch_add(1, Ordering::Relaxed);
                 // A peer that stops reading is dropped once its replies cannot go out; until then it
                 // is not read from (slowed), and what its replies hold stays charged to it.
-                let sent = tokio::time::timeout(SEND_TIMEOUT, tx.send(Message::Binary(reply.into()))).await;
+                let sent = tokio::time::timeout(SEND_TIMEOUT, tx.send(reply.message())).await;
                 drop(charge);
                 if !matches!(sent, Ok(Ok(()))) {
                     return;
@@ -85,7 +130,7 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
                             let r = rng.clone();
                             let done = tokio::task::spawn_blocking(move || {
                                 let mut r = r;
-                                let reply = accept(&s2, &share, id, &b, &mut r, t0);
+                                let reply = accept(&s2, &share, id, dialect, &b, &mut r, t0);
                                 (reply, r)
                             })
                             .await;
@@ -94,19 +139,20 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn) {
                                     rng = r;
                                     reply
                                 }
-                                Err(_) => ready(protocol::error(Value::Nil, "preparing the request failed")),
+                                Err(_) => ready(Out::Bin(protocol::error(Value::Nil, "preparing the request failed"))),
                             }
                         } else {
-                            accept(&s, &conn.share, id, &b, &mut rng, t0)
+                            accept(&s, &conn.share, id, dialect, &b, &mut rng, t0)
                         };
                         inflight.push_back(reply);
                     }
                     Ok(Message::Text(_)) => {
                         conn.share.release();
-                        inflight.push_back(ready(protocol::error(
-                            Value::Nil,
-                            "text frames are not accepted: send msgpack in binary frames",
-                        )))
+                        let why = "text frames are not accepted: send msgpack in binary frames";
+                        inflight.push_back(ready(match dialect {
+                            Dialect::Native => Out::Bin(protocol::error(Value::Nil, why)),
+                            Dialect::Openpi => Out::Text(why.to_string()),
+                        }))
                     }
                     Ok(Message::Ping(p)) | Ok(Message::Pong(p)) => conn.share.release_control(p.len()),
                     Ok(Message::Close(_)) => return,
@@ -135,8 +181,8 @@ pub const MAX_ID_BYTES: usize = 256;
 /// thread so the async threads keep answering everyone else.
 const LARGE: usize = 1 << 16;
 
-fn ready(bytes: Vec<u8>) -> Reply {
-    Box::pin(std::future::ready((bytes, None)))
+fn ready(out: Out) -> Reply {
+    Box::pin(std::future::ready((out, None)))
 }
 
 /// Charges, decodes, checks and prepares one complete frame (in arrival order, so the connection's
@@ -145,42 +191,60 @@ fn accept(
     s: &Arc<Shared>,
     share: &net::Share,
     conn: u64,
+    dialect: Dialect,
     bytes: &[u8],
     rng: &mut ChaCha8Rng,
     t0: Instant,
 ) -> Reply {
+    let first = match dialect {
+        Dialect::Native => Form::Native(s.opts.floats),
+        Dialect::Openpi => Form::Openpi(openpi::Shape {
+            batched: false,
+            samples: false,
+        }),
+    };
     // What decoding will allocate, counted without allocating; charged before decoding.
     let decoded = match protocol::decoded_size(bytes) {
         Ok(n) => n,
-        Err(e) => return ready(protocol::error(Value::Nil, &e)),
+        Err(e) => return ready(first.error(Value::Nil, &e)),
     };
     let mut charge = match share.charge(bytes.len().saturating_add(decoded)) {
         Ok(c) => c,
-        Err(e) => return ready(protocol::error(Value::Nil, &e)),
+        Err(e) => return ready(first.error(Value::Nil, &e)),
     };
-    let Parsed { id, floats, frame } =
-        protocol::parse(bytes, s.rules.limits.max_obs, s.opts.floats);
+    let (id, form, frame) = match dialect {
+        Dialect::Native => {
+            let Parsed { id, floats, frame } =
+                protocol::parse(bytes, s.rules.limits.max_obs, s.opts.floats);
+            (id, Form::Native(floats), frame)
+        }
+        Dialect::Openpi => {
+            let p = openpi::parse(bytes, &s.openpi_keys, s.rules.encoder.is_some());
+            if let (Some(seed), Ok(_)) = (p.reset_first, &p.frame) {
+                *rng = ChaCha8Rng::seed_from_u64(seed);
+            }
+            (Value::Nil, Form::Openpi(p.shape), p.frame)
+        }
+    };
     if protocol::encoded_len(&id) > MAX_ID_BYTES {
-        return ready(protocol::error(
+        return ready(form.error(
             Value::Nil,
-            &format!(
-                "field `id`: at most {MAX_ID_BYTES} bytes (encoded) are echoed; send a shorter id"
-            ),
+            &format!("field `id`: at most {MAX_ID_BYTES} bytes (encoded) are echoed; send a shorter id"),
         ));
     }
+    let fail = |id: Value, e: &str| ready(form.error(id, e));
     match frame {
-        Err(e) => ready(protocol::error(id, &e)),
-        Ok(Frame::Metadata) => ready(super::metadata(s, &id)),
+        Err(e) => fail(id, &e),
+        Ok(Frame::Metadata) => ready(Out::Bin(super::metadata(s, &id))),
         Ok(Frame::Reset { seed }) => {
             *rng = ChaCha8Rng::seed_from_u64(seed);
-            ready(protocol::encode(vec![
+            ready(Out::Bin(protocol::encode(vec![
                 ("type", Value::from("reset")),
                 ("id", id),
                 ("ok", Value::Boolean(true)),
-            ]))
+            ])))
         }
         Ok(Frame::Work(req)) => {
-            let fail = |id: Value, e: &str| ready(protocol::error(id, e));
             // A stuck model thread: refuse at once rather than queue behind it.
             if let Some(b) = s.state.busy_for().filter(|b| *b > s.opts.max_compute) {
                 return fail(id, &stuck(s, b));
@@ -188,11 +252,7 @@ fn accept(
             let f = s.rules.flat_dim();
             let n = req.names;
             // The limits first (they name the field), then the predicted time, then the memory.
-            let rows = match s
-                .rules
-                .limits
-                .check(req.n_obs, req.n_samples, f, n.batch, n.samples)
-            {
+            let rows = match s.rules.limits.check(req.n_obs, req.n_samples, f, n.batch, n.samples) {
                 Ok(r) => r,
                 Err(e) => return fail(id, &e.to_string()),
             };
@@ -227,7 +287,6 @@ fn accept(
                 Err(e) => return fail(id, &e.to_string()),
             };
             let s = s.clone();
-            let floats_form = floats;
             Box::pin(async move {
                 let (tx, rx) = oneshot::channel();
                 let job = worker::Job {
@@ -236,20 +295,18 @@ fn accept(
                     enqueued: Instant::now(),
                     reply: tx,
                 };
-                let bytes = match submit(&s, conn, job, rx).await {
+                let out = match submit(&s, conn, job, rx).await {
                     Ok(done) if done.out.values.len() > LARGE => {
                         let s2 = s.clone();
                         let id2 = id.clone();
-                        tokio::task::spawn_blocking(move || {
-                            reply(&s2, id2, floats_form, infer, t0, &done)
-                        })
-                        .await
-                        .unwrap_or_else(|_| protocol::error(id, "encoding the reply failed"))
+                        tokio::task::spawn_blocking(move || reply(&s2, id2, form, infer, t0, &done))
+                            .await
+                            .unwrap_or_else(|_| form.error(id, "encoding the reply failed"))
                     }
-                    Ok(done) => reply(&s, id, floats_form, infer, t0, &done),
-                    Err(e) => protocol::error(id, &e),
+                    Ok(done) => reply(&s, id, form, infer, t0, &done),
+                    Err(e) => form.error(id, &e),
                 };
-                (bytes, Some(charge))
+                (out, Some(charge))
             })
         }
     }
@@ -312,16 +369,13 @@ async fn submit(
     }
 }
 
-fn reply(
-    s: &Shared,
-    id: Value,
-    floats: Floats,
-    infer: bool,
-    t0: Instant,
-    done: &worker::Done,
-) -> Vec<u8> {
+fn reply(s: &Shared, id: Value, form: Form, infer: bool, t0: Instant, done: &worker::Done) -> Out {
     let o = &done.out;
     let cfg = &s.rules.shape;
+    let floats = match form {
+        Form::Native(f) => f,
+        Form::Openpi(shape) => return Out::Bin(openpi_reply(s, shape, t0, done)),
+    };
     let kind = if infer { "infer" } else { "log_prob" };
     let mut m = vec![("type", Value::from(kind)), ("id", id)];
     if infer {
@@ -340,6 +394,44 @@ fn reply(
         m.push(("shape", protocol::shape(&[o.n_obs, o.n_samples])));
     }
     m.push(("timing_ms", timing(t0, done)));
+    m.push(("backend", Value::from(o.backend.to_string())));
+    Out::Bin(protocol::encode(m))
+}
+
+/// openpi's reply: `actions` shaped as the observation and `num_samples` asked, `log_prob`,
+/// `server_timing` (openpi's name, in ms) and the backend.
+fn openpi_reply(s: &Shared, shape: openpi::Shape, t0: Instant, done: &worker::Done) -> Vec<u8> {
+    let o = &done.out;
+    let cfg = &s.rules.shape;
+    let mut lead = Vec::new();
+    if shape.batched {
+        lead.push(o.n_obs);
+    }
+    if shape.samples {
+        lead.push(o.n_samples);
+    }
+    let mut dims = lead.clone();
+    dims.extend([cfg.act_window_size, cfg.action_dim]);
+    let mut m = vec![("actions", openpi::ndarray_f32(&o.values, &dims))];
+    if let Some(lp) = &o.log_prob {
+        m.push((
+            "log_prob",
+            if lead.is_empty() {
+                Value::F64(lp.first().copied().unwrap_or(f32::NAN) as f64)
+            } else {
+                openpi::ndarray_f32(lp, &lead)
+            },
+        ));
+    }
+    let ms = |x: f64| Value::F64(x);
+    m.push((
+        "server_timing",
+        Value::Map(vec![
+            (Value::from("infer_ms"), ms(done.compute_ms)),
+            (Value::from("queue_ms"), ms(done.queue_ms)),
+            (Value::from("server_ms"), ms(t0.elapsed().as_secs_f64() * 1e3)),
+        ]),
+    ));
     m.push(("backend", Value::from(o.backend.to_string())));
     protocol::encode(m)
 }

@@ -16,6 +16,7 @@
 
 mod conn;
 mod net;
+mod openpi;
 mod protocol;
 mod worker;
 
@@ -149,6 +150,20 @@ pub struct Args {
     /// Microseconds to wait for more requests after the first of a batch (0: only what is queued).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=100_000))]
     batch_window_us: u64,
+    /// openpi dialect (the path `/`): the observation keys holding the state, first present wins
+    /// (repeatable; default `state` and `observation/state`).
+    #[arg(long = "obs-key-state")]
+    obs_key_state: Vec<String>,
+    /// openpi dialect: the key holding the conditioning vector, for models without an encoder.
+    #[arg(long, default_value = "h")]
+    obs_key_h: String,
+    /// openpi dialect: the key holding the task index (an integer, or one per observation).
+    #[arg(long, default_value = "task")]
+    obs_key_task: String,
+    /// openpi dialect: the key holding a seed (noise from a fresh stream for it; without it, the
+    /// connection's own stream).
+    #[arg(long, default_value = "seed")]
+    obs_key_seed: String,
     /// A second address (HOST:PORT) that serves only /health, with its own connection slots, so
     /// monitoring reaches the server whatever the peers of the main address are doing.
     #[arg(long)]
@@ -198,12 +213,14 @@ impl Access {
             }
         }
         if let Some(want) = &self.token {
-            // RFC 7235: the scheme is case-insensitive.
+            // RFC 7235: the scheme is case-insensitive. `Api-Key` is openpi's client's scheme.
             let bearer = headers
                 .get("authorization")
                 .and_then(|v| v.to_str().ok())
                 .and_then(|v| v.trim().split_once(' '))
-                .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+                .filter(|(scheme, _)| {
+                    scheme.eq_ignore_ascii_case("bearer") || scheme.eq_ignore_ascii_case("api-key")
+                })
                 .map(|(_, t)| t.trim());
             let given = bearer.or(query.get("token").map(String::as_str));
             let ok = given.is_some_and(|g| {
@@ -214,7 +231,7 @@ impl Access {
                 let msg = if given.is_some() {
                     "wrong token"
                 } else {
-                    "this server needs a token: send `Authorization: Bearer TOKEN` (or `?token=TOKEN`)"
+                    "this server needs a token: send `Authorization: Bearer TOKEN` (openpi's client: `Api-Key TOKEN`; or `?token=TOKEN`)"
                 };
                 return Err((StatusCode::UNAUTHORIZED, msg).into_response());
             }
@@ -259,6 +276,7 @@ pub struct Shared {
     adapter: Option<String>,
     queue: Arc<worker::Queue>,
     cost: Arc<worker::Cost>,
+    openpi_keys: openpi::Keys,
     batch_budget: Duration,
     max_frame: usize,
     served: AtomicU64,
@@ -357,6 +375,16 @@ pub fn run(a: Args) -> Result<()> {
         info: about,
         queue,
         cost,
+        openpi_keys: openpi::Keys {
+            state: if a.obs_key_state.is_empty() {
+                vec!["state".into(), "observation/state".into()]
+            } else {
+                a.obs_key_state.clone()
+            },
+            h: a.obs_key_h.clone(),
+            task: a.obs_key_task.clone(),
+            seed: a.obs_key_seed.clone(),
+        },
         batch_budget: max_compute / 4,
         max_frame: a.max_frame_bytes,
         served: AtomicU64::new(0),
@@ -386,7 +414,9 @@ pub fn run(a: Args) -> Result<()> {
     rt.block_on(async move {
         let app = Router::new()
             .route("/ws", get(ws))
+            .route("/", get(ws_openpi))
             .route("/health", get(health))
+            .route("/healthz", get(health))
             .with_state(shared.clone());
         let listener = tokio::net::TcpListener::bind((a.host.as_str(), a.port))
             .await
@@ -418,7 +448,7 @@ pub fn run(a: Args) -> Result<()> {
             Some(l) => format!(", and http://{}/health", l.local_addr()?),
             None => String::new(),
         };
-        let _ = writeln!(out, "nina serve: listening on ws://{addr}/ws (health: http://{addr}/health{health_at}); model {} on {}; {:.2} us a chunk", shared.name, shared.backend, per_unit);
+        let _ = writeln!(out, "nina serve: listening on ws://{addr}/ws (openpi: ws://{addr}/; health: http://{addr}/health{health_at}); model {} on {}; {:.2} us a chunk", shared.name, shared.backend, per_unit);
         let _ = out.flush();
         if let Some(l) = health_listener {
             // Its own slots and budget: the main address's peers cannot fill them.
@@ -523,18 +553,42 @@ async fn ws(
     Extension(conn): Extension<net::Conn>,
     State(s): State<Arc<Shared>>,
 ) -> Response {
-    if let Err(r) = s.access.check(&headers, &q) {
+    open(upgrade, &headers, &q, conn, s, conn::Dialect::Native)
+}
+
+/// `/`: the openpi dialect (openpi.rs), with the same access rules, limits and budgets.
+async fn ws_openpi(
+    upgrade: WebSocketUpgrade,
+    headers: HeaderMap,
+    Query(q): Query<HashMap<String, String>>,
+    Extension(conn): Extension<net::Conn>,
+    State(s): State<Arc<Shared>>,
+) -> Response {
+    open(upgrade, &headers, &q, conn, s, conn::Dialect::Openpi)
+}
+
+/// The access rules, then the WebSocket in `dialect`.
+fn open(
+    upgrade: WebSocketUpgrade,
+    headers: &HeaderMap,
+    q: &HashMap<String, String>,
+    conn: net::Conn,
+    s: Arc<Shared>,
+    dialect: conn::Dialect,
+) -> Response {
+    if let Err(r) = s.access.check(headers, q) {
         return r;
     }
     upgrade
         .max_frame_size(s.max_frame)
         .max_message_size(s.max_frame)
-        .on_upgrade(move |socket| conn::run(socket, s, conn))
+        .on_upgrade(move |socket| conn::run(socket, s, conn, dialect))
         .into_response()
 }
 
-fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
-    let meta = serde_json::json!({
+/// What a client learns of the server: the model, its shapes, the backend and every limit.
+fn description(s: &Shared) -> serde_json::Value {
+    serde_json::json!({
         "config": s.rules.shape,
         "backend": s.backend,
         "adapter": s.adapter,
@@ -549,9 +603,12 @@ fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
                    "max_memory_bytes": s.budget.limit, "max_id_bytes": conn::MAX_ID_BYTES,
                    "chunk_cost_us": s.cost.per_unit_us()},
         "protocol": 2,
-    });
+    })
+}
+
+fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
     let mut m = vec![("type", Value::from("metadata")), ("id", id.clone())];
-    if let Value::Map(entries) = protocol::from_json(&meta) {
+    if let Value::Map(entries) = protocol::from_json(&description(s)) {
         for (k, v) in entries {
             let key: &'static str = match k.as_str() {
                 Some("config") => "config",
@@ -570,4 +627,26 @@ fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
         }
     }
     protocol::encode(m)
+}
+
+/// The openpi dialect's first message: the native description plus what an openpi robot loop needs
+/// (the chunk shape, the observation keys read, the fixed keys).
+fn openpi_metadata(s: &Shared) -> Vec<u8> {
+    let mut d = description(s);
+    let k = &s.openpi_keys;
+    d["openpi"] = serde_json::json!({
+        "chunk_shape": [s.rules.shape.act_window_size, s.rules.shape.action_dim],
+        "action_horizon": s.rules.shape.act_window_size,
+        "action_dim": s.rules.shape.action_dim,
+        "observation_keys": if s.rules.encoder.is_some() {
+            serde_json::json!({"state": k.state, "task": k.task, "seed": k.seed})
+        } else {
+            serde_json::json!({"h": k.h, "seed": k.seed})
+        },
+        "optional_keys": [openpi::NUM_SAMPLES, openpi::TEMPERATURE, openpi::RESET_SEED],
+        "reply_keys": ["actions", "log_prob", "server_timing", "backend"],
+    });
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, &protocol::from_json(&d)).expect("writing to a Vec cannot fail");
+    out
 }
