@@ -4,6 +4,7 @@
 //! (ndarray on the CPU, wgpu on each adapter) with its context K/V cached across the Euler steps.
 //! Records keep stable names (docs/benchmarks.md) so files from several machines merge.
 
+use crate::flags;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 #[cfg(feature = "burn")]
@@ -12,13 +13,16 @@ use nina_runtime::baseline::{FlowerConfig, FlowerRunner, FlowerWeights};
 use nina_runtime::exec::burn::{NdArray, Wgpu};
 use nina_runtime::exec::select::BackendChoice;
 use nina_runtime::exec::PathKind;
-use nina_runtime::policy::{Noise, Policy, Request};
+use nina_runtime::policy::{Limits, Noise, Policy, Request};
 use nina_runtime::{FlowConfig, NinaModel};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+/// At most this many `--batch` sizes.
+const MAX_BATCHES: usize = 64;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -40,15 +44,16 @@ pub struct Args {
         default_value = "cpu,wgsl,burn-ndarray,burn-wgpu"
     )]
     paths: Vec<String>,
-    /// Samples of one observation per call.
-    #[arg(long, value_delimiter = ',', default_value = "1,64")]
+    /// Samples of one observation per call: at most 64 sizes, each in [1, 4096] (the policy layer's
+    /// default limit).
+    #[arg(long, value_delimiter = ',', default_value = "1,64", allow_negative_numbers = true, value_parser = flags::count(1, Limits::default().max_samples))]
     batch: Vec<usize>,
-    /// Timed runs per record (after warm-up); 0 = as many as fit in --seconds (at least 10, or 3 for
-    /// calls slower than a quarter of the budget).
-    #[arg(long, default_value_t = 0)]
+    /// Timed runs per record (after warm-up), at most 100000; 0 = as many as fit in --seconds (at
+    /// least 10, or 3 for calls slower than a quarter of the budget).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::count(0, 100_000))]
     runs: usize,
-    /// Time budget per record when --runs is 0.
-    #[arg(long, default_value_t = 1.0)]
+    /// Time budget per record when --runs is 0, in seconds: finite, in [0.001, 3600].
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = flags::seconds(0.001, 3600.0))]
     seconds: f64,
     /// Only adapters matching this (substring of name/API/type, or #N from `nina adapters`).
     #[arg(long)]
@@ -62,8 +67,8 @@ pub struct Args {
     /// Merge result files (from several machines or versions) into one table and plot; runs nothing.
     #[arg(long, num_args = 1..)]
     merge: Vec<PathBuf>,
-    /// Seed of the random weights and inputs.
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the random weights and inputs (any u64).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     seed: u64,
 }
 
@@ -431,6 +436,12 @@ fn lean_filter(a: &mut Args) {
 }
 
 pub fn run(mut a: Args) -> Result<()> {
+    if a.batch.len() > MAX_BATCHES {
+        bail!(
+            "invalid value for --batch: at most {MAX_BATCHES} sizes, got {}",
+            a.batch.len()
+        );
+    }
     if !a.merge.is_empty() {
         return merge(&a);
     }
@@ -562,8 +573,8 @@ fn output(file: &BenchFile, a: &Args) -> Result<()> {
 fn merge(a: &Args) -> Result<()> {
     let mut files = Vec::new();
     for p in &a.merge {
-        let text =
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        // A regular file of at most 64 MiB (a FIFO or /dev/zero is refused before it is read).
+        let text = nina_runtime::io::read_text(p, nina_runtime::io::MAX_JSON_FILE_BYTES)?;
         let mut f: BenchFile = serde_json::from_str(&text)
             .with_context(|| format!("{} is not a nina bench JSON file", p.display()))?;
         for r in &mut f.results {

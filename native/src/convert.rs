@@ -23,8 +23,7 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let mut m = crate::load::model(&a.model, a.config.as_deref(), 0)?;
     if let Some(card) = &a.card {
-        let text =
-            std::fs::read_to_string(card).with_context(|| format!("reading {}", card.display()))?;
+        let text = io::read_text(card, io::MAX_JSON_FILE_BYTES)?;
         m.meta.model_card = Some(
             serde_json::from_str(&text)
                 .with_context(|| format!("{} is not JSON", card.display()))?,

@@ -4,6 +4,7 @@ mod adapters;
 mod bench;
 mod card;
 mod convert;
+mod flags;
 mod infer;
 mod info;
 mod load;
@@ -51,7 +52,8 @@ enum Cmd {
 fn main() {
     // Before any thread exists: silence Mesa's device-select layer on headless machines.
     nina_runtime::exec::wgsl::gpu::quiet_headless_vulkan();
-    let cli = Cli::parse();
+    // A flag's value out of its range is one `error:` line and exit code 1 (flags::parse).
+    let cli: Cli = flags::parse();
     let result: Result<()> = match cli.cmd {
         Cmd::Info(a) => info::run(a),
         Cmd::Infer(a) => infer::run(a),
@@ -62,8 +64,8 @@ fn main() {
         Cmd::Adapters(a) => adapters::run(a),
         Cmd::Serve(a) => serve::run(a),
     };
-    // One line naming the problem (the context chain joined), exit code 1; usage errors are clap's
-    // (exit code 2).
+    // One line naming the problem (the context chain joined), exit code 1; usage errors (an unknown
+    // flag, a missing argument) are clap's (exit code 2).
     if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);

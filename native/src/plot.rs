@@ -38,10 +38,34 @@ fn short(s: &str) -> String {
         .collect()
 }
 
+/// The plotted range of latencies, ms: a merged file may hold any finite value (1e308, 5e-324), which
+/// is drawn at the nearer edge (its label keeps the value). Without the bound the axis of a range
+/// such as [2.5e-324, inf) had no end of ticks and the plot never finished.
+const PLOT_MIN_MS: f64 = 1e-6;
+const PLOT_MAX_MS: f64 = 1e9;
+
+/// Where a median is drawn: inside the plotted range.
+fn drawn(ms: f64) -> f64 {
+    ms.clamp(PLOT_MIN_MS, PLOT_MAX_MS)
+}
+
+/// A bar's label: the median as recorded, short whatever its size.
+fn label(ms: f64) -> String {
+    if !(1e-3..1e6).contains(&ms) {
+        format!("{ms:.2e}")
+    } else if ms < 1.0 {
+        format!("{ms:.3}")
+    } else {
+        format!("{ms:.1}")
+    }
+}
+
+/// Writes the plot of the successful records with a positive, finite median (others are skipped;
+/// none at all is an error).
 pub fn latency_svg(records: &[Record], path: &Path) -> Result<()> {
     let ok: Vec<&Record> = records
         .iter()
-        .filter(|r| r.status == "ok" && r.median_ms > 0.0)
+        .filter(|r| r.status == "ok" && r.median_ms > 0.0 && r.median_ms.is_finite())
         .collect();
     if ok.is_empty() {
         return Err(anyhow!("no successful records to plot"));
@@ -66,8 +90,12 @@ pub fn latency_svg(records: &[Record], path: &Path) -> Result<()> {
     let root = SVGBackend::new(path, (w.max(800), ph * batches.len() as u32)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let panels = root.split_evenly((batches.len(), 1));
-    let lo = ok.iter().map(|r| r.median_ms).fold(f64::MAX, f64::min) / 2.0;
-    let hi = ok.iter().map(|r| r.median_ms).fold(0.0, f64::max) * 2.0;
+    let lo = ok
+        .iter()
+        .map(|r| drawn(r.median_ms))
+        .fold(f64::MAX, f64::min)
+        / 2.0;
+    let hi = ok.iter().map(|r| drawn(r.median_ms)).fold(0.0, f64::max) * 2.0;
     for (panel, &batch) in panels.iter().zip(&batches) {
         let mut chart = ChartBuilder::on(panel)
             .caption(
@@ -105,7 +133,7 @@ pub fn latency_svg(records: &[Record], path: &Path) -> Result<()> {
                     let x0 = gi + 0.1 + 0.8 * mi as f64 / nb;
                     let x1 = x0 + 0.8 / nb;
                     Some(Rectangle::new(
-                        [(x0, lo), (x1, r.median_ms)],
+                        [(x0, lo), (x1, drawn(r.median_ms))],
                         colour.filled(),
                     ))
                 });
@@ -115,14 +143,9 @@ pub fn latency_svg(records: &[Record], path: &Path) -> Result<()> {
                 .filter_map(|r| {
                     let gi = groups.iter().position(|g| *g == group_label(r))? as f64;
                     let x0 = gi + 0.1 + 0.8 * mi as f64 / nb;
-                    let text = if r.median_ms < 1.0 {
-                        format!("{:.3}", r.median_ms)
-                    } else {
-                        format!("{:.1}", r.median_ms)
-                    };
                     Some(Text::new(
-                        text,
-                        (x0, r.median_ms * 1.15),
+                        label(r.median_ms),
+                        (x0, drawn(r.median_ms) * 1.15),
                         ("sans-serif", 10).into_font(),
                     ))
                 });

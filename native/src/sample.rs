@@ -2,12 +2,17 @@
 //! holds the observation, the exact base noise and the chunks, so another implementation (the browser
 //! build, a PyTorch port) can be checked against this one on the same noise.
 
-use crate::outln;
+use crate::{flags, outln};
 use anyhow::{Context, Result};
 use nina_runtime::policy::{InputNames, Limits, Noise, Observation, Request, Work};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::PathBuf;
+
+/// Task ids past this are refused by the parser (a model's own bound is checked when it is loaded).
+pub const MAX_TASK: usize = 1 << 20;
+/// The largest `--temperature` (1 samples the model's distribution; 3e38 would overflow the noise).
+pub const MAX_TEMPERATURE: f32 = 1000.0;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -20,15 +25,16 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     obs: Vec<f32>,
     /// Task id for the encoder.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::count(0, MAX_TASK))]
     task: usize,
-    /// Samples for the observation.
-    #[arg(long, default_value_t = 1)]
+    /// Samples for the observation (at most the policy layer's default limit, 4096).
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = flags::count(1, Limits::default().max_samples))]
     n: usize,
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the base noise (any u64).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     seed: u64,
-    /// Scale of the base noise (finite, non-negative; 0 gives the mode of the base distribution).
-    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true)]
+    /// Scale of the base noise (finite, in [0, 1000]; 0 gives the mode of the base distribution).
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = flags::float32(0.0, MAX_TEMPERATURE))]
     temperature: f32,
     /// Return the raw inverse (no final clamp to [-1, 1]).
     #[arg(long)]

@@ -219,8 +219,8 @@ fn models() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models")
 }
 
-/// The CLI never panics on input: every refusal is exit code 1 (usage errors: clap's 2) and one
-/// line on stderr naming the input as the user typed it.
+/// The CLI never panics on input: every refusal is exit code 1 (usage errors such as an unknown flag:
+/// clap's 2) and one line on stderr naming the input as the user typed it.
 #[test]
 fn hostile_command_lines_get_one_line_naming_the_input() {
     let lasa = models().join("lasa-mlp.safetensors");
@@ -243,7 +243,7 @@ fn hostile_command_lines_get_one_line_naming_the_input() {
                 "--n",
                 "4611686018427387904",
             ],
-            "input `--n`",
+            "invalid value '4611686018427387904' for --n: expected an integer in [1, 4096]",
         ),
         (
             vec![
@@ -256,7 +256,7 @@ fn hostile_command_lines_get_one_line_naming_the_input() {
                 "13",
                 "--temperature=-1",
             ],
-            "input `--temperature`: must be finite and non-negative, got -1",
+            "invalid value '-1' for --temperature: expected a finite number in [0, 1000]",
         ),
         (
             vec![
@@ -270,7 +270,7 @@ fn hostile_command_lines_get_one_line_naming_the_input() {
                 "--temperature",
                 "3e38",
             ],
-            "input `--temperature`: 3e38 makes the base noise overflow",
+            "invalid value '3e38' for --temperature: expected a finite number in [0, 1000]",
         ),
         (
             vec!["sample", "--model", mt10, "--obs", &huge_obs, "--task", "1"],
@@ -437,4 +437,232 @@ fn info_summarises_the_card() {
     assert!(ok);
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!(v["model_card"]["losses"].as_array().unwrap().len() > 10);
+}
+
+/// Runs nina with a deadline: a command that hangs (a FIFO opened for reading, a plot whose axis
+/// never ends) fails the test instead of holding CI.
+fn nina_within(args: &[&str], secs: u64) -> std::process::Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("nina runs");
+    let t0 = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed().as_secs() >= secs {
+            child.kill().unwrap();
+            panic!("{args:?} still running after {secs} s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// Asserts exit code 1 and exactly one stderr line, `error: ...` containing `want`.
+fn refused(args: &[&str], want: &str) {
+    let out = nina_within(args, 20);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.starts_with("note:")).collect();
+    assert_eq!(lines.len(), 1, "{args:?}: one line, got {err}");
+    assert!(
+        lines[0].starts_with("error: ") && lines[0].contains(want),
+        "{args:?}: want {want:?}, got {err}"
+    );
+    assert!(!err.contains("panicked"), "{args:?}: {err}");
+}
+
+/// Every numeric flag has a range in its parser: a value outside it (NaN, infinity, negative, a
+/// count that would overflow an allocation) is one line naming the flag and the range, exit code 1,
+/// before anything is read. `--help` and `--version` still print and succeed. Issue 28: `--seconds
+/// nan` (also -1, inf, 1e20) and `--batch 4611686018427387904` panicked, `--batch 100000000`
+/// aborted.
+#[test]
+fn every_numeric_flag_is_bounded_with_one_line() {
+    let secs = "expected a finite number of seconds in [0.001, 3600]";
+    let batch = "expected an integer in [1, 4096]";
+    for v in ["nan", "-1", "inf", "1e20", "0", "x"] {
+        refused(
+            &["bench", "--seconds", v],
+            &format!("invalid value '{v}' for --seconds: {secs}"),
+        );
+    }
+    refused(
+        &["bench", "--seconds=-inf"],
+        &format!("invalid value '-inf' for --seconds: {secs}"),
+    );
+    for v in ["4611686018427387904", "100000000", "0", "-1", "1.5"] {
+        refused(
+            &["bench", "--batch", &format!("1,{v}")],
+            &format!("invalid value '{v}' for --batch: {batch}"),
+        );
+    }
+    let many: Vec<String> = (1..=65).map(|b| b.to_string()).collect();
+    refused(
+        &["bench", "--batch", &many.join(",")],
+        "invalid value for --batch: at most 64 sizes, got 65",
+    );
+    refused(
+        &["bench", "--runs", "-3"],
+        "invalid value '-3' for --runs: expected an integer in [0, 100000]",
+    );
+    refused(
+        &["bench", "--runs", "18446744073709551616"],
+        "for --runs: expected an integer in [0, 100000]",
+    );
+    refused(&["bench", "--seed", "-1"], "invalid value '-1' for --seed");
+    let s = ["sample", "--model", "nina-mlp", "--obs", "0"];
+    for (flag, v, want) in [
+        ("--n", "0", "expected an integer in [1, 4096]"),
+        ("--n", "100000000", "expected an integer in [1, 4096]"),
+        ("--task", "-1", "expected an integer in [0, 1048576]"),
+        (
+            "--temperature",
+            "nan",
+            "expected a finite number in [0, 1000]",
+        ),
+        (
+            "--temperature",
+            "inf",
+            "expected a finite number in [0, 1000]",
+        ),
+        ("--seed", "18446744073709551616", ""),
+    ] {
+        let args: Vec<&str> = s.iter().copied().chain([flag, v]).collect();
+        refused(&args, &format!("invalid value '{v}' for {flag}: {want}"));
+    }
+    // Seeds stay full u64.
+    let out = nina_within(
+        &[
+            "bench",
+            "--seed",
+            "18446744073709551615",
+            "--models",
+            "none",
+        ],
+        20,
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown model `none`"), "{err}");
+    for args in [
+        &["bench", "--help"][..],
+        &["--version"],
+        &["sample", "--help"],
+    ] {
+        let out = nina_within(args, 20);
+        assert!(out.status.success(), "{args:?}");
+        assert!(!out.stdout.is_empty(), "{args:?}");
+    }
+    // A usage error (not a value) is still clap's.
+    let out = nina_within(&["bench", "--no-such-flag"], 20);
+    assert_eq!(out.status.code(), Some(2));
+}
+
+/// A records file may hold any finite median: 1e308 and 5e-324 made the log axis of `--svg` spin
+/// forever (issue 28). They are drawn at the edge of the plotted range, labelled with their value.
+#[test]
+fn the_plot_survives_any_finite_median() {
+    let tmp = std::env::temp_dir().join(format!("nina-plot-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let record = |model: &str, median: f64| {
+        serde_json::json!({
+            "model": model, "path": "cpu", "adapter": "cpu", "api": "cpu", "batch": 1,
+            "setup_ms": 1.0, "first_call_ms": 1.0, "median_ms": median, "p10_ms": median,
+            "p90_ms": median, "per_sample_us": 1.0, "runs": 3, "dispatches": 0, "submissions": 0,
+            "max_abs_diff": 0.0, "status": "ok",
+        })
+    };
+    let cases: [&[f64]; 4] = [
+        &[1e308],
+        &[5e-324],
+        &[1e308, 5e-324, 0.3],
+        &[f64::MAX, 1e-300],
+    ];
+    for (i, medians) in cases.iter().enumerate() {
+        let file = serde_json::json!({
+            "machine": {"cpu": "x", "cores": 1, "os": "linux", "hostname": "h"},
+            "adapters": [], "versions": {"nina": "0.1.0", "profile": "debug"}, "date": "unix 0",
+            "results": medians.iter().enumerate()
+                .map(|(k, &m)| record(&format!("m{k}"), m)).collect::<Vec<_>>(),
+        });
+        let json = tmp.join(format!("r{i}.json"));
+        std::fs::write(&json, file.to_string()).unwrap();
+        let svg = tmp.join(format!("r{i}.svg"));
+        let out = nina_within(
+            &[
+                "bench",
+                "--merge",
+                json.to_str().unwrap(),
+                "--svg",
+                svg.to_str().unwrap(),
+            ],
+            20,
+        );
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{medians:?}: {err}");
+        let text = std::fs::read_to_string(&svg).unwrap();
+        assert!(text.starts_with("<svg"), "{medians:?}");
+        if medians[0] == 1e308 {
+            assert!(
+                text.contains("1.00e308"),
+                "{medians:?}: the label keeps the value"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// Model and data paths that are not regular files are refused before they are opened (a FIFO
+/// blocked every front end forever; /dev/zero and a sparse file were read until an allocation
+/// failed), in every command that opens a file.
+#[test]
+fn paths_that_are_not_regular_files_are_refused_before_reading() {
+    let tmp = std::env::temp_dir().join(format!("nina-paths-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let fifo = tmp.join("fifo");
+    let _ = std::fs::remove_file(&fifo);
+    let made = Command::new("mkfifo").arg(&fifo).status().unwrap();
+    assert!(made.success());
+    let sparse = tmp.join("sparse.safetensors");
+    std::fs::File::create(&sparse)
+        .unwrap()
+        .set_len(5 << 30)
+        .unwrap();
+    let lasa = models().join("lasa-mlp.safetensors");
+    let lasa = lasa.to_str().unwrap();
+    let out = tmp.join("out.safetensors");
+    let out = out.to_str().unwrap();
+    let dir = tmp.to_str().unwrap();
+    let (fifo, sparse) = (fifo.to_str().unwrap(), sparse.to_str().unwrap());
+    let cases = [
+        (fifo, "a named pipe (FIFO), not a regular file"),
+        ("/dev/zero", "a character device, not a regular file"),
+        (dir, "a directory, not a regular file"),
+        (
+            sparse,
+            "5368709120 bytes (5.0 GiB), more than the limit of 4.0 GiB",
+        ),
+    ];
+    for (p, want) in cases {
+        let want = format!("cannot read {p}: {want}");
+        refused(&["info", p], &want);
+        refused(&["card", p], &want);
+        refused(&["sample", "--model", p, "--obs", "0.5,-0.3"], &want);
+        refused(
+            &["infer", "--model", lasa, "--input", p, "--output", out],
+            &want,
+        );
+        refused(&["convert", "--model", p, "--output", out], &want);
+        refused(&["bench", "--model", p, "--paths", "cpu"], &want);
+        if p != sparse {
+            refused(&["bench", "--merge", p], &want);
+            refused(
+                &["convert", "--model", lasa, "--card", p, "--output", out],
+                &want,
+            );
+            refused(&["info", lasa, "--config", p], &want);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
 }

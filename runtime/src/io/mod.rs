@@ -2,6 +2,7 @@
 //! own self-describing `nina/1` safetensors (config, action statistics, encoder and model card in
 //! `__metadata__`) in and out. See `docs/formats.md`.
 
+pub mod file;
 pub mod names;
 pub mod tensors;
 
@@ -9,6 +10,7 @@ use crate::config::FlowConfig;
 use crate::encoder::{EncoderConfig, ObsEncoder};
 use crate::error::{NinaError, Result};
 use crate::model::{ModelFormat, NinaModel};
+pub use file::{read_bounded, read_text, MAX_JSON_FILE_BYTES, MAX_MODEL_FILE_BYTES};
 use names::meta;
 use std::collections::HashMap;
 use std::path::Path;
@@ -71,10 +73,7 @@ pub fn load_model_bytes(
 }
 
 pub fn read_config(path: &Path) -> Result<FlowConfig> {
-    let text = std::fs::read_to_string(path).map_err(|cause| NinaError::Io {
-        path: path.to_path_buf(),
-        cause,
-    })?;
+    let text = read_text(path, MAX_JSON_FILE_BYTES)?;
     FlowConfig::from_json(&text).map_err(|e| match e {
         NinaError::Config { field, reason } => NinaError::Config {
             field,

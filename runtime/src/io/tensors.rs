@@ -33,11 +33,10 @@ fn malformed(label: &str, e: impl std::fmt::Display) -> NinaError {
 }
 
 impl TensorFile {
+    /// Reads a safetensors file: a regular file of at most [`super::MAX_MODEL_FILE_BYTES`] (a FIFO,
+    /// a device, a directory or a larger file is refused before it is read).
     pub fn open(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|cause| NinaError::Io {
-            path: path.to_path_buf(),
-            cause,
-        })?;
+        let bytes = super::read_bounded(path, super::MAX_MODEL_FILE_BYTES)?;
         Self::from_bytes(path.display().to_string(), bytes)
     }
 
