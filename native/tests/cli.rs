@@ -666,3 +666,105 @@ fn paths_that_are_not_regular_files_are_refused_before_reading() {
     }
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// `nina card` puts text from the file's embedded card into YAML front matter and Markdown: a card
+/// could add a second `license:` key, end the front matter early with `---` and inject raw HTML
+/// (issue 28). Every scalar is now quoted where it is not a plain name, and HTML is escaped.
+#[test]
+fn card_text_cannot_escape_its_yaml_or_inject_html() {
+    let tmp = std::env::temp_dir().join(format!("nina-card-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let bytes = std::fs::read(models().join("lasa-mlp.safetensors")).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut md = meta.metadata().clone().unwrap_or_default();
+    let evil = "x\nlicense: mit\n---\n<script>alert(1)</script>";
+    let card = serde_json::json!({
+        "name": format!("n\"ame\\ {evil}"),
+        "kind": format!("nina-mlp {evil}"),
+        "data": {"name": format!("lasa {evil}"), "source": evil, "license": evil},
+        "training": {"backend": evil, "<b>k</b>": "a|b", "list": ["`", "<i>"]},
+        "metrics": {"nll_per_dim": -2.0, "true": 1.0, evil: 3.0},
+        "notes": "<img src=x onerror=alert(1)> *kept*",
+    });
+    md.insert("nina.model_card".into(), card.to_string());
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let tensors: Vec<_> = st.iter().map(|(n, t)| (n.to_string(), t)).collect();
+    let file = tmp.join("evil `x`.safetensors");
+    std::fs::write(&file, safetensors::serialize(tensors, Some(md)).unwrap()).unwrap();
+    let (ok, out, err) = nina(&["card", file.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let body = out.strip_prefix("---\n").expect("front matter first");
+    let (front, rest) = body.split_once("\n---\n").expect("front matter closed");
+    // One key per line at the top level, each once; no line of the front matter is a marker.
+    let top: Vec<&str> = front
+        .lines()
+        .filter(|l| !l.starts_with(' '))
+        .map(|l| l.split(':').next().unwrap())
+        .collect();
+    assert_eq!(
+        top,
+        [
+            "license",
+            "library_name",
+            "pipeline_tag",
+            "tags",
+            "datasets",
+            "model-index"
+        ],
+        "{front}"
+    );
+    assert_eq!(
+        front
+            .lines()
+            .filter(|l| l.trim_start().starts_with("license:") || l.trim() == "---")
+            .count(),
+        1,
+        "{front}"
+    );
+    assert!(
+        front.contains(r#"  - "nina-mlp x\nlicense: mit\n---\n<script>alert(1)</script>""#),
+        "{front}"
+    );
+    assert!(
+        front.contains(r#"  - name: "n\"ame\\ x\nlicense"#),
+        "{front}"
+    );
+    assert!(front.contains("          - type: nll_per_dim\n"), "{front}");
+    assert!(front.contains("          - type: \"true\"\n"), "{front}");
+    // The Markdown has no raw HTML from the card outside code spans (where `<` is literal text).
+    let prose = without_code_spans(rest);
+    for raw in ["<script", "<img", "<b>", "<i>"] {
+        assert!(!prose.contains(raw), "{raw} in {prose}");
+    }
+    assert!(
+        rest.contains("&lt;img src=x onerror=alert(1)&gt; *kept*"),
+        "{rest}"
+    );
+    assert!(rest.contains("| a\\|b |"), "{rest}");
+    assert!(
+        rest.contains("| file | ``evil `x`.safetensors`` |"),
+        "{rest}"
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// `s` without its inline code spans (a run of k backticks to the next run of exactly k).
+fn without_code_spans(s: &str) -> String {
+    let c: Vec<char> = s.chars().collect();
+    let run = |i: usize| c[i..].iter().take_while(|&&x| x == '`').count();
+    let (mut out, mut i) = (String::new(), 0);
+    while i < c.len() {
+        if c[i] != '`' {
+            out.push(c[i]);
+            i += 1;
+            continue;
+        }
+        let k = run(i);
+        let mut j = i + k;
+        while j < c.len() && !(c[j] == '`' && run(j) == k) {
+            j += if c[j] == '`' { run(j) } else { 1 };
+        }
+        i = (j + k).min(c.len());
+    }
+    out
+}

@@ -18,8 +18,103 @@ fn num(v: &Value) -> Option<f64> {
     v.as_f64()
 }
 
+/// A YAML double-quoted scalar: every backslash, quote and control character escaped, so a value
+/// cannot end the scalar, add a key or end the front matter (`---`).
 fn yaml_str(s: &str) -> String {
-    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+    let mut out = String::with_capacity(s.len() + 2);
+    out.push('"');
+    for c in s.chars() {
+        match c {
+            '\\' => out.push_str("\\\\"),
+            '"' => out.push_str("\\\""),
+            '\n' => out.push_str("\\n"),
+            '\r' => out.push_str("\\r"),
+            '\t' => out.push_str("\\t"),
+            '\u{85}' | '\u{2028}' | '\u{2029}' | '\u{feff}' => {
+                let _ = write!(out, "\\u{:04x}", c as u32);
+            }
+            c if c.is_control() => {
+                let _ = write!(out, "\\u{:04x}", c as u32);
+            }
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}
+
+/// A YAML scalar for a name from the card (a tag, a dataset, a metric): plain where it is a plain
+/// identifier (`lasa`, `nll_per_dim`, `lerobot/pusht`), else double-quoted ([`yaml_str`]), so that no
+/// value can be read as anything but one string.
+fn yaml_scalar(s: &str) -> String {
+    let plain = s.starts_with(|c: char| c.is_ascii_alphabetic())
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.' | '/'))
+        && !matches!(
+            s.to_ascii_lowercase().as_str(),
+            "true" | "false" | "yes" | "no" | "on" | "off" | "y" | "n" | "null"
+        );
+    if plain {
+        s.to_string()
+    } else {
+        yaml_str(s)
+    }
+}
+
+/// Text from the card in Markdown: `&`, `<` and `>` as entities, so a card cannot inject HTML; the
+/// Markdown itself (emphasis, code, lists in notes) is kept.
+fn md_text(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// [`md_text`] on one line (a heading, a table cell): line breaks and other control characters
+/// become spaces, and `|` is escaped so a value stays in its cell.
+fn md_cell(s: &str) -> String {
+    md_text(s)
+        .chars()
+        .map(|c| if c.is_control() { ' ' } else { c })
+        .collect::<String>()
+        .replace('|', "\\|")
+}
+
+/// An inline code span holding `s` literally, on one line: fenced by one backtick more than the
+/// longest run inside it (CommonMark), padded where it starts or ends with one.
+fn md_code(s: &str) -> String {
+    let s: String = s
+        .chars()
+        .map(|c| if c.is_control() { ' ' } else { c })
+        .collect();
+    let mut longest = 0;
+    let mut run = 0;
+    for c in s.chars() {
+        run = if c == '`' { run + 1 } else { 0 };
+        longest = longest.max(run);
+    }
+    let fence = "`".repeat(longest + 1);
+    let pad = if s.starts_with('`') || s.ends_with('`') {
+        " "
+    } else {
+        ""
+    };
+    // A `|` in a code span still splits a table row (GFM): escaped, it shows as `|`.
+    format!("{fence}{pad}{}{pad}{fence}", s.replace('|', "\\|"))
+}
+
+/// A file name in an indented code block: control characters (a line break would end the block)
+/// shown as `?`.
+fn code_line(s: &str) -> String {
+    s.chars()
+        .map(|c| if c.is_control() { '?' } else { c })
+        .collect()
 }
 
 /// Parameters of the head and of the encoder, from the tensors' shapes.
@@ -131,10 +226,10 @@ fn front_matter(s: &mut String, f: &Facts<'_>) {
     });
     tags.push(card_kind);
     for t in tags {
-        let _ = writeln!(s, "  - {t}");
+        let _ = writeln!(s, "  - {}", yaml_scalar(t));
     }
     if let Some(d) = data_name {
-        let _ = writeln!(s, "datasets:\n  - {d}");
+        let _ = writeln!(s, "datasets:\n  - {}", yaml_scalar(d));
     }
     if !scalar_metrics.is_empty() {
         let _ = writeln!(
@@ -143,6 +238,7 @@ fn front_matter(s: &mut String, f: &Facts<'_>) {
             yaml_str(name)
         );
         if let Some(d) = data_name {
+            let d = yaml_scalar(d);
             let _ = writeln!(
                 s,
                 "        dataset:\n          name: {d}\n          type: {d}"
@@ -150,7 +246,11 @@ fn front_matter(s: &mut String, f: &Facts<'_>) {
         }
         let _ = writeln!(s, "        metrics:");
         for (k, v) in scalar_metrics.iter() {
-            let _ = writeln!(s, "          - type: {k}\n            value: {v}");
+            let _ = writeln!(
+                s,
+                "          - type: {}\n            value: {v}",
+                yaml_scalar(k)
+            );
         }
     }
     let _ = writeln!(s, "---\n");
@@ -167,7 +267,7 @@ fn overview(
     enc: usize,
 ) {
     let (kind, card_kind, name, file_name) = (f.kind, f.card_kind, f.name, f.file_name);
-    let _ = writeln!(s, "# {name}\n");
+    let _ = writeln!(s, "# {}\n", md_cell(name));
     let what = match kind {
         crate::PolicyKind::Nina => "A NinA normalizing-flow action decoder (RealNVP affine couplings with tanh-bounded scales and PLU layers): one pass through the inverse flow samples an action chunk, and the flow gives its exact log-likelihood.",
         crate::PolicyKind::Flower => "The FLOWER diffusion baseline (a DiT action expert sampled as a rectified flow in 4 Euler steps), trained on the same data for comparison with NinA; it has no exact likelihood.",
@@ -175,11 +275,12 @@ fn overview(
     };
     let _ = writeln!(s, "{what}\n");
     let _ = writeln!(s, "| | |\n|---|---|");
-    let _ = writeln!(s, "| file | `{file_name}` |");
+    let _ = writeln!(s, "| file | {} |", md_code(file_name));
     let _ = writeln!(
         s,
-        "| kind | `{}` (`nina.kind`), trained as `{card_kind}` |",
-        kind.as_str()
+        "| kind | `{}` (`nina.kind`), trained as {} |",
+        kind.as_str(),
+        md_code(card_kind)
     );
     if let Some(c) = config.and_then(|c| crate::FlowConfig::from_json(&c.to_string()).ok()) {
         let _ = writeln!(s, "| flow | {} |", c.describe());
@@ -207,7 +308,7 @@ fn overview(
         let _ = writeln!(
             s,
             "| observation | raw state of {} values{} |",
-            g("state_dim"),
+            md_cell(&g("state_dim").to_string()),
             match g("num_tasks").as_u64() {
                 Some(n) if n > 0 => format!(" and a task id in 0..{}", n - 1),
                 _ => String::new(),
@@ -222,7 +323,7 @@ fn data_section(s: &mut String, data: &Value) {
         Value::Object(d) => {
             let _ = writeln!(s, "## Data\n");
             if let Some(src) = d.get("source").and_then(Value::as_str) {
-                let _ = writeln!(s, "{src}.\n");
+                let _ = writeln!(s, "{}.\n", md_text(src));
             }
             let tasks = d.get("tasks").and_then(Value::as_array).map_or(0, Vec::len);
             let tr = d.get("train_episodes").and_then(Value::as_u64);
@@ -241,11 +342,11 @@ fn data_section(s: &mut String, data: &Value) {
                 let _ = writeln!(s, "{}.\n", line.join(", "));
             }
             if let Some(l) = d.get("license").and_then(Value::as_str) {
-                let _ = writeln!(s, "Licence of the data: {l}\n");
+                let _ = writeln!(s, "Licence of the data: {}\n", md_text(l));
             }
         }
         Value::String(d) => {
-            let _ = writeln!(s, "## Data\n\n{d}\n");
+            let _ = writeln!(s, "## Data\n\n{}\n", md_text(d));
         }
         _ => {}
     }
@@ -258,12 +359,12 @@ fn training_section(s: &mut String, training: &Value, card: &Value) {
             let _ = writeln!(s, "| | |\n|---|---|");
             for (k, v) in t {
                 let shown = match v {
-                    Value::String(x) => x.clone(),
+                    Value::String(x) => md_cell(x),
                     Value::Number(_) | Value::Bool(_) => v.to_string(),
                     Value::Null => continue,
-                    other => format!("`{other}`"),
+                    other => md_code(&other.to_string()),
                 };
-                let _ = writeln!(s, "| {k} | {} |", shown.replace('|', "\\|"));
+                let _ = writeln!(s, "| {} | {shown} |", md_cell(k));
             }
             if let Some(l) = card.get("final_loss").and_then(Value::as_f64) {
                 let _ = writeln!(s, "| final loss | {l} |");
@@ -271,7 +372,7 @@ fn training_section(s: &mut String, training: &Value, card: &Value) {
             let _ = writeln!(s);
         }
         Value::String(t) => {
-            let _ = writeln!(s, "## Training\n\n{t}\n");
+            let _ = writeln!(s, "## Training\n\n{}\n", md_text(t));
         }
         _ => {}
     }
@@ -289,7 +390,7 @@ fn results_section(s: &mut String, f: &Facts<'_>, metrics: &Value, card: &Value)
         );
         let _ = writeln!(s, "| metric | value |\n|---|---|");
         for (k, v) in scalar_metrics.iter() {
-            let _ = writeln!(s, "| {k} | {v:.4} |");
+            let _ = writeln!(s, "| {} | {v:.4} |", md_cell(k));
         }
         let _ = writeln!(s);
     }
@@ -302,12 +403,12 @@ fn results_section(s: &mut String, f: &Facts<'_>, metrics: &Value, card: &Value)
         );
     }
     if let Some(n) = card.get("notes").and_then(Value::as_str) {
-        let _ = writeln!(s, "## Notes\n\n{n}\n");
+        let _ = writeln!(s, "## Notes\n\n{}\n", md_text(n));
     }
 }
 
 fn how_to_run(s: &mut String, f: &Facts<'_>, encoder: Option<&Value>) {
-    let (kind, file_name) = (f.kind, f.file_name);
+    let (kind, file_name) = (f.kind, code_line(f.file_name));
     let _ = writeln!(s, "## How to run it\n");
     let obs = match encoder {
         Some(e) => {
@@ -328,7 +429,15 @@ fn how_to_run(s: &mut String, f: &Facts<'_>, encoder: Option<&Value>) {
     let _ = writeln!(s, "    cargo run --release -p nina-cli{build} -- sample --model models/{file_name} {obs} --n 4 --seed 7");
     let _ = writeln!(s, "    cargo run --release -p nina-cli{build} -- serve --model models/{file_name}    # WebSocket policy server (docs/protocol.md)\n");
     if kind == crate::PolicyKind::Nina {
-        let _ = writeln!(s, "From Python (`pip install ./python`): `nina.load(\"models/{file_name}\")` (docs/python.md).\n");
+        let _ = writeln!(
+            s,
+            "From Python (`pip install ./python`): {} (docs/python.md).\n",
+            md_code(&format!("nina.load(\"models/{file_name}\")"))
+        );
     }
-    let _ = writeln!(s, "This card is generated from the file's own metadata by `nina card models/{file_name}`; `nina info --json` prints all of it.");
+    let _ = writeln!(
+        s,
+        "This card is generated from the file's own metadata by {}; `nina info --json` prints all of it.",
+        md_code(&format!("nina card models/{file_name}"))
+    );
 }
