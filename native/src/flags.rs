@@ -54,6 +54,18 @@ pub fn float(
     move |s: &str| finite(s, min, max, "a finite number")
 }
 
+/// A probability that must stay below 1 (dropout): a finite `f64` in `[0, 1)`.
+pub fn fraction() -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    |s: &str| {
+        let range = || "expected a finite number in [0, 1)".to_string();
+        let v: f64 = s.trim().parse().map_err(|_| range())?;
+        if !(0.0..1.0).contains(&v) {
+            return Err(range());
+        }
+        Ok(v)
+    }
+}
+
 /// A finite `f32` in `[min, max]` (temperatures).
 pub fn float32(
     min: f32,

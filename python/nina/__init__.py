@@ -12,11 +12,12 @@ server); the GIL is released while the model runs. `nina.lerobot.NinaPolicy` is 
 docs/python.md has the details.
 """
 from ._errors import (BackendError, ConfigError, FileError, InputError, MissingFileError, ModelError,
-                      NinaError, NonFiniteError)
+                      NinaError, NonFiniteError, OutOfMemoryError)
 from ._nina import BUILD, Policy, __version__, load
 
 __all__ = ["load", "Policy", "BUILD", "__version__", "NinaError", "InputError", "NonFiniteError",
-           "ModelError", "ConfigError", "FileError", "MissingFileError", "BackendError", "lerobot"]
+           "ModelError", "ConfigError", "FileError", "MissingFileError", "BackendError", "OutOfMemoryError",
+           "lerobot"]
 
 
 def __getattr__(name):

@@ -13,12 +13,14 @@
     +-- FileError(NinaError, OSError)        a file that cannot be read (`errno` set from the OS)
     |   +-- MissingFileError(FileError, FileNotFoundError)
     +-- BackendError(NinaError, RuntimeError)  an execution path that failed or is not in this build
+    +-- OutOfMemoryError(NinaError, MemoryError)  a request whose buffers this machine cannot allocate,
+                                             whatever the limits were raised to
 
 Arguments that are not arrays of numbers at all (strings, booleans, complex) raise TypeError.
 """
 
 __all__ = ["NinaError", "InputError", "NonFiniteError", "ModelError", "ConfigError", "FileError",
-           "MissingFileError", "BackendError"]
+           "MissingFileError", "BackendError", "OutOfMemoryError"]
 
 
 class NinaError(Exception):
@@ -53,7 +55,11 @@ class BackendError(NinaError, RuntimeError):
     """An execution path that failed, or that this build does not have."""
 
 
+class OutOfMemoryError(NinaError, MemoryError):
+    """A request whose buffers cannot be allocated on this machine (raising the limits does not help)."""
+
+
 for _cls in (NinaError, InputError, NonFiniteError, ModelError, ConfigError, FileError, MissingFileError,
-             BackendError):
+             BackendError, OutOfMemoryError):
     _cls.__module__ = "nina"  # shown as nina.InputError, and nina.InputError is where it is found
 del _cls

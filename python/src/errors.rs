@@ -26,6 +26,8 @@ pub enum Class {
     MissingFile,
     /// An execution path that failed or is not compiled into this build.
     Backend,
+    /// A request whose buffers this machine cannot allocate (a `MemoryError`).
+    Memory,
 }
 
 impl Class {
@@ -38,10 +40,11 @@ impl Class {
             Class::File => "FileError",
             Class::MissingFile => "MissingFileError",
             Class::Backend => "BackendError",
+            Class::Memory => "OutOfMemoryError",
         }
     }
 
-    const ALL: [Class; 7] = [
+    const ALL: [Class; 8] = [
         Class::Input,
         Class::Model,
         Class::Config,
@@ -49,6 +52,7 @@ impl Class {
         Class::File,
         Class::MissingFile,
         Class::Backend,
+        Class::Memory,
     ];
 }
 
@@ -64,6 +68,7 @@ pub fn classify(e: &NinaError) -> (Class, Option<i32>) {
             (class, cause.raw_os_error())
         }
         NinaError::Input { .. } => (Class::Input, None),
+        NinaError::Memory { .. } => (Class::Memory, None),
         NinaError::Config { .. } => (Class::Config, None),
         NinaError::NonFiniteOutput { .. } => (Class::NonFinite, None),
         NinaError::Backend { .. } => (Class::Backend, None),
@@ -100,6 +105,7 @@ pub fn raise(py: Python<'_>, class: Class, message: String, errno: Option<i32>) 
         return match class {
             Class::File | Class::MissingFile => PyOSError::new_err(message),
             Class::Backend => PyRuntimeError::new_err(message),
+            Class::Memory => pyo3::exceptions::PyMemoryError::new_err(message),
             _ => PyValueError::new_err(message),
         };
     };

@@ -42,6 +42,7 @@ def test_hierarchy():
     assert issubclass(nina.MissingFileError, nina.FileError)
     assert issubclass(nina.BackendError, RuntimeError) and issubclass(nina.BackendError, nina.NinaError)
     assert nina.InputError.__module__ == "nina"
+    assert issubclass(nina.OutOfMemoryError, MemoryError) and issubclass(nina.OutOfMemoryError, nina.NinaError)
 
 
 # ---- requests -------------------------------------------------------------------------------------
@@ -230,3 +231,55 @@ def test_paths_this_build_lacks():
     # nina-train's baselines run through burn: refused with the runtime's reason and how to get them.
     msg = raises(nina.ModelError, nina.load, os.path.join(MODELS, "mt10-flower.safetensors"), backend="cpu")
     assert "a `flower` policy runs through burn" in msg and "--features burn" in msg, msg
+
+
+# ---- memory ---------------------------------------------------------------------------------------
+
+_NO_LIMITS = """
+import sys, nina
+p = nina.load(sys.argv[1], backend="cpu", limits={k: 2**64 - 1 for k in
+              ("max_obs", "max_samples", "max_rows", "max_result_bytes")})
+for n in map(int, sys.argv[2:]):
+    try:
+        p.sample(obs=[0.1] * p.encoder["state_dim"], task=0, n=n)
+        print("computed", n)
+    except (MemoryError, nina.InputError) as e:
+        print(type(e).__name__ + ":", e)
+"""
+
+
+def _available_bytes():
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def test_no_limits_cannot_abort_the_interpreter():
+    """Issue 28: with every limit raised to 2^64-1, `n=10**8` aborted the interpreter (SIGABRT from a
+    failed allocation). A request this machine cannot hold is a MemoryError (nina.OutOfMemoryError)
+    naming `n`, before anything is allocated; run in a child interpreter so an abort shows as one."""
+    import subprocess
+    import sys
+    mt10 = os.path.join(MODELS, "mt10-mlp.safetensors")   # T = 10, D = 4: 40 floats a chunk
+    ns = [10**13, 2**62]   # 1.6 PB: more than any machine can map; past 2^64 bytes
+    avail = _available_bytes()
+    # n = 10**8 needs about 32 GB here: asked for where that is more than the machine has available
+    # (on a bigger machine it would be computed, minutes of work).
+    if avail is not None and avail < 10**8 * 81 * 4:
+        ns.insert(0, 10**8)
+    r = subprocess.run([sys.executable, "-c", _NO_LIMITS, mt10, *map(str, ns)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, (r.returncode, r.stderr)
+    lines = r.stdout.splitlines()
+    assert len(lines) == len(ns), r.stdout
+    for n, line in zip(ns[:-1], lines):
+        assert line.startswith(f"OutOfMemoryError: input `n`: {n} chunks of 40 floats need "), line
+        assert "more than this machine" in line, line
+    # Past 2^64 bytes the limits' own arithmetic refuses it (the limit error).
+    assert lines[-1].startswith(f"InputError: input `n`: {2**62} chunks of 40 floats"), lines[-1]
+    assert "more than 2^64" in lines[-1], lines[-1]

@@ -66,6 +66,11 @@ pub enum NinaError {
     #[error("input `{name}`: {reason}")]
     Input { name: String, reason: String },
 
+    /// A request whose buffers this machine cannot allocate, whatever the limits allow (Python:
+    /// `MemoryError`); worded as the input that asked for it.
+    #[error("input `{name}`: {reason}")]
+    Memory { name: String, reason: String },
+
     /// A NaN or infinity in a result: never returned as a success.
     #[error("non-finite result: {reason}")]
     NonFiniteOutput { reason: String },

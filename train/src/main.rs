@@ -1,5 +1,9 @@
 //! `nina-train`: train, evaluate and export NinA policies and the baselines.
 
+// The bounded flag parsers of `nina` (one file, no dependency on the CLI crate).
+#[path = "../../native/src/flags.rs"]
+mod flags;
+
 use anyhow::{bail, Context, Result};
 use burn::tensor::backend::AutodiffBackend;
 use clap::{Parser, Subcommand, ValueEnum};
@@ -48,48 +52,54 @@ struct TrainArgs {
     kind: Kind,
     #[arg(long, value_enum, default_value = "small")]
     size: Size,
-    #[arg(long, default_value_t = 4000)]
+    /// Optimizer steps, in [1, 100000000].
+    #[arg(long, default_value_t = 4000, allow_negative_numbers = true, value_parser = flags::count(1, MAX_STEPS))]
     steps: usize,
-    #[arg(long, default_value_t = 80)]
+    /// Samples per step, in [1, 65536].
+    #[arg(long, default_value_t = 80, allow_negative_numbers = true, value_parser = flags::count(1, MAX_BATCH))]
     batch: usize,
     /// Peak learning rate of the tri-stage schedule (the reference fine-tunes at 2e-5; from scratch on
-    /// small data 1e-3 works).
-    #[arg(long, default_value_t = 1e-3)]
+    /// small data 1e-3 works); finite, in [0, 10].
+    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true, value_parser = flags::float(0.0, 10.0))]
     lr: f64,
-    #[arg(long, default_value_t = 0.05)]
+    /// AdamW weight decay, finite, in [0, 10].
+    #[arg(long, default_value_t = 0.05, allow_negative_numbers = true, value_parser = flags::float(0.0, 10.0))]
     weight_decay: f64,
     /// Training noise on the actions (NinA): x + sigma eps, then clamp (see --no-noise-clamp).
     /// Default 0.03 (the paper's); with --resume, given, it replaces the run's own from the saved
-    /// step on.
-    #[arg(long)]
+    /// step on. Finite, in [0, 10].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::float(0.0, 10.0))]
     sigma: Option<f64>,
     /// NinA: score x + sigma eps without the reference's clamp to [-1, 1] (saturated actions then
     /// stay Gaussian bumps, not point masses: docs/training.md). With --resume it applies from the
     /// saved step on.
     #[arg(long)]
     no_noise_clamp: bool,
-    #[arg(long, default_value_t = 42)]
+    /// Seed of the weights, the batches and the noise (any u64).
+    #[arg(long, default_value_t = 42, allow_negative_numbers = true)]
     seed: u64,
     /// NinA-Transformer conditioner dropout: attention, residual and head dropouts (the reference
-    /// uses 0.1; with small data and small widths 0 trains better: docs/training.md).
-    #[arg(long, default_value_t = nina_runtime::flow::TransDropout::REFERENCE.attn)]
+    /// uses 0.1; with small data and small widths 0 trains better: docs/training.md); in [0, 1).
+    #[arg(long, default_value_t = nina_runtime::flow::TransDropout::REFERENCE.attn, allow_negative_numbers = true, value_parser = flags::fraction())]
     dropout: f64,
-    /// Chunk length T.
-    #[arg(long, default_value_t = 10)]
+    /// Chunk length T, in [1, 1024].
+    #[arg(long, default_value_t = 10, allow_negative_numbers = true, value_parser = flags::count(1, 1024))]
     horizon: usize,
-    /// Encoder output width (the head's vlm_dim).
-    #[arg(long, default_value_t = 64)]
+    /// Encoder output width (the head's vlm_dim), in [1, 8192].
+    #[arg(long, default_value_t = 64, allow_negative_numbers = true, value_parser = flags::count(1, MAX_WIDTH))]
     vlm_dim: usize,
-    #[arg(long, default_value_t = 16)]
+    /// Width of the task embedding, in [1, 1024].
+    #[arg(long, default_value_t = 16, allow_negative_numbers = true, value_parser = flags::count(1, 1024))]
     task_dim: usize,
-    #[arg(long, default_value_t = 128)]
+    /// Hidden width of the observation encoder, in [1, 8192].
+    #[arg(long, default_value_t = 128, allow_negative_numbers = true, value_parser = flags::count(1, MAX_WIDTH))]
     encoder_hidden: usize,
     /// Run directory (checkpoints, logs).
     #[arg(long)]
     out: PathBuf,
     /// NinA kinds: coupling steps (the flow's n_layers) instead of the size preset's (small: 12 for
-    /// nina-mlp, 6 for nina-transformer; paper: 28 and 18). A resumed run keeps its own.
-    #[arg(long, conflicts_with = "resume")]
+    /// nina-mlp, 6 for nina-transformer; paper: 28 and 18), in [1, 1024]. A resumed run keeps its own.
+    #[arg(long, conflicts_with = "resume", allow_negative_numbers = true, value_parser = flags::count(1, 1024))]
     flow_steps: Option<usize>,
     /// Continue the run in OUT/checkpoint, to the total steps it was started with (--steps is
     /// ignored; see --extend-to).
@@ -102,16 +112,18 @@ struct TrainArgs {
     #[arg(long, conflicts_with_all = ["resume", "flow_steps", "size", "horizon", "vlm_dim", "task_dim", "encoder_hidden"])]
     init: Option<PathBuf>,
     /// With --resume: continue to this many steps in all, the learning-rate schedule becoming that
-    /// of a run of this length from the saved step on (a warm restart of a finished run).
-    #[arg(long, requires = "resume")]
+    /// of a run of this length from the saved step on (a warm restart of a finished run); in [1,
+    /// 100000000].
+    #[arg(long, requires = "resume", allow_negative_numbers = true, value_parser = flags::count(1, MAX_STEPS))]
     extend_to: Option<usize>,
     /// Anneal the learning rate linearly to zero over the last N steps, from where the tri-stage
     /// schedule is at that point (the reference's schedule ends at half its peak; default 0 = off).
     /// With --resume it replaces the run's own: `--resume --extend-to 30000 --cooldown 4000` gives
-    /// a finished 26000-step run a 4000-step anneal.
-    #[arg(long)]
+    /// a finished 26000-step run a 4000-step anneal. In [0, 100000000].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::count(0, MAX_STEPS))]
     cooldown: Option<usize>,
-    #[arg(long, default_value_t = 1000)]
+    /// Steps between checkpoints, in [0, 100000000] (0: none before the end).
+    #[arg(long, default_value_t = 1000, allow_negative_numbers = true, value_parser = flags::count(0, MAX_STEPS))]
     checkpoint_every: usize,
     #[arg(long, value_enum, default_value = "cpu")]
     device: Device,
@@ -135,10 +147,12 @@ struct EvalArgs {
     /// An exported policy (any kind).
     #[arg(long)]
     model: PathBuf,
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the rollouts' noise (any u64).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     seed: u64,
-    /// Scale of the base noise in rollouts (NinA only; 1 samples the model's distribution).
-    #[arg(long, default_value_t = 1.0)]
+    /// Scale of the base noise in rollouts (NinA only; 1 samples the model's distribution); finite,
+    /// in [0, 1000].
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = flags::float32(0.0, 1000.0))]
     temperature: f32,
     /// Episodes to score: the held-out ones, or the training ones (to pick a temperature without
     /// looking at the held-out demonstrations)
@@ -154,16 +168,27 @@ struct ThroughputArgs {
     kind: Kind,
     #[arg(long, value_enum, default_value = "paper")]
     size: Size,
-    #[arg(long, default_value_t = 80)]
+    /// Samples per step, in [1, 65536].
+    #[arg(long, default_value_t = 80, allow_negative_numbers = true, value_parser = flags::count(1, MAX_BATCH))]
     batch: usize,
-    #[arg(long, default_value_t = 20)]
+    /// Steps timed (the first is a warm-up), in [2, 1000000].
+    #[arg(long, default_value_t = 20, allow_negative_numbers = true, value_parser = flags::count(2, 1_000_000))]
     steps: usize,
     #[arg(long, value_enum, default_value = "cpu")]
     device: Device,
 }
 
+/// The most steps a run (or `--extend-to`, `--cooldown`, `--checkpoint-every`) may give.
+const MAX_STEPS: usize = 100_000_000;
+/// The largest batch.
+const MAX_BATCH: usize = 1 << 16;
+/// The widest encoder layer (`--vlm-dim`, `--encoder-hidden`): 8192 x 8192 f32 weights are 256 MiB.
+const MAX_WIDTH: usize = 8192;
+
 fn main() -> Result<()> {
-    match Cli::parse().cmd {
+    // A flag's value out of its range is one `error:` line and exit code 1.
+    let cli: Cli = flags::parse();
+    match cli.cmd {
         Cmd::Train(a) => match a.device {
             Device::Cpu => train::<nina_train::CpuBackend>(a, Default::default()),
             Device::Wgpu => train::<nina_train::WgpuBackend>(a, Default::default()),
@@ -240,9 +265,6 @@ fn card(
 fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
     let data =
         Arc::new(Dataset::open(&a.data).with_context(|| format!("loading {}", a.data.display()))?);
-    if !(0.0..1.0).contains(&a.dropout) {
-        bail!("--dropout must be in [0, 1), got {}", a.dropout);
-    }
     let ckpt = nina_train::trainer::run_dir(&a.out);
     let mut t = if a.resume {
         let change = nina_train::Reschedule {

@@ -122,6 +122,59 @@ impl Limits {
     }
 }
 
+/// Requests whose buffers take less than this are not probed: every request within the default
+/// limits, so the probe costs nothing on the fast path.
+const PROBE_BYTES: usize = 64 << 20;
+
+fn gb(bytes: usize) -> String {
+    format!("{:.1} GB", bytes as f64 / 1e9)
+}
+
+/// What the OS says is available (Linux `MemAvailable`), where it says.
+fn available_bytes() -> Option<usize> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: usize = line.split_whitespace().nth(1)?.parse().ok()?;
+    kb.checked_mul(1024)
+}
+
+/// Checks that the host buffers of a request of `rows` chunks of `flat` floats (its noise or given
+/// chunks, its result and its log p, f32 each) can be allocated, whatever the limits were raised
+/// to: a request that needs more than the OS can give, or more than it says is available, is a
+/// [`NinaError::Memory`] naming `samples_name`, not an allocation failure that aborts the process.
+pub fn check_memory(rows: usize, flat: usize, samples_name: &str) -> Result<()> {
+    let bytes = flat
+        .checked_mul(2)
+        .and_then(|f| f.checked_add(1))
+        .and_then(|f| f.checked_mul(rows))
+        .and_then(|v| v.checked_mul(4));
+    let refuse = |what: String| NinaError::Memory {
+        name: samples_name.to_string(),
+        reason: format!("{rows} chunks of {flat} floats need {what} of memory for their buffers"),
+    };
+    let Some(bytes) = bytes else {
+        return Err(refuse("more than 2^64 bytes".into()));
+    };
+    if bytes < PROBE_BYTES {
+        return Ok(());
+    }
+    if let Some(avail) = available_bytes().filter(|&a| bytes > a) {
+        return Err(refuse(format!(
+            "{}, more than this machine has available ({})",
+            gb(bytes),
+            gb(avail)
+        )));
+    }
+    // Reserved (address space only, nothing touched) and given back at once.
+    let mut probe: Vec<u8> = Vec::new();
+    probe.try_reserve_exact(bytes).map_err(|_| {
+        refuse(format!(
+            "{}, more than this machine can allocate",
+            gb(bytes)
+        ))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -159,5 +212,15 @@ mod tests {
             .unwrap_err();
         assert!(e.to_string().contains("input `--n`"), "{e}");
         assert_eq!(l.max_samples_for(70), 4096.min((4 << 20) / (4 * 71)));
+    }
+
+    #[test]
+    fn a_request_the_machine_cannot_hold_is_refused_not_allocated() {
+        assert!(check_memory(4096, 70, "n").is_ok());
+        for rows in [1usize << 50, usize::MAX / 3] {
+            let e = check_memory(rows, 20, "n").unwrap_err();
+            assert!(matches!(e, NinaError::Memory { .. }), "{e:?}");
+            assert!(e.to_string().starts_with("input `n`: "), "{e}");
+        }
     }
 }

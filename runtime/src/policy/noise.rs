@@ -40,7 +40,12 @@ pub(crate) fn draw(
     name: &str,
 ) -> Result<Vec<f32>> {
     check_temperature(temperature, name)?;
-    let mut z = vec![0.0; len];
+    let mut z = Vec::new();
+    z.try_reserve_exact(len).map_err(|_| NinaError::Memory {
+        name: name.to_string(),
+        reason: format!("cannot allocate the base noise ({len} floats)"),
+    })?;
+    z.resize(len, 0.0);
     gaussian_noise(rng, &mut z, temperature);
     if let Some(v) = z.iter().find(|v| !v.is_finite()) {
         return Err(NinaError::input(

@@ -181,6 +181,7 @@ impl Rules {
         let rows = self
             .limits
             .check(req.n_obs, req.n_samples, f, n.batch, n.samples)?;
+        super::limits::check_memory(rows, f, n.samples)?;
         let needs_density = !matches!(
             req.work,
             Work::Sample {
