@@ -54,6 +54,8 @@ if [ -x .venv/bin/python ]; then
   step "Python package: pip install ./python into .venv (the README's way), then pytest python/tests"
   .venv/bin/python -m pip install -q ./python
   NINA="$NINA" .venv/bin/python -m pytest -q -rs python/tests
+  step "ONNX export: tools/onnx_export.py's graphs in ONNX Runtime and tract against nina sample --json and the reference fixtures (tools/test_onnx_export.py)"
+  NINA="$NINA" .venv/bin/python -m pytest -q -rs tools/test_onnx_export.py
 else
   echo; echo "== Python package skipped: no .venv (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1
