@@ -13,7 +13,9 @@ round by round, for each batch and thread count: `nina bench --paths cpu` (NINA_
 triangular solves every call as the reference does). Each record is the better round's median, timed like
 `nina bench` (3 warm-up calls, then runs until --seconds and at least 10, or 3 for slow calls). The records
 are in `nina bench --json`'s schema: path `cpu` (nina), `onnxruntime-cpu`, `tract`, `torch-eager`; the
-adapter names the thread count and the runtime's version.
+adapter names the thread count and the runtime's version. Each record also carries `load_avg_1m` (the
+1-minute load average before and after its group) and its `round`; `--max-load` waits for a quieter
+machine before each group.
 """
 
 import argparse
@@ -198,6 +200,14 @@ def nina_bench(nina, model_file, batch, threads, seconds, tmp):
     return rec, file
 
 
+def wait_for_quiet(max_load, max_wait):
+    """Waits (up to max_wait s) until the 1-minute load average is below max_load; the seconds waited."""
+    t0 = time.perf_counter()
+    while max_load > 0 and os.getloadavg()[0] >= max_load and time.perf_counter() - t0 < max_wait:
+        time.sleep(2)
+    return time.perf_counter() - t0 if max_load > 0 and time.perf_counter() - t0 > 1 else 0.0
+
+
 def machine():
     cpu = platform.machine()
     try:
@@ -226,6 +236,9 @@ def main(argv=None):
     ap.add_argument("--peers", default="onnxruntime,tract,torch", help="any of onnxruntime, tract, torch")
     ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds; each record keeps its best")
     ap.add_argument("--seconds", type=float, default=1.0, help="time budget per record and round")
+    ap.add_argument("--max-load", type=float, default=0.0,
+                    help="before each group of records, wait until the 1-minute load average is below this (0: never)")
+    ap.add_argument("--max-wait", type=float, default=120.0, help="the longest such wait, seconds")
     ap.add_argument("--json", required=True)
     a = ap.parse_args(argv)
     batches = [int(b) for b in a.batch.split(",")]
@@ -282,6 +295,8 @@ def main(argv=None):
                     checked[(name, batch)] = (feeds, exp, max(1.0, float(np.abs(exp).max())))
                 feeds, exp, scale = checked[(name, batch)]
                 for th in threads:
+                    waited = wait_for_quiet(a.max_load, a.max_wait)
+                    load0 = os.getloadavg()[0]
                     rec, nina_file = nina_bench(a.nina, f, batch, th, a.seconds, tmp)
                     rec["adapter"] = f"{thread_label(th)} (nina {nina_file['versions']['nina']})"
                     rec["model"] = name
@@ -305,12 +320,16 @@ def main(argv=None):
                         runs.append((r.path, record(name, r.path, adapter, batch, host, times, first, setup, diff,
                                                     status, "nina cpu (nina sample --no-clamp, same noise)")))
                         del r
+                    load1 = os.getloadavg()[0]
                     for path, rr in runs:
+                        rr["load_avg_1m"] = [round(load0, 2), round(load1, 2)]
+                        rr["round"] = rnd + 1
                         key = (name, path, rr["adapter"], batch)
                         if key not in best or rr["median_ms"] < best[key]["median_ms"]:
                             best[key] = rr
                         print(f"round {rnd + 1} {name:<17} {path:<16} {rr['adapter']:<34} batch {batch:>3}: "
-                              f"median {rr['median_ms']:.4f} ms, max diff {rr['max_abs_diff']:.1e} {rr['status']}",
+                              f"median {rr['median_ms']:.4f} ms, max diff {rr['max_abs_diff']:.1e} {rr['status']}, "
+                              f"load {load0:.2f}-{load1:.2f}" + (f" (waited {waited:.0f} s)" if waited else ""),
                               file=sys.stderr)
     load = os.getloadavg()
     rev = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True, cwd=ROOT)
