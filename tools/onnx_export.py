@@ -132,8 +132,9 @@ class Graph:
         return self.op("Slice", x, self.i64([start]), self.i64([end]), self.i64([axis]))
 
     def gelu(self, x):
-        """Exact (erf) GELU from primitives, which every runtime has (ORT fuses it back)."""
-        e = self.op("Erf", self.op("Mul", x, self.w(np.float32(1 / math.sqrt(2)), "rsqrt2")))
+        """Exact (erf) GELU from primitives, which every runtime has; in the form ONNX Runtime's
+        GeluFusion recognises (x / sqrt(2), not x * (1 / sqrt(2)): 10% faster there)."""
+        e = self.op("Erf", self.op("Div", x, self.w(np.float32(math.sqrt(2)), "sqrt2")))
         return self.op("Mul", self.op("Mul", x, self.op("Add", e, self.w(np.float32(1), "one"))),
                        self.w(np.float32(0.5), "half"))
 
@@ -278,41 +279,25 @@ def build(t, cfg, enc, stats, clamp=True, opset=17):
 
 def mlp_coupling(g, t, cp, x, ck, F, h):
     """Inverse of one MLP affine coupling on x [B, N, F]; ck [B, 1, 2h] the conditioning term.
-    Returns (x, s)."""
+    Returns (x, s). The two nets' first layers are one product (their x1 columns); the rest runs as two
+    branches (measured faster in ONNX Runtime than block-diagonal products: 1.88 against 2.24 ms at
+    batch 64, 0.445 against 0.463 ms at batch 1, paper size, one thread)."""
     half = F // 2
     x1, x2 = g.slice(x, 0, half, -1), g.slice(x, half, F, -1)
     nets = [{k: t[f"{cp}.{n}.net.{k}"] for k in
              ("0.weight", "1.weight", "1.bias", "3.weight", "3.bias", "4.weight", "4.bias", "6.weight", "6.bias")}
             for n in ("scale_net", "shift_net")]
-    # First layer of both nets in one product (their x1 columns), plus the context term.
     w0x = np.concatenate([n["0.weight"][:, :half].T for n in nets], 1)  # [half, 2h]
     a = g.op("Add", g.op("MatMul", x1, g.w(w0x, "w0x")), ck)  # [B, N, 2h]
-
-    def norm_gelu(a, key):
-        a = g.op("Reshape", a, g.i64([0, 0, 2, h]))
-        a = g.op("LayerNormalization", a, g.w(np.ones(h), "ones"), g.w(np.zeros(h), "zeros"),
-                 axis=-1, epsilon=1e-5)
-        a = g.op("Add", g.op("Mul", a, g.w(np.stack([n[key + ".weight"] for n in nets]), "ln_w")),
-                 g.w(np.stack([n[key + ".bias"] for n in nets]), "ln_b"))
-        return g.gelu(g.op("Reshape", a, g.i64([0, 0, 2 * h])))
-
-    def block_diag(ws):
-        out = np.zeros((sum(w.shape[1] for w in ws), sum(w.shape[0] for w in ws)), np.float32)
-        r = c = 0
-        for w in ws:
-            out[r:r + w.shape[1], c:c + w.shape[0]] = w.T
-            r, c = r + w.shape[1], c + w.shape[0]
-        return out
-
-    a = norm_gelu(a, "1")
-    a = g.op("Add", g.op("MatMul", a, g.w(block_diag([n["3.weight"] for n in nets]), "w3")),
-             g.w(np.concatenate([n["3.bias"] for n in nets]), "b3"))
-    a = norm_gelu(a, "4")
-    st = g.op("Add", g.op("MatMul", a, g.w(block_diag([n["6.weight"] for n in nets]), "w6")),
-              g.w(np.concatenate([n["6.bias"] for n in nets]), "b6"))  # [B, N, 2 half]
-    s = g.op("Tanh", g.slice(st, 0, half, -1))
-    sh = g.slice(st, half, 2 * half, -1)
-    x2 = g.op("Mul", g.op("Sub", x2, sh), g.op("Exp", g.op("Neg", s)))
+    outs = []
+    for i, n in enumerate(nets):
+        b = g.slice(a, i * h, (i + 1) * h, -1)
+        b = g.gelu(g.layer_norm(b, n["1.weight"], n["1.bias"]))
+        b = g.linear(b, n["3.weight"], n["3.bias"], "l3")
+        b = g.gelu(g.layer_norm(b, n["4.weight"], n["4.bias"]))
+        outs.append(g.linear(b, n["6.weight"], n["6.bias"], "l6"))
+    s = g.op("Tanh", outs[0])
+    x2 = g.op("Mul", g.op("Sub", x2, outs[1]), g.op("Exp", g.op("Neg", s)))
     return g.op("Concat", x1, x2, axis=-1), s
 
 
