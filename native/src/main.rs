@@ -11,6 +11,7 @@ mod out;
 mod plot;
 mod sample;
 mod serve;
+mod view;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -46,6 +47,8 @@ enum Cmd {
     Adapters(adapters::Args),
     /// Time every execution path (and adapter) on the paper's model sizes, checking outputs.
     Bench(bench::Args),
+    /// Draw K sampled closed-loop rollouts (LASA) or chunks in a window, or headless to a PNG.
+    View(view::Args),
 }
 
 fn main() {
@@ -61,6 +64,7 @@ fn main() {
         Cmd::Bench(a) => bench::run(a),
         Cmd::Adapters(a) => adapters::run(a),
         Cmd::Serve(a) => serve::run(a),
+        Cmd::View(a) => view::run(a),
     };
     // One line naming the problem (the context chain joined), exit code 1; usage errors are clap's
     // (exit code 2).
