@@ -34,10 +34,14 @@
 //!   the K sampled chunks' values over the T steps, for the observation `--start` (default: the
 //!   encoder's state mean).
 
+// Without the window the keys' helpers go unused.
+#![cfg_attr(not(feature = "window"), allow(dead_code))]
+
 mod font;
 mod paint;
 mod render;
 mod rollout;
+#[cfg(feature = "window")]
 mod window;
 
 use crate::outln;
@@ -60,9 +64,9 @@ pub struct Args {
     model: String,
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Task id (LASA: the shape, 0-29).
-    #[arg(long, default_value_t = 13)]
-    task: usize,
+    /// Task id (LASA: the shape, 0-29; default 13, Multi_Models_2, the README's example; others 0).
+    #[arg(long)]
+    task: Option<usize>,
     /// Samples per rollout (1-16).
     #[arg(long, short = 'k', default_value_t = 8)]
     k: usize,
@@ -97,7 +101,7 @@ pub struct Args {
     #[arg(long)]
     no_timing_text: bool,
     /// Picture size in pixels, WIDTHxHEIGHT.
-    #[arg(long, default_value = "960x660")]
+    #[arg(long, default_value = "960x680")]
     size: String,
 }
 
@@ -137,7 +141,7 @@ pub(crate) struct View {
 fn parse_size(s: &str) -> Result<(u32, u32)> {
     let (w, h) = s
         .split_once('x')
-        .context("--size: expected WIDTHxHEIGHT, e.g. 960x660")?;
+        .context("--size: expected WIDTHxHEIGHT, e.g. 960x680")?;
     let (w, h): (u32, u32) = (w.parse()?, h.parse()?);
     if !(200..=8192).contains(&w) || !(200..=8192).contains(&h) {
         bail!("--size: each side must be 200 to 8192 pixels");
@@ -204,9 +208,7 @@ impl View {
         let b = policy.backend();
         let shared = b.path == PathKind::Wgsl && b.adapter.as_ref() == Some(&gpu.info);
         let lasa = lasa_data(&policy)?;
-        let n_tasks = policy
-            .encoder()
-            .map_or(1, |e| e.config.num_tasks.max(1));
+        let n_tasks = policy.encoder().map_or(1, |e| e.config.num_tasks.max(1));
         let start = if !a.start.is_empty() {
             a.start.clone()
         } else if lasa.is_some() {
@@ -217,10 +219,11 @@ impl View {
                 .map(|e| e.config.state_mean.iter().map(|&v| f64::from(v)).collect())
                 .unwrap_or_else(|| vec![0.0; policy.config().vlm_dim])
         };
-        anyhow::ensure!(a.task < n_tasks, "--task: the model has {n_tasks} tasks");
+        let task = a.task.unwrap_or(if lasa.is_some() { 13 } else { 0 });
+        anyhow::ensure!(task < n_tasks, "--task: the model has {n_tasks} tasks");
         let params = Params {
             start,
-            task: a.task,
+            task,
             k: a.k,
             temperature: a.temperature,
             seed: a.seed,
@@ -288,7 +291,7 @@ impl View {
         let m = 20.0;
         let panel = 320.0_f64.min(f64::from(w) * 0.4);
         let size = (f64::from(w) - panel - 2.0 * m)
-            .min(f64::from(h) - 2.0 * m - 20.0)
+            .min(f64::from(h) - 2.0 * m - 36.0)
             .max(50.0);
         (m, m, size)
     }
@@ -300,49 +303,63 @@ impl View {
 
     /// The state under pixel (x, y), clamped to [-1, 1]^2 (the page's fromEvent).
     pub fn state_at(w: u32, h: u32, x: f64, y: f64) -> [f64; 2] {
-        let p = Self::transform(w, h).inverse().transform_point2(DVec2::new(x, y));
+        let p = Self::transform(w, h)
+            .inverse()
+            .transform_point2(DVec2::new(x, y));
         [p.x.clamp(-1.0, 1.0), p.y.clamp(-1.0, 1.0)]
     }
 
     fn backend_text(b: &BackendInfo) -> String {
         match &b.adapter {
-            Some(a) => format!("{} on {} ({}, {})", b.path, a.name, a.backend, a.device_type),
+            Some(a) => format!(
+                "{} on {} ({}, {})",
+                b.path, a.name, a.backend, a.device_type
+            ),
             None => format!("{} on the CPU", b.path),
         }
     }
 
-    /// The status line: backend, adapter, the drawing device, latency per call, frame rate.
-    pub fn status_line(&self) -> String {
+    /// The status line, in two parts: the backend, adapter and drawing device; the latency per call
+    /// and the frame rate.
+    pub fn status(&self) -> (String, String) {
         let b = self.policy.backend();
-        let mut s = Self::backend_text(b);
-        s += if self.shared {
-            " | drawn on the same device"
+        let mut dev = Self::backend_text(b);
+        if self.shared {
+            dev += ", drawn on the same wgpu device";
         } else {
-            " | drawn on "
-        };
-        if !self.shared {
-            s += &self.draw_adapter;
+            dev += &format!(", drawn on {}", self.draw_adapter);
         }
+        let mut t = String::new();
         if let Some(r) = &self.rollout {
             if self.timings {
-                let many = rollout::median_ms(&r.calls, true);
-                let one = rollout::median_ms(&r.calls, false);
-                s += " | per call:";
-                if let Some(m) = many {
-                    s += &format!(" n={} {m:.2} ms", self.params.k);
+                t += "per call:";
+                if let Some(m) = rollout::median_ms(&r.calls, true) {
+                    t += &format!(" n={} {m:.2} ms", self.params.k);
                 }
-                if let Some(m) = one {
-                    s += &format!(" n=1 {m:.2} ms (median)");
+                if let Some(m) = rollout::median_ms(&r.calls, false) {
+                    t += &format!(", n=1 {m:.2} ms (median)");
                 }
-                s += &format!(" | {} calls {:.1} ms", r.calls.len(), r.ms);
+                t += &format!(" | rollout {} calls {:.1} ms", r.calls.len(), r.ms);
                 if let Some(f) = self.fps {
-                    s += &format!(" | {f:.1} fps");
+                    t += &format!(" | {f:.1} fps");
+                }
+                if let Some(d) = self.draw_ms {
+                    t += &format!(" | draw {d:.1} ms");
                 }
             } else {
-                s += &format!(" | {} calls", r.calls.len());
+                t += &format!("rollout {} calls (timings left out)", r.calls.len());
             }
         }
-        s
+        (dev, t)
+    }
+
+    pub fn status_line(&self) -> String {
+        let (a, b) = self.status();
+        if b.is_empty() {
+            a
+        } else {
+            format!("{a} | {b}")
+        }
     }
 
     /// One frame's geometry.
@@ -375,13 +392,38 @@ impl View {
         let tl = px(-1.0, 1.0);
         c.rect_stroke(tl.x, tl.y, size as f32, size as f32, u, hex(0xb8b8b0));
         let label = hex(0x9a9a94);
-        c.text(px(-1.0, 0.0).x + 2.0 * u, px(0.0, 0.0).y - 15.0 * u, "-1", 1.0, label);
-        c.text(px(1.0, 0.0).x - 9.0 * u, px(0.0, 0.0).y - 15.0 * u, "1", 1.0, label);
-        c.text(px(0.0, 0.0).x + 3.0 * u, px(0.0, 1.0).y + 2.0 * u, "1", 1.0, label);
+        c.text(
+            px(-1.0, 0.0).x + 2.0 * u,
+            px(0.0, 0.0).y - 15.0 * u,
+            "-1",
+            1.0,
+            label,
+        );
+        c.text(
+            px(1.0, 0.0).x - 9.0 * u,
+            px(0.0, 0.0).y - 15.0 * u,
+            "1",
+            1.0,
+            label,
+        );
+        c.text(
+            px(0.0, 0.0).x + 3.0 * u,
+            px(0.0, 1.0).y + 2.0 * u,
+            "1",
+            1.0,
+            label,
+        );
         // the held-out demonstration, faint: rgba(60,60,60,0.22) over white, opaque
         if let Some(shape) = lasa.shapes.get(self.params.task) {
             let pts: Vec<Vec2> = shape.demo.iter().map(|p| to_px(&g, *p)).collect();
             c.polyline(&pts, 6.0 * u, hex(0xd4d4d4));
+            let mm = if shape.multimodal {
+                " (multimodal)"
+            } else {
+                ""
+            };
+            let title = format!("{}: {}{mm}", shape.index, shape.name);
+            c.text(tl.x + 6.0 * u, tl.y + 6.0 * u, &title, 1.0, hex(0x55554f));
         }
         // the goal: the origin, drawn at the "near" radius
         let goal_r = (3.0 * u).max((rollout::NEAR / 2.0 * size) as f32);
@@ -419,23 +461,20 @@ impl View {
             let top = t + dim as f64 * (hgt + gap);
             // x: step 0..T-1 across the square; y: [-1, 1] up.
             let g = DAffine2::from_translation(DVec2::new(l, top + hgt / 2.0))
-                * DAffine2::from_scale(DVec2::new(
-                    size / (tt.max(2) - 1) as f64,
-                    -hgt / 2.0,
-                ));
+                * DAffine2::from_scale(DVec2::new(size / (tt.max(2) - 1) as f64, -hgt / 2.0));
             let p = |x: f64, y: f64| to_px(&g, [x, y]);
             c.rect(l as f32, top as f32, size as f32, hgt as f32, hex(0xfbfbf9));
             c.line(p(0.0, 0.0), p((tt - 1) as f64, 0.0), 1.0, hex(0xd0d0ca));
             for k in 0..tt {
                 c.line(p(k as f64, -1.0), p(k as f64, 1.0), 1.0, hex(0xeeeeea));
             }
-            c.rect_stroke(l as f32, top as f32, size as f32, hgt as f32, 1.0, hex(0xb8b8b0));
-            c.text(
-                l as f32 + 4.0,
-                top as f32 + 2.0,
-                &format!("action[{dim}]  (+1 top, -1 bottom; step 0-{})", tt - 1),
+            c.rect_stroke(
+                l as f32,
+                top as f32,
+                size as f32,
+                hgt as f32,
                 1.0,
-                hex(0x55554f),
+                hex(0xb8b8b0),
             );
             if let Some(r) = &self.rollout {
                 for (i, s) in r.samples.iter().enumerate() {
@@ -449,6 +488,15 @@ impl View {
                     }
                 }
             }
+            let label = format!("action[{dim}]  (+1 top, -1 bottom; steps 0-{})", tt - 1);
+            c.rect(
+                l as f32 + 2.0,
+                top as f32 + 2.0,
+                label.len() as f32 * 6.0 + 6.0,
+                15.0,
+                hex(0xfbfbf9),
+            );
+            c.text(l as f32 + 5.0, top as f32 + 3.0, &label, 1.0, hex(0x55554f));
         }
     }
 
@@ -471,7 +519,12 @@ impl View {
             Some(l) => {
                 if let Some(s) = l.shapes.get(p.task) {
                     let mm = if s.multimodal { " (multimodal)" } else { "" };
-                    line(c, &mut yy, &format!("task {}: {}{mm}", s.index, s.name), ink);
+                    line(
+                        c,
+                        &mut yy,
+                        &format!("task {}: {}{mm}", s.index, s.name),
+                        ink,
+                    );
                 }
                 line(
                     c,
@@ -493,7 +546,10 @@ impl View {
         line(
             c,
             &mut yy,
-            &format!("K {}  temperature {:.2}  seed {}", p.k, p.temperature, p.seed),
+            &format!(
+                "K {}  temperature {:.2}  seed {}",
+                p.k, p.temperature, p.seed
+            ),
             ink,
         );
         yy += 8.0;
@@ -547,10 +603,11 @@ impl View {
             line(c, &mut yy, k, soft);
         }
         // status line across the bottom
-        let status = self.status_line();
-        let sy = h as f32 - 18.0;
-        c.rect(0.0, sy - 4.0, w as f32, 22.0, hex(0xf3f3ef));
-        c.text(8.0, sy, &status, 1.0, ink);
+        let (dev, times) = self.status();
+        let sy = h as f32 - 34.0;
+        c.rect(0.0, sy - 4.0, w as f32, 38.0, hex(0xf3f3ef));
+        c.text(8.0, sy, &dev, 1.0, ink);
+        c.text(8.0, sy + 16.0, &times, 1.0, ink);
     }
 
     /// What was drawn, for stdout and --json.
@@ -618,7 +675,10 @@ pub fn run(a: Args) -> Result<()> {
     let (w, h) = parse_size(&a.size)?;
     let (mut view, gpu) = View::open(&a)?;
     if a.screenshot.is_none() {
+        #[cfg(feature = "window")]
         return window::run(view, gpu, w, h, a.frames, a.json.as_deref());
+        #[cfg(not(feature = "window"))]
+        bail!("this nina was built without the `window` feature; headless: nina view MODEL --screenshot FILE.png");
     }
     let out = a.screenshot.as_ref().expect("checked");
     let frames = a.frames.unwrap_or(1).max(1);

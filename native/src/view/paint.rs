@@ -65,7 +65,8 @@ impl Canvas {
     }
 
     fn v(&mut self, p: Vec2, c: Rgba) {
-        self.verts.extend_from_slice(&[p.x, p.y, c[0], c[1], c[2], c[3]]);
+        self.verts
+            .extend_from_slice(&[p.x, p.y, c[0], c[1], c[2], c[3]]);
     }
 
     pub fn tri(&mut self, a: Vec2, b: Vec2, c: Vec2, col: Rgba) {
@@ -95,7 +96,7 @@ impl Canvas {
     pub fn line(&mut self, a: Vec2, b: Vec2, w: f32, col: Rgba) {
         let d = b - a;
         let len = d.length();
-        if !(len > 1e-6) {
+        if len.is_nan() || len <= 1e-6 {
             return;
         }
         let n = Vec2::new(-d.y, d.x) / len * (w / 2.0);

@@ -115,7 +115,10 @@ fn logp_of(out: &Output, i: usize) -> f32 {
 }
 
 fn apply_chunk(s: &mut Sample, a2s: f64, actions: &[f32], logp: f32, density: bool, max: usize) {
-    let [mut x, mut y] = *s.states.last().expect("a sample starts with its start state");
+    let [mut x, mut y] = *s
+        .states
+        .last()
+        .expect("a sample starts with its start state");
     for a in actions.chunks_exact(2) {
         x += a2s * f64::from(a[0]);
         y += a2s * f64::from(a[1]);

@@ -97,7 +97,8 @@ impl App {
         let (w, h) = (s.config.width, s.config.height);
         let d0 = Instant::now();
         let frame = match s.surface.get_current_texture() {
-            wgpu::CurrentSurfaceTexture::Success(f) | wgpu::CurrentSurfaceTexture::Suboptimal(f) => f,
+            wgpu::CurrentSurfaceTexture::Success(f)
+            | wgpu::CurrentSurfaceTexture::Suboptimal(f) => f,
             wgpu::CurrentSurfaceTexture::Outdated | wgpu::CurrentSurfaceTexture::Lost => {
                 s.surface.configure(&self.gpu.device, &s.config);
                 s.window.request_redraw();
@@ -290,6 +291,10 @@ fn outln_frames(frames: u64, secs: f64) {
     crate::outln!(
         "window: {frames} frames in {:.2} s ({:.1} fps)",
         secs,
-        if secs > 0.0 { frames as f64 / secs } else { 0.0 }
+        if secs > 0.0 {
+            frames as f64 / secs
+        } else {
+            0.0
+        }
     );
 }
