@@ -275,15 +275,21 @@ fn metaworld_plots_the_chunk_and_equals_nina_sample() {
     }
 }
 
-/// The window path (winit + the wgpu surface) under Xvfb, when it is installed: 3 frames, then the
-/// same rollouts as the screenshot.
+fn on_path(name: &str) -> Option<PathBuf> {
+    std::env::var_os("PATH").and_then(|p| {
+        std::env::split_paths(&p)
+            .map(|d| d.join(name))
+            .find(|f| f.exists())
+    })
+}
+
+/// The window path (winit + the wgpu surface) under Xvfb, when it is installed. With xdotool too, it is
+/// driven as a person would: a click in the plot moves the start, `.` takes the next seed, `q` quits;
+/// without, it draws 3 frames and closes. Either way its rollouts are the screenshot's for the same
+/// start and seed.
 #[test]
 fn window_under_xvfb() {
-    let Some(xvfb) = std::env::var_os("PATH").and_then(|p| {
-        std::env::split_paths(&p)
-            .map(|d| d.join("Xvfb"))
-            .find(|f| f.exists())
-    }) else {
+    let Some(xvfb) = on_path("Xvfb") else {
         eprintln!("skipped: Xvfb is not installed (apt-get install xvfb)");
         return;
     };
@@ -301,7 +307,6 @@ fn window_under_xvfb() {
         .stderr(Stdio::null())
         .spawn()
         .expect("Xvfb starts");
-    // Wait for its socket.
     let sock = format!("/tmp/.X11-unix/X{}", &display[1..]);
     for _ in 0..100 {
         if Path::new(&sock).exists() {
@@ -309,8 +314,13 @@ fn window_under_xvfb() {
         }
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
-    let (j, sj, sp) = (tmp("win.json"), tmp("win-shot.json"), tmp("win-shot.png"));
-    let out = cmd()
+    let xdotool = on_path("xdotool");
+    if xdotool.is_none() {
+        eprintln!("window test without input: xdotool is not installed (apt-get install xdotool)");
+    }
+    let j = tmp("win.json");
+    let frames = if xdotool.is_some() { "900" } else { "3" };
+    let mut child = cmd()
         .env("DISPLAY", &display)
         .env_remove("WAYLAND_DISPLAY")
         .args([
@@ -318,19 +328,52 @@ fn window_under_xvfb() {
             &model(LASA),
             "--backend",
             "cpu",
-            "--seed",
-            "5",
             "--frames",
-            "3",
+            frames,
             "--json",
             j.to_str().unwrap(),
         ])
-        .output()
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
         .expect("nina runs");
+    if let Some(xd) = &xdotool {
+        let xdo = |args: &[&str]| {
+            let o = Command::new(xd)
+                .env("DISPLAY", &display)
+                .args(args)
+                .output()
+                .expect("xdotool runs");
+            String::from_utf8_lossy(&o.stdout).trim().to_string()
+        };
+        // The default 960x680 window: the plot's square is 600 px at (20, 20), so pixel (170, 170) is
+        // the state (-0.5, 0.5).
+        let wid = xdo(&["search", "--sync", "--name", "nina view"]);
+        if !wid.is_empty() {
+            xdo(&["windowfocus", "--sync", &wid]);
+            xdo(&["mousemove", "170", "170", "click", "1"]);
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            xdo(&["key", "period"]);
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            xdo(&["key", "q"]);
+        }
+    }
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed().as_secs() > 60 {
+            let _ = child.kill();
+            break child.wait().unwrap();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
     let _ = x.kill();
     let _ = x.wait();
-    let err = String::from_utf8_lossy(&out.stderr);
-    if !out.status.success() && err.contains("no wgpu adapter to draw with") {
+    let mut err = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+    if !status.success() && err.contains("no wgpu adapter to draw with") {
         assert!(
             std::env::var("NINA_REQUIRE_ADAPTER").as_deref() != Ok("1"),
             "{err}"
@@ -338,17 +381,35 @@ fn window_under_xvfb() {
         eprintln!("skipped: {}", err.trim());
         return;
     }
-    assert!(out.status.success(), "the window path failed: {err}");
+    assert!(status.success(), "the window path failed: {err}");
     let v = json(&j);
     assert_eq!(v["mode"], "window");
-    assert_eq!(v["frames"], 3);
     assert!(v["surface_format"].is_string());
+    let (start, seed) = if xdotool.is_some() {
+        assert_eq!(
+            v["start"],
+            serde_json::json!([-0.5, 0.5]),
+            "the click did not move the start"
+        );
+        assert_eq!(v["seed"], 1, "`.` did not take the next seed");
+        assert!(
+            v["frames"].as_u64().unwrap() < 900,
+            "`q` did not close the window"
+        );
+        ("-0.5,0.5", "1")
+    } else {
+        assert_eq!(v["frames"], 3);
+        ("0.5,-0.3", "0")
+    };
+    let (sj, sp) = (tmp("win-shot.json"), tmp("win-shot.png"));
     view(&[
         &model(LASA),
         "--backend",
         "cpu",
+        "--start",
+        start,
         "--seed",
-        "5",
+        seed,
         "--screenshot",
         sp.to_str().unwrap(),
         "--json",
@@ -356,10 +417,8 @@ fn window_under_xvfb() {
     ])
     .unwrap();
     let s = json(&sj);
-    for i in 0..8 {
-        assert_eq!(
-            v["rollout"]["samples"][i]["chunks"], s["rollout"]["samples"][i]["chunks"],
-            "window and screenshot rollouts differ (sample {i})"
-        );
-    }
+    assert_eq!(
+        v["rollout"]["samples"], s["rollout"]["samples"],
+        "window and screenshot rollouts differ"
+    );
 }
