@@ -12,6 +12,7 @@ mod out;
 mod plot;
 mod sample;
 mod serve;
+mod view;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -47,6 +48,8 @@ enum Cmd {
     Adapters(adapters::Args),
     /// Time every execution path (and adapter) on the paper's model sizes, checking outputs.
     Bench(bench::Args),
+    /// Draw K sampled closed-loop rollouts (LASA) or chunks in a window, or headless to a PNG.
+    View(view::Args),
 }
 
 fn main() {
@@ -63,6 +66,7 @@ fn main() {
         Cmd::Bench(a) => bench::run(a),
         Cmd::Adapters(a) => adapters::run(a),
         Cmd::Serve(a) => serve::run(a),
+        Cmd::View(a) => view::run(a),
     };
     // One line naming the problem (the context chain joined), exit code 1; usage errors (an unknown
     // flag, a missing argument) are clap's (exit code 2).
