@@ -81,7 +81,8 @@ fi
 
 if "$PY" -c 'import metaworld, msgpack, websockets, packaging' 2> /dev/null; then
   step "MetaWorld smoke test: nina serve (shipped mt10-mlp) + tools/metaworld/eval_client.py, 2 episodes of reach-v3, + protocol.py"
-  "$PY" tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors
+  # In CI openpi-client must be there (.ci/run installs it): its run of the same episodes is not skipped.
+  "$PY" tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors --openpi "$([ -n "${CI:-}" ] && echo yes || echo auto)"
   step "server load test (small): 8 clients x 20 requests bit for bit, a slow reader, a connect-and-drop storm, 300 idle sockets, 20 half-sent 8 MiB frames"
   "$PY" tools/loadtest.py --nina "$NINA" --clients 8 --requests 20 --slow-reader --storm 50 \
     --idle-sockets 300 --half-frames 20 --settle 3 --server-args "--handshake-timeout 2" --rss-bound-mb 400

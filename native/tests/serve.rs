@@ -1145,7 +1145,10 @@ async fn a_neighbour_at_the_size_limits_cannot_fail_another_client() {
         frame(vec![
             ("type", Value::from("infer")),
             ("id", Value::from(i)),
-            ("h", h_value(&(0..4).flat_map(|j| h_for(i + j)).collect::<Vec<_>>())),
+            (
+                "h",
+                h_value(&(0..4).flat_map(|j| h_for(i + j)).collect::<Vec<_>>()),
+            ),
             ("batch", Value::from(4u64)),
             ("num_samples", Value::from(3500u64)),
         ])

@@ -290,6 +290,11 @@ fn on_path(name: &str) -> Option<PathBuf> {
 #[test]
 fn window_under_xvfb() {
     let Some(xvfb) = on_path("Xvfb") else {
+        // .ci/run installs it: in CI a missing Xvfb is a failure, not a skip.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "Xvfb is not installed (apt-get install xvfb; .ci/run does)"
+        );
         eprintln!("skipped: Xvfb is not installed (apt-get install xvfb)");
         return;
     };
@@ -348,9 +353,22 @@ fn window_under_xvfb() {
         };
         // The default 960x680 window: the plot's square is 600 px at (20, 20), so pixel (170, 170) is
         // the state (-0.5, 0.5).
-        let wid = xdo(&["search", "--sync", "--name", "nina view"]);
+        // Polled, not `search --sync` (which waits forever if the window never opens).
+        let mut wid = String::new();
+        let t0 = std::time::Instant::now();
+        while wid.is_empty() && t0.elapsed().as_secs() < 30 && child.try_wait().unwrap().is_none() {
+            wid = xdo(&["search", "--name", "nina view"])
+                .lines()
+                .next()
+                .unwrap_or("")
+                .to_string();
+            if wid.is_empty() {
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        }
         if !wid.is_empty() {
-            xdo(&["windowfocus", "--sync", &wid]);
+            xdo(&["windowfocus", &wid]);
+            std::thread::sleep(std::time::Duration::from_millis(200));
             xdo(&["mousemove", "170", "170", "click", "1"]);
             std::thread::sleep(std::time::Duration::from_millis(300));
             xdo(&["key", "period"]);

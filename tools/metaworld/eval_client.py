@@ -24,6 +24,14 @@ episode's seed, then `infer` with the policy's own noise stream), so the same se
 the in-process call, and `server_latency` is the same call timed around the policy alone.
 
     python tools/metaworld/eval_client.py --in-process models/mt10-mlp.safetensors --episodes 50
+
+--openpi URL runs the same episodes through openpi's own client (`openpi-client` from PyPI:
+`WebsocketClientPolicy`) against `nina serve`'s openpi dialect (the path `/`, docs/protocol.md): each
+observation is a dict `{"observation/state", "task", "num_samples", "temperature"}` in msgpack-numpy, and
+an episode's first one carries `reset_seed` (the native client's `reset`), so the same seeds give the
+same chunks, and the same report, as through nina's own client.
+
+    python tools/metaworld/eval_client.py --openpi ws://127.0.0.1:8000/ --episodes 50
 """
 import argparse
 import json
@@ -73,6 +81,51 @@ class InProcessClient:
         if x.ndim == 1:
             actions, lp = actions[None], (None if lp is None else lp[None])
         self.last_reply = {"type": "infer", "shape": list(actions.shape), "timing_ms": {"server": ms}}
+        return (actions, lp) if return_log_prob else actions
+
+    def close(self):
+        self.policy = None
+
+
+class OpenpiClient:
+    """What evaluate() asks of a NinaClient, spoken through openpi's `WebsocketClientPolicy` to the
+    openpi dialect of `nina serve` (`/`). `reset(seed)` is sent as `reset_seed` with the next
+    observation; `infer` always asks `num_samples`, so the reply is `[n, T, D]` and log p `[n]`."""
+
+    def __init__(self, url, api_key=None):
+        from urllib.parse import urlparse
+        from openpi_client import websocket_client_policy  # only this mode needs it
+        u = urlparse(url)
+        self.url = url
+        self.policy = websocket_client_policy.WebsocketClientPolicy(host=u.hostname, port=u.port, api_key=api_key)
+        self.meta = self.policy.get_server_metadata()
+        self.state_key = self.meta["openpi"]["observation_keys"]["state"][0]
+        self.task_key = self.meta["openpi"]["observation_keys"]["task"]
+        self.pending_reset = None
+        self.last_reply = None
+
+    def metadata(self):
+        return self.meta
+
+    def reset(self, seed):
+        self.pending_reset = int(seed)
+        return True
+
+    def infer(self, h=None, obs=None, task=None, num_samples=1, temperature=1.0, seed=None, return_log_prob=False):
+        """As NinaClient.infer: actions [B, n, T, D] (here B = 1), and log p [B, n]."""
+        if h is not None:
+            raise ValueError("the openpi mode sends robot states (`obs`), not `h`")
+        o = {self.state_key: np.asarray(obs, np.float32), self.task_key: 0 if task is None else int(task),
+             "num_samples": int(num_samples), "temperature": float(temperature)}
+        if seed is not None:
+            o["seed"] = int(seed)
+        if self.pending_reset is not None:
+            o["reset_seed"], self.pending_reset = self.pending_reset, None
+        r = self.policy.infer(o)
+        actions = np.asarray(r["actions"], np.float32)[None]
+        lp = np.asarray(r["log_prob"], np.float32)[None] if "log_prob" in r else None
+        self.last_reply = {"type": "infer", "shape": list(actions.shape),
+                           "timing_ms": {"server": float(r["server_timing"]["server_ms"])}}
         return (actions, lp) if return_log_prob else actions
 
     def close(self):
@@ -226,6 +279,11 @@ def main():
     ap.add_argument("--url", default="ws://127.0.0.1:8000/ws")
     ap.add_argument("--in-process", metavar="MODEL", default=None,
                     help="load MODEL in this process through the nina Python package instead of connecting to --url")
+    ap.add_argument("--openpi", metavar="URL", default=None,
+                    help="run the episodes through openpi's client (openpi-client) against nina serve's openpi "
+                         "dialect at URL (ws://HOST:PORT/) instead of nina's own client")
+    ap.add_argument("--api-key", default=os.environ.get("NINA_TOKEN"),
+                    help="--openpi: the server's token, sent as `Authorization: Api-Key KEY` (default $NINA_TOKEN)")
     ap.add_argument("--backend", default="cpu", help="execution path for --in-process (auto, cpu, wgpu)")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task (seeds seed_base + k)")
     ap.add_argument("--tasks", default=",".join(mw_common.MT10_TASKS), help="comma-separated MT10 task names")
@@ -244,6 +302,8 @@ def main():
     task_ids = mw_common.mt10_task_ids([t for t in args.tasks.split(",") if t])
     if args.in_process:
         client = InProcessClient(args.in_process, args.backend)
+    elif args.openpi:
+        client = OpenpiClient(args.openpi, args.api_key)
     else:
         from nina_client import NinaClient
         client = NinaClient(args.url)

@@ -6,7 +6,10 @@ tools/metaworld/eval_client.py against it for a few short episodes of one task, 
 protocol worked: the report has every episode, every request got a [1, 1, T, 4] chunk (the client
 raises otherwise), latencies were recorded, the server reported its timing, and a seeded `reset`
 reproduces the same chunk bit for bit; then runs tools/metaworld/protocol.py (sweep, pick, held out) on
-one 20-step episode per phase and checks its reports and summary. It asserts no success rate: a few 60-step episodes say nothing
+one 20-step episode per phase and checks its reports and summary. With openpi-client installed
+(--openpi, the default when it imports), the same episodes run again through openpi's own client against
+the server's openpi dialect (`/`), and the two reports must agree episode by episode (seed, success,
+length, requests) and in their first chunk, bit for bit. It asserts no success rate: a few 60-step episodes say nothing
 about a policy's quality.
 
     python3 tools/metaworld/smoke_test.py --nina target/debug/nina --model models/mt10-mlp.safetensors
@@ -45,7 +48,16 @@ def main():
     ap.add_argument("--task", default="reach-v3")
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--max-steps", type=int, default=60)
+    ap.add_argument("--openpi", choices=["auto", "yes", "no"], default="auto",
+                    help="also run the episodes through openpi-client (auto: where it imports)")
     args = ap.parse_args()
+    if args.openpi == "auto":
+        try:
+            import openpi_client  # noqa: F401
+            args.openpi = "yes"
+        except ImportError:
+            print("metaworld smoke test: openpi-client is not installed, its run is skipped")
+            args.openpi = "no"
 
     server, url = spawn_server(args.nina, args.model, args.backend)
     try:
@@ -86,6 +98,21 @@ def main():
             assert 0 < e["length"] <= args.max_steps and e["requests"] >= 1, e
         assert r["latency"]["n"] == sum(e["requests"] for e in r["per_episode"]), r["latency"]
         assert r["server_latency"]["n"] == r["latency"]["n"], "server timing missing from replies"
+        if args.openpi == "yes":
+            # The same episodes through openpi's client: the same report, episode by episode.
+            from eval_client import OpenpiClient
+            opurl = url.rsplit("/ws", 1)[0] + "/"
+            c = OpenpiClient(opurl)
+            c.reset(123)
+            first = c.infer(obs=np.asarray(obs, np.float32), task=tid)
+            assert np.array_equal(first, chunks[0]), "openpi-client's chunk differs from nina's client's"
+            c.close()
+            out2 = os.path.join(tempfile.mkdtemp(), "smoke-openpi.json")
+            run([sys.executable, os.path.join(HERE, "eval_client.py"), "--openpi", opurl, "--tasks", args.task,
+                 "--episodes", str(args.episodes), "--max-steps", str(args.max_steps), "--out", out2])
+            r2 = json.load(open(out2))["tasks"][args.task]
+            assert r2["per_episode"] == r["per_episode"], (r2["per_episode"], r["per_episode"])
+            assert r2["server_latency"]["n"] == r2["latency"]["n"], "server timing missing from openpi replies"
         # The protocol driver (sweep on training seeds, pick, held out) on the same binary and model, tiny.
         pdir = tempfile.mkdtemp()
         run([sys.executable, os.path.join(HERE, "protocol.py"), "--nina", args.nina, "--model", args.model,
@@ -102,7 +129,8 @@ def main():
         print(f"metaworld smoke test passed: {args.episodes} episodes of {args.task} ({args.max_steps} steps each, "
               f"too short to succeed: the plumbing is what is checked) through {url} "
               f"({r['latency']['n']} requests, rtt p50 {r['latency']['median_ms']:.2f} ms, "
-              f"{time.time() - t0:.1f} s, backend {rep['backend']})")
+              f"{time.time() - t0:.1f} s, backend {rep['backend']})"
+              + ("; the same episodes through openpi-client gave the same report" if args.openpi == "yes" else ""))
     finally:
         stop_server(server)
     return 0

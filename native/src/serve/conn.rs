@@ -82,7 +82,10 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn, dialect: Di
     if dialect == Dialect::Openpi {
         // openpi's client reads the server's metadata before anything else.
         let meta = Message::Binary(super::openpi_metadata(&s).into());
-        if !matches!(tokio::time::timeout(SEND_TIMEOUT, tx.send(meta)).await, Ok(Ok(()))) {
+        if !matches!(
+            tokio::time::timeout(SEND_TIMEOUT, tx.send(meta)).await,
+            Ok(Ok(()))
+        ) {
             return;
         }
     }
@@ -229,7 +232,9 @@ fn accept(
     if protocol::encoded_len(&id) > MAX_ID_BYTES {
         return ready(form.error(
             Value::Nil,
-            &format!("field `id`: at most {MAX_ID_BYTES} bytes (encoded) are echoed; send a shorter id"),
+            &format!(
+                "field `id`: at most {MAX_ID_BYTES} bytes (encoded) are echoed; send a shorter id"
+            ),
         ));
     }
     let fail = |id: Value, e: &str| ready(form.error(id, e));
@@ -252,7 +257,11 @@ fn accept(
             let f = s.rules.flat_dim();
             let n = req.names;
             // The limits first (they name the field), then the predicted time, then the memory.
-            let rows = match s.rules.limits.check(req.n_obs, req.n_samples, f, n.batch, n.samples) {
+            let rows = match s
+                .rules
+                .limits
+                .check(req.n_obs, req.n_samples, f, n.batch, n.samples)
+            {
                 Ok(r) => r,
                 Err(e) => return fail(id, &e.to_string()),
             };
@@ -429,7 +438,10 @@ fn openpi_reply(s: &Shared, shape: openpi::Shape, t0: Instant, done: &worker::Do
         Value::Map(vec![
             (Value::from("infer_ms"), ms(done.compute_ms)),
             (Value::from("queue_ms"), ms(done.queue_ms)),
-            (Value::from("server_ms"), ms(t0.elapsed().as_secs_f64() * 1e3)),
+            (
+                Value::from("server_ms"),
+                ms(t0.elapsed().as_secs_f64() * 1e3),
+            ),
         ]),
     ));
     m.push(("backend", Value::from(o.backend.to_string())));

@@ -37,31 +37,10 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::Semaphore;
 
-/// `--x SECONDS` as a finite number of seconds in `[lo, hi]`.
-fn seconds(
-    lo: f64,
-    hi: f64,
-) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
-    move |v: &str| {
-        let x: f64 = v
-            .trim()
-            .parse()
-            .map_err(|_| format!("`{v}` is not a number of seconds"))?;
-        if x.is_finite() && (lo..=hi).contains(&x) {
-            Ok(x)
-        } else {
-            Err(format!("{v} is outside {lo}..={hi} seconds"))
-        }
-    }
-}
+use crate::flags::{count, int, seconds};
 
-/// A count or size in `lo..=hi`.
-fn count(lo: u64, hi: u64) -> clap::builder::RangedU64ValueParser<usize> {
-    clap::builder::RangedU64ValueParser::<usize>::new().range(lo..=hi)
-}
-
-const MIB: u64 = 1 << 20;
-const GIB: u64 = 1 << 30;
+const MIB: usize = 1 << 20;
+const GIB: usize = 1 << 30;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -99,56 +78,56 @@ pub struct Args {
     #[arg(long, env = "NINA_TOKEN", hide_env_values = true)]
     token: Option<String>,
     /// Largest accepted WebSocket frame; larger ones close the connection (code 1009).
-    #[arg(long, default_value_t = 8 << 20, value_parser = count(1024, GIB))]
+    #[arg(long, default_value_t = 8 << 20, allow_negative_numbers = true, value_parser = count(1024, GIB))]
     max_frame_bytes: usize,
     /// Most open connections (idle TCP sockets included); past it a connection gets a 503.
-    #[arg(long, default_value_t = 256, value_parser = count(1, 65536))]
+    #[arg(long, default_value_t = 256, allow_negative_numbers = true, value_parser = count(1, 65536))]
     max_connections: usize,
     /// Seconds a peer has to send its HTTP request (the WebSocket handshake) after connecting.
-    #[arg(long, default_value_t = 10.0, value_parser = seconds(0.01, 3600.0))]
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = seconds(0.01, 3600.0))]
     handshake_timeout: f64,
     /// Seconds without a message after which a WebSocket is closed (code 1000).
-    #[arg(long, default_value_t = 300.0, value_parser = seconds(0.01, 604800.0))]
+    #[arg(long, default_value_t = 300.0, allow_negative_numbers = true, value_parser = seconds(0.01, 604800.0))]
     idle_timeout: f64,
     /// Requests one connection may have at the model thread at once (more are read as replies go out).
-    #[arg(long, default_value_t = 8, value_parser = count(1, 1024))]
+    #[arg(long, default_value_t = 8, allow_negative_numbers = true, value_parser = count(1, 1024))]
     max_in_flight: usize,
     /// The server's memory budget: bytes all connections together may make it hold (partially
     /// received frames, requests from their complete frame until their reply is written). A request
     /// past it gets an error reply naming it; one connection may hold a quarter of it, and a small
     /// reserve on top keeps small requests served while large ones fill it.
-    #[arg(long, default_value_t = 512 << 20, value_parser = count(16 * MIB, 1 << 40))]
+    #[arg(long, default_value_t = 512 << 20, allow_negative_numbers = true, value_parser = count(16 * MIB, 1 << 40))]
     max_memory_bytes: usize,
     /// Bytes all connections together may hold in partially received frames (part of
     /// --max-memory-bytes, and at most that; at least --max-frame-bytes); a read past it closes that
     /// connection (code 1013).
-    #[arg(long, default_value_t = 64 << 20, value_parser = count(1024, 1 << 40))]
+    #[arg(long, default_value_t = 64 << 20, allow_negative_numbers = true, value_parser = count(1024, 1 << 40))]
     max_pending_bytes: usize,
     /// Milliseconds one executor call may take. A request predicted to take longer is refused up
     /// front; batches are merged only while predicted to take a quarter of it; a call that runs
     /// past it anyway fails its requests and turns /health to 503 while it runs on.
-    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..=3_600_000))]
+    #[arg(long, default_value_t = 10_000, allow_negative_numbers = true, value_parser = int(1u64, 3_600_000))]
     max_compute_ms: u64,
     /// The predicted cost of one chunk, in microseconds; by default measured at start-up on this
     /// model and backend and kept up to date from every call.
-    #[arg(long, value_parser = seconds(1e-6, 1e6))]
+    #[arg(long, allow_negative_numbers = true, value_parser = seconds(1e-6, 1e6))]
     row_cost_us: Option<f64>,
     /// Most requests run in one executor call.
-    #[arg(long, default_value_t = 64, value_parser = count(1, 4096))]
+    #[arg(long, default_value_t = 64, allow_negative_numbers = true, value_parser = count(1, 4096))]
     max_batch: usize,
     /// Most chunks (observations x samples) one request may ask for.
-    #[arg(long, default_value_t = Limits::default().max_rows, value_parser = count(1, 1 << 32))]
+    #[arg(long, default_value_t = Limits::default().max_rows, allow_negative_numbers = true, value_parser = count(1, 1 << 32))]
     max_rows: usize,
     /// Largest result of one request, in bytes of f32 (actions plus log p); the default keeps a
     /// reply well under the default frame limit.
-    #[arg(long, default_value_t = Limits::default().max_result_bytes, value_parser = count(1024, GIB))]
+    #[arg(long, default_value_t = Limits::default().max_result_bytes, allow_negative_numbers = true, value_parser = count(1024, GIB))]
     max_result_bytes: usize,
     /// How replies carry float arrays unless a request says (`protocol`: 1 or 2): `bin` (f32 bytes
     /// with a shape, protocol 2) or `arrays` (msgpack arrays, protocol 1, for clients before 2).
     #[arg(long, default_value = "bin", value_parser = ["bin", "arrays"])]
     reply_floats: String,
     /// Microseconds to wait for more requests after the first of a batch (0: only what is queued).
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=100_000))]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = int(0u64, 100_000))]
     batch_window_us: u64,
     /// openpi dialect (the path `/`): the observation keys holding the state, first present wins
     /// (repeatable; default `state` and `observation/state`).
@@ -647,6 +626,7 @@ fn openpi_metadata(s: &Shared) -> Vec<u8> {
         "reply_keys": ["actions", "log_prob", "server_timing", "backend"],
     });
     let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, &protocol::from_json(&d)).expect("writing to a Vec cannot fail");
+    rmpv::encode::write_value(&mut out, &protocol::from_json(&d))
+        .expect("writing to a Vec cannot fail");
     out
 }

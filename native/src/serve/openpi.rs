@@ -129,11 +129,9 @@ fn ndarray(m: &[(Value, Value)], name: &str) -> Result<(Vec<f32>, Vec<usize>), S
         "<u2" | "=u2" => (2, |c| u16::from_le_bytes([c[0], c[1]]) as f32),
         "|i1" => (1, |c| c[0] as i8 as f32),
         "|u1" | "|b1" => (1, |c| c[0] as f32),
-        other => {
-            return Err(format!(
-                "key `{name}`: dtype `{other}` is not read here (float32/64 or little-endian integers)"
-            ))
-        }
+        other => return Err(format!(
+            "key `{name}`: dtype `{other}` is not read here (float32/64 or little-endian integers)"
+        )),
     };
     let count = shape
         .iter()
@@ -229,7 +227,10 @@ pub fn parse(bytes: &[u8], keys: &Keys, encoder: bool) -> Parsed {
             (k.clone(), field(&m, k).expect("found"))
         } else {
             let v = field(&m, &keys.h).ok_or_else(|| {
-                format!("the observation has no `{}` (the conditioning vector; --obs-key-h)", keys.h)
+                format!(
+                    "the observation has no `{}` (the conditioning vector; --obs-key-h)",
+                    keys.h
+                )
             })?;
             (keys.h.clone(), v)
         };
@@ -273,13 +274,23 @@ pub fn parse(bytes: &[u8], keys: &Keys, encoder: bool) -> Parsed {
                         .map(|&x| {
                             (x >= 0.0 && x.fract() == 0.0 && x < 1e9)
                                 .then_some(x as usize)
-                                .ok_or_else(|| format!("key `{}`: task ids are non-negative integers", keys.task))
+                                .ok_or_else(|| {
+                                    format!(
+                                        "key `{}`: task ids are non-negative integers",
+                                        keys.task
+                                    )
+                                })
                         })
                         .collect::<Result<Vec<_>, _>>()?;
                     match ids.len() {
                         1 => vec![ids[0]; n_obs],
                         n if n == n_obs => ids,
-                        n => return Err(format!("key `{}`: {n} ids for {n_obs} observations", keys.task)),
+                        n => {
+                            return Err(format!(
+                                "key `{}`: {n} ids for {n_obs} observations",
+                                keys.task
+                            ))
+                        }
                     }
                 }
             };
@@ -342,7 +353,12 @@ mod tests {
     }
 
     fn pack(pairs: Vec<(&str, Value)>) -> Vec<u8> {
-        let v = Value::Map(pairs.into_iter().map(|(k, v)| (Value::from(k), v)).collect());
+        let v = Value::Map(
+            pairs
+                .into_iter()
+                .map(|(k, v)| (Value::from(k), v))
+                .collect(),
+        );
         let mut out = Vec::new();
         rmpv::encode::write_value(&mut out, &v).unwrap();
         out
@@ -352,12 +368,21 @@ mod tests {
     fn reads_msgpack_numpy_observations() {
         let st = ndarray_f32(&[0.5, -0.25, 1.0], &[3]);
         let p = parse(
-            &pack(vec![("observation/state", st), ("task", Value::from(2)), ("num_samples", Value::from(4))]),
+            &pack(vec![
+                ("observation/state", st),
+                ("task", Value::from(2)),
+                ("num_samples", Value::from(4)),
+            ]),
             &keys(),
             true,
         );
-        let Ok(Frame::Work(r)) = p.frame else { panic!("{:?}", p.frame.err()) };
-        assert_eq!((r.n_obs, r.n_samples, p.shape.batched, p.shape.samples), (1, 4, false, true));
+        let Ok(Frame::Work(r)) = p.frame else {
+            panic!("{:?}", p.frame.err())
+        };
+        assert_eq!(
+            (r.n_obs, r.n_samples, p.shape.batched, p.shape.samples),
+            (1, 4, false, true)
+        );
         match r.obs {
             Observation::State { states, tasks } => {
                 assert_eq!(&*states, &[0.5, -0.25, 1.0]);
@@ -372,13 +397,19 @@ mod tests {
     fn names_what_is_wrong_with_an_array() {
         let mut bad = ndarray_f32(&[0.5, 1.0], &[3]);
         let p = parse(&pack(vec![("state", bad.clone())]), &keys(), true);
-        assert!(p.frame.unwrap_err().contains("shape [3] of <f4 does not match its 8 data bytes"));
+        assert!(p
+            .frame
+            .unwrap_err()
+            .contains("shape [3] of <f4 does not match its 8 data bytes"));
         if let Value::Map(m) = &mut bad {
             m[2].1 = Value::from(">f4");
         }
         let p = parse(&pack(vec![("state", bad)]), &keys(), true);
         assert!(p.frame.unwrap_err().contains("dtype `>f4`"));
         let p = parse(&pack(vec![("image", Value::from(1))]), &keys(), true);
-        assert!(p.frame.unwrap_err().contains("`state`, `observation/state`"));
+        assert!(p
+            .frame
+            .unwrap_err()
+            .contains("`state`, `observation/state`"));
     }
 }
