@@ -129,9 +129,11 @@ fn ndarray(m: &[(Value, Value)], name: &str) -> Result<(Vec<f32>, Vec<usize>), S
         "<u2" | "=u2" => (2, |c| u16::from_le_bytes([c[0], c[1]]) as f32),
         "|i1" => (1, |c| c[0] as i8 as f32),
         "|u1" | "|b1" => (1, |c| c[0] as f32),
-        other => return Err(format!(
+        other => {
+            return Err(format!(
             "key `{name}`: dtype `{other}` is not read here (float32/64 or little-endian integers)"
-        )),
+        ))
+        }
     };
     let count = shape
         .iter()

@@ -44,7 +44,7 @@ mod rollout;
 #[cfg(feature = "window")]
 mod window;
 
-use crate::outln;
+use crate::{flags, outln};
 use anyhow::{bail, Context, Result};
 use glam::{DAffine2, DVec2, Vec2};
 use nina_runtime::exec::{BackendInfo, PathKind};
@@ -65,22 +65,22 @@ pub struct Args {
     #[arg(long)]
     config: Option<PathBuf>,
     /// Task id (LASA: the shape, 0-29; default 13, Multi_Models_2, the README's example; others 0).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::count(0, crate::sample::MAX_TASK))]
     task: Option<usize>,
     /// Samples per rollout (1-16).
-    #[arg(long, short = 'k', default_value_t = 8)]
+    #[arg(long, short = 'k', default_value_t = 8, allow_negative_numbers = true, value_parser = flags::count(1, 16))]
     k: usize,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     seed: u64,
-    /// Scale of the base noise.
-    #[arg(long, default_value_t = 1.0)]
+    /// Scale of the base noise, in [0, 1000].
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = flags::float32(0.0, crate::sample::MAX_TEMPERATURE))]
     temperature: f32,
     /// The start state, comma-separated (LASA default 0.5,-0.3, the README's example; other models: the
     /// encoder's state mean).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, value_parser = flags::float(-1e6, 1e6))]
     start: Vec<f64>,
-    /// Chunks per sample at most.
-    #[arg(long, default_value_t = rollout::MAX_CHUNKS)]
+    /// Chunks per sample at most, in [1, 1000].
+    #[arg(long, default_value_t = rollout::MAX_CHUNKS, allow_negative_numbers = true, value_parser = flags::count(1, 1000))]
     max_chunks: usize,
     #[arg(long, default_value = "auto")]
     backend: String,
@@ -92,7 +92,7 @@ pub struct Args {
     screenshot: Option<PathBuf>,
     /// Frames to draw: headless, each frame re-samples the rollouts and draws them (the cost of dragging
     /// the start); in the window, close after this many frames.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::int(1u64, 10_000_000))]
     frames: Option<u64>,
     /// Write the rollouts (every chunk's observation, seed, actions, log p), the timings and the backend.
     #[arg(long)]
@@ -196,8 +196,6 @@ fn lasa_data(policy: &Policy) -> Result<Option<Lasa>> {
 
 impl View {
     fn open(a: &Args) -> Result<(View, Arc<nina_runtime::exec::wgsl::gpu::Gpu>)> {
-        anyhow::ensure!((1..=16).contains(&a.k), "-k: 1 to 16 samples");
-        anyhow::ensure!(a.max_chunks >= 1, "--max-chunks: at least 1");
         let backend = crate::load::backend(&a.backend)?;
         let loaded = crate::load::loaded(&a.model, a.config.as_deref(), 0)?;
         let policy = crate::load::start(loaded, backend, a.adapter.as_deref())?;
