@@ -129,12 +129,15 @@ async def one_client(url, reqs, timeout, lat):
     return out
 
 
-async def load(url, meta, clients, n_req, samples, timeout):
+async def load(url, meta, clients, n_req, samples, timeout, expected=None):
+    """All clients at once against their expected replies (computed first, each client's sequence on one
+    connection after another, unless given: the hostile scenario reuses those of the run alone, so the
+    neighbour cannot change what is expected). The result carries `expected` for reuse."""
     reqs = {c: [request(meta, c, i, samples) for i in range(n_req)] for c in range(clients)}
-    # Expected: every client's sequence on one connection, one after another.
-    expected = {}
-    for c in range(clients):
-        expected[c] = await one_client(url, reqs[c], timeout, [])
+    if expected is None:
+        expected = {}
+        for c in range(clients):
+            expected[c] = await one_client(url, reqs[c], timeout, [])
     bad_expected = sum(1 for c in expected for r in expected[c] if r[0] != "infer")
     lat = []
     t0 = time.perf_counter()
@@ -158,7 +161,8 @@ async def load(url, meta, clients, n_req, samples, timeout):
             "replies": len(lat), "lost": lost, "crossed": crossed, "errors": errors,
             "expected_errors": bad_expected, "wall_s": round(wall, 3),
             "throughput_per_s": round(len(lat) / wall, 1) if wall > 0 else None,
-            "latency_ms": {"p50": pct(0.5), "p90": pct(0.9), "p99": pct(0.99), "max": round(lat[-1], 3) if lat else None}}
+            "latency_ms": {"p50": pct(0.5), "p90": pct(0.9), "p99": pct(0.99), "max": round(lat[-1], 3) if lat else None},
+            "expected": expected}
 
 
 async def slow_reader(url, meta, n, delay):
@@ -294,18 +298,40 @@ async def hostile(url, meta, stop, stats):
     await asyncio.gather(pipeliner(1), pipeliner(2), fragmenter(), dropper())
 
 
-async def neighbour_run(url, meta, n_req, timeout):
-    stop = asyncio.Event()
-    stats = {}
-    task = asyncio.ensure_future(hostile(url, meta, stop, stats))
-    await asyncio.sleep(1.0)  # the neighbour first
-    r = await load(url, meta, 8, n_req, 1, timeout)
+def neighbour_process(url, meta, stop_mp, out_q):
+    """The hostile neighbour in its own process (its own interpreter and event loop), so building its
+    large frames never delays the well-behaved clients' own loop: what they measure is the server."""
+    async def run():
+        stop = asyncio.Event()
+        stats = {}
+        task = asyncio.ensure_future(hostile(url, meta, stop, stats))
+        while not stop_mp.is_set():
+            await asyncio.sleep(0.05)
+        stop.set()
+        try:
+            await asyncio.wait_for(task, 30)
+        except asyncio.TimeoutError:
+            task.cancel()
+        return {k: sorted(v) if isinstance(v, set) else v for k, v in stats.items()}
+    out_q.put(asyncio.run(run()))
+
+
+def neighbour_run(url, meta, n_req, timeout, expected):
+    import multiprocessing as mp
+    ctx = mp.get_context("spawn")
+    stop, q = ctx.Event(), ctx.Queue()
+    p = ctx.Process(target=neighbour_process, args=(url, meta, stop, q), daemon=True)
+    p.start()
+    time.sleep(2.0)  # the neighbour first
+    r = asyncio.run(load(url, meta, 8, n_req, 1, timeout, expected))
     stop.set()
     try:
-        await asyncio.wait_for(task, 30)
-    except asyncio.TimeoutError:
-        task.cancel()
-    stats = {k: sorted(v) if isinstance(v, set) else v for k, v in stats.items()}
+        stats = q.get(timeout=60)
+    except Exception:  # noqa: BLE001 - a neighbour that did not report
+        stats = {"report": "missing"}
+    p.join(10)
+    if p.is_alive():
+        p.kill()
     return r, stats
 
 
@@ -367,6 +393,8 @@ def main():
     ap.add_argument("--idle-sockets", type=int, default=0)
     ap.add_argument("--half-frames", type=int, default=0)
     ap.add_argument("--hostile", action="store_true", help="the hostile-neighbour scenario (see above)")
+    ap.add_argument("--hostile-requests", type=int, default=50,
+                    help="requests per well-behaved client in the hostile scenario (alone, then beside it)")
     ap.add_argument("--rss-bound-mb", type=float, default=0, help="fail if server RSS ever exceeds this")
     ap.add_argument("--settle", type=float, default=11.0,
                     help="seconds to wait for the server's handshake timeout (default 10 s) to drop idle sockets")
@@ -386,6 +414,7 @@ def main():
             r = asyncio.run(load(url, meta, clients, args.requests, args.samples, args.timeout))
             r["server_rss_mb"] = {"before": rss0 and round(rss0 / 1024, 1),
                                   "after": (rss_kb(proc.pid) or 0) / 1024 if proc else None}
+            r.pop("expected")
             report["runs"].append(r)
             print(f"{clients:4d} clients x {args.requests}: {r['replies']} replies, lost {r['lost']}, crossed "
                   f"{r['crossed']}, errors {r['errors']}; {r['throughput_per_s']} replies/s; latency ms p50 "
@@ -491,7 +520,7 @@ def scenarios(args, url, meta, proc):
 
 def neighbour(args, url, meta, proc):
     """8 well-behaved clients alone, then beside the hostile neighbour; RSS sampled throughout."""
-    n_req = max(20, args.requests)
+    n_req = args.hostile_requests
     alone = asyncio.run(load(url, meta, 8, n_req, 1, args.timeout))
     code, h, _ = health(url)
     budget_mb = (h["memory"]["budget_bytes"] + h["memory"]["reserve_bytes"]) / 2**20 if code == 200 else 0
@@ -507,7 +536,7 @@ def neighbour(args, url, meta, proc):
 
     t = threading.Thread(target=sample)
     t.start()
-    near, stats = asyncio.run(neighbour_run(url, meta, n_req, args.timeout))
+    near, stats = neighbour_run(url, meta, n_req, args.timeout, alone["expected"])
     done.set()
     t.join()
     code, h, ms = health(url)

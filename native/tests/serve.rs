@@ -9,6 +9,7 @@ use rmpv::Value;
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio_tungstenite::tungstenite::Message;
 
@@ -1180,6 +1181,55 @@ async fn a_neighbour_at_the_size_limits_cannot_fail_another_client() {
     assert!(
         hv["memory"]["held_bytes"].as_u64().unwrap() < 1 << 20,
         "{hv}"
+    );
+}
+
+/// A small request waits for the one call running when it arrives, not for a neighbour's queue of
+/// large ones, and is never merged into their calls: with 8 large requests pipelined on one
+/// connection (each predicted at 150 ms, so no two merge), a small request on another connection
+/// runs in a call of its own and spends at most about one large call in the server.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_small_request_waits_for_one_call_not_for_the_queue() {
+    // 500 samples + 1 observation = 501 units at 300 us: 150 ms predicted per large request (under
+    // the 200 ms merge budget alone, past it two together); the small one, 2 units, is small.
+    let srv = start(&["--row-cost-us", "300", "--max-in-flight", "8"]);
+    let mut bad = connect(&srv.url).await;
+    for i in 0..8u64 {
+        let m = frame(vec![
+            ("type", Value::from("infer")),
+            ("id", Value::from(i)),
+            ("h", h_value(&h_for(i))),
+            ("num_samples", Value::from(500u64)),
+        ]);
+        bad.send(m).await.unwrap();
+    }
+    let reader = tokio::spawn(async move {
+        let mut calls = Vec::new();
+        for _ in 0..8 {
+            let r = next_reply(&mut bad).await;
+            assert!(get(&r, "error").is_nil(), "{r}");
+            calls.push((
+                get(get(&r, "timing_ms"), "compute").as_f64().unwrap(),
+                get(&r, "batched_with").as_u64().unwrap(),
+            ));
+        }
+        calls
+    });
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let mut good = connect(&srv.url).await;
+    let r = call(&mut good, infer(1, &h_for(1), Some(7))).await;
+    assert_eq!(floats(get(&r, "actions")), local(7, &h_for(1)), "{r}");
+    let large = reader.await.unwrap();
+    assert!(
+        large.iter().all(|&(_, n)| n == 1),
+        "large requests merged: {large:?}"
+    );
+    let longest = large.iter().map(|&(ms, _)| ms).fold(0.0, f64::max);
+    assert_eq!(get(&r, "batched_with").as_u64(), Some(1), "{r}");
+    let server = get(get(&r, "timing_ms"), "server").as_f64().unwrap();
+    assert!(
+        server <= 1.5 * longest + 50.0,
+        "the small request spent {server:.1} ms in the server; one large call took at most {longest:.1} ms"
     );
 }
 

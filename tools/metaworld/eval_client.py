@@ -137,7 +137,7 @@ def pct(xs, q):
 
 
 def lat_stats(xs):
-    return {"n": len(xs), "median_ms": pct(xs, 50), "p90_ms": pct(xs, 90), "mean_ms": float(np.mean(xs)) if xs else None,
+    return {"n": len(xs), "median_ms": pct(xs, 50), "p90_ms": pct(xs, 90), "p99_ms": pct(xs, 99), "mean_ms": float(np.mean(xs)) if xs else None,
             "max_ms": float(np.max(xs)) if xs else None}
 
 

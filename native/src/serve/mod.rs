@@ -39,6 +39,13 @@ use tokio::sync::Semaphore;
 
 use crate::flags::{count, int, seconds};
 
+/// The longest merged call the batcher plans (a single request may be longer, up to
+/// `--max-compute-ms`).
+const MERGE_BUDGET: Duration = Duration::from_millis(200);
+/// A request predicted within this is small: it gets every other turn, in batches of small requests
+/// predicted within twice this (worker.rs).
+const SMALL_JOB: Duration = Duration::from_millis(20);
+
 const MIB: usize = 1 << 20;
 const GIB: usize = 1 << 30;
 
@@ -329,10 +336,15 @@ pub fn run(a: Args) -> Result<()> {
     let state = worker::State::new();
     let queue = worker::Queue::new();
     let max_compute = Duration::from_millis(a.max_compute_ms);
+    // Merged calls stay short (merging large requests gains little, and every request in the call
+    // waits for all of it); small requests get every other turn within a short budget of their own.
+    let batch_budget = (max_compute / 4).min(MERGE_BUDGET);
     let opt = worker::Options {
         max_batch: a.max_batch,
         window: Duration::from_micros(a.batch_window_us),
-        batch_budget: max_compute / 4,
+        batch_budget,
+        small: SMALL_JOB.min(batch_budget),
+        small_batch: (2 * SMALL_JOB).min(batch_budget),
     };
     let (worker_state, worker_queue, worker_cost) = (state.clone(), queue.clone(), cost.clone());
     let worker = std::thread::Builder::new()
@@ -364,7 +376,7 @@ pub fn run(a: Args) -> Result<()> {
             task: a.obs_key_task.clone(),
             seed: a.obs_key_seed.clone(),
         },
-        batch_budget: max_compute / 4,
+        batch_budget,
         max_frame: a.max_frame_bytes,
         served: AtomicU64::new(0),
         state,

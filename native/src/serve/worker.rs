@@ -5,10 +5,15 @@
 //! Isolation between clients:
 //! - **Turns.** The queue keeps one line per connection and a batch takes one request from each line
 //!   in turn, so a client with many requests in flight cannot starve one with few.
-//! - **Batches that fit the watchdog.** Each job carries its predicted cost (rows plus observations,
-//!   times a per-row time measured at start-up and kept up to date from every call: `Cost`). A batch
-//!   grows only while its predicted time stays within a quarter of `--max-compute-ms`; a job that
-//!   alone is predicted past the limit never gets here (the connection refuses it, naming the cost).
+//! - **Small requests do not queue behind large ones.** Each job carries its predicted cost (rows
+//!   plus observations, times a per-row time measured at start-up and kept up to date from every call:
+//!   `Cost`). A job predicted within `Options::small` is small. Whenever small jobs wait at the front of
+//!   their lines, every other batch is made of small jobs only (in turn, within `Options::small_batch`),
+//!   so a small request waits for at most the one call running when it arrived, however many large
+//!   ones are queued; large jobs get the turns between.
+//! - **Batches that fit the watchdog.** Other batches grow only while their predicted time stays
+//!   within `Options::batch_budget` (at most a quarter of `--max-compute-ms`); a job that alone is
+//!   predicted past the limit never gets here (the connection refuses it, naming the cost).
 //! - **Cancelled work.** A job whose connection has gone (its reply channel is closed) is dropped
 //!   when its turn comes, without computing it.
 
@@ -154,6 +159,10 @@ pub struct Options {
     pub window: Duration,
     /// A batch grows only while its predicted time stays within this.
     pub batch_budget: Duration,
+    /// A job predicted within this is small (see the module's notes).
+    pub small: Duration,
+    /// A batch of small jobs grows only while its predicted time stays within this.
+    pub small_batch: Duration,
 }
 
 /// One line of jobs per connection, served in turn.
@@ -167,6 +176,8 @@ struct Lines {
     lines: VecDeque<(u64, VecDeque<Job>)>,
     jobs: usize,
     closed: bool,
+    /// The last batch was small jobs only (the next one gives large jobs their turn).
+    last_small: bool,
 }
 
 impl Queue {
@@ -212,8 +223,9 @@ impl Queue {
     }
 
     /// The next batch: waits for a first job, then takes one job from each connection in turn while
-    /// the batch is predicted to fit `opt.batch_budget` (the first job always fits), skipping
-    /// cancelled ones. None once closed.
+    /// the batch is predicted to fit its budget (the first job always fits), skipping cancelled ones.
+    /// While small jobs wait at the front of their lines, every other batch takes small jobs only.
+    /// None once closed.
     fn next_batch(&self, opt: &Options, cost: &Cost, state: &State) -> Option<Vec<Job>> {
         let mut q = self.lock();
         while q.jobs == 0 {
@@ -222,7 +234,21 @@ impl Queue {
             }
             q = self.ready.wait(q).unwrap_or_else(|p| p.into_inner());
         }
-        let budget_ms = opt.batch_budget.as_secs_f64() * 1e3;
+        let small_ms = opt.small.as_secs_f64() * 1e3;
+        let is_small = |j: &Job| cost.predict_ms(j.units) <= small_ms;
+        let fronts = |q: &Lines, small: bool| {
+            q.lines
+                .iter()
+                .any(|(_, l)| l.front().is_some_and(|j| is_small(j) == small))
+        };
+        let small_only = fronts(&q, true) && (!q.last_small || !fronts(&q, false));
+        q.last_small = small_only;
+        let (filter, budget) = if small_only {
+            (Some(small_ms), opt.small_batch)
+        } else {
+            (None, opt.batch_budget)
+        };
+        let budget_ms = budget.as_secs_f64() * 1e3;
         let deadline = Instant::now() + opt.window;
         let mut batch: Vec<Job> = Vec::new();
         let mut units = 0u64;
@@ -231,8 +257,7 @@ impl Queue {
                 &mut q,
                 &mut batch,
                 &mut units,
-                opt.max_batch,
-                budget_ms,
+                (opt.max_batch, budget_ms, filter),
                 cost,
                 state,
             );
@@ -251,40 +276,52 @@ impl Queue {
     }
 }
 
-/// Takes jobs into `batch`, one per connection in turn; true when the batch can take no more.
+/// Takes jobs into `batch`, one per connection in turn (with `only_within`, only jobs predicted
+/// within that many ms: the others keep their place); true when the batch can take no more.
 fn take_turns(
     q: &mut Lines,
     batch: &mut Vec<Job>,
     units: &mut u64,
-    max_batch: usize,
-    budget_ms: f64,
+    (max_batch, budget_ms, only_within): (usize, f64, Option<f64>),
     cost: &Cost,
     state: &State,
 ) -> bool {
-    while batch.len() < max_batch {
-        let Some((conn, mut line)) = q.lines.pop_front() else {
-            return false;
-        };
+    let mut i = 0;
+    while i < q.lines.len() {
+        if batch.len() >= max_batch {
+            return true;
+        }
+        let line = &mut q.lines[i].1;
+        let mut dropped = 0;
         while line.front().is_some_and(|j| j.reply.is_closed()) {
             line.pop_front();
-            q.jobs -= 1;
-            state.cancelled.fetch_add(1, Ordering::Relaxed);
+            dropped += 1;
         }
-        let Some(job) = line.front() else { continue };
+        q.jobs -= dropped;
+        state.cancelled.fetch_add(dropped as u64, Ordering::Relaxed);
+        let Some(job) = q.lines[i].1.front() else {
+            q.lines.remove(i);
+            continue;
+        };
+        if only_within.is_some_and(|ms| cost.predict_ms(job.units) > ms) {
+            i += 1;
+            continue;
+        }
         let next = units.saturating_add(job.units);
         if !batch.is_empty() && cost.predict_ms(next) > budget_ms {
-            // Its turn stays first for the next batch.
-            q.lines.push_front((conn, line));
+            // Its turn stays where it is for the next batch.
             return true;
         }
         *units = next;
+        let (conn, mut line) = q.lines.remove(i).expect("index in range");
         batch.push(line.pop_front().expect("a front job"));
         q.jobs -= 1;
         if !line.is_empty() {
+            // Its turn is taken: to the back of the turns.
             q.lines.push_back((conn, line));
         }
     }
-    true
+    false
 }
 
 /// Runs until the queue is closed.
