@@ -4,7 +4,8 @@ against `nina serve`'s openpi dialect, beside the protocol's floor: a server wri
 `WebsocketPolicyServer` is (websockets' asyncio server, no compression, openpi_client.msgpack_numpy,
 metadata first, `server_timing` added to each reply) around a trivial policy that returns a constant
 chunk of the same shape. The difference is what nina adds over the protocol itself (parsing, the
-policy's rules, the model call, the reply).
+policy's rules, the model call, the reply). A third row is nina's own client (tools/nina_client.py,
+the native protocol on `/ws`) against the same server, for the same observation.
 
 Both servers get the same observation dict (the 39-d MetaWorld state and a task id), the client is the
 same object type, and the rounds are interleaved (nina, floor, nina, floor, ...) so a load change hits
@@ -26,7 +27,7 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from nina_client import spawn_server, stop_server  # noqa: E402
+from nina_client import NinaClient, spawn_server, stop_server  # noqa: E402
 
 
 def floor_server(port, T, D, ready):
@@ -98,14 +99,23 @@ def main():
 
     rng = np.random.default_rng(0)
     obs = {"observation/state": rng.standard_normal(39).astype(np.float32), "task": 2}
-    times = {"nina": [], "floor": []}
-    server = {"nina": [], "floor": []}
+    native = NinaClient(url)
+
+    class Native:
+        """nina's own client, its reply in the openpi form for the loop below."""
+        def infer(self, o):
+            a = native.infer(obs=o["observation/state"], task=o["task"])
+            return {"actions": a[0, 0], "server_timing": {"server_ms": native.last_reply["timing_ms"]["server"]}}
+
+    clients = (("nina", nina), ("floor", floor), ("native", Native()))
+    times = {n: [] for n, _ in clients}
+    server = {n: [] for n, _ in clients}
     try:
-        for c in (nina, floor):  # warm-up
+        for _, c in clients:  # warm-up
             for _ in range(50):
                 c.infer(obs)
         for _ in range(args.rounds):
-            for name, c in (("nina", nina), ("floor", floor)):
+            for name, c in clients:
                 for _ in range(args.calls):
                     t0 = time.perf_counter()
                     r = c.infer(obs)
@@ -113,17 +123,19 @@ def main():
                     server[name].append(float(r["server_timing"].get("server_ms", r["server_timing"]["infer_ms"])))
                     assert r["actions"].shape == (T, D)
     finally:
+        native.close()
         stop_server(proc)
     load = os.getloadavg()
     rows = {n: {"calls": len(v), "p50_ms": pct(v, 50), "p90_ms": pct(v, 90), "p99_ms": pct(v, 99),
                 "mean_ms": float(np.mean(v)), "server_p50_ms": pct(server[n], 50)} for n, v in times.items()}
     print(f"openpi-client round trip per chunk [{T}x{D}], {args.rounds} interleaved rounds of {args.calls} calls, "
           f"{os.cpu_count()} cores, load average {load[0]:.2f} after")
-    print(f"{'server':42s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s} {'server p50':>11s}")
-    labels = {"nina": f"nina serve ({os.path.basename(args.model)}, {meta['backend']})",
-              "floor": "openpi's server loop, constant policy"}
+    print(f"{'client -> server':48s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s} {'server p50':>11s}")
+    labels = {"nina": f"openpi-client -> nina serve ({os.path.basename(args.model)})",
+              "floor": "openpi-client -> openpi's loop, constant policy",
+              "native": "nina_client.py -> nina serve (/ws)"}
     for n, r in rows.items():
-        print(f"{labels[n]:42s} {r['p50_ms']:8.3f} {r['p90_ms']:8.3f} {r['p99_ms']:8.3f} {r['server_p50_ms']:11.3f}")
+        print(f"{labels[n]:48s} {r['p50_ms']:8.3f} {r['p90_ms']:8.3f} {r['p99_ms']:8.3f} {r['server_p50_ms']:11.3f}")
     print(f"nina over the floor, p50: {rows['nina']['p50_ms'] - rows['floor']['p50_ms']:+.3f} ms")
     rep = {"tool": "tools/openpi_rtt.py", "model": args.model, "backend": meta["backend"], "chunk": [T, D],
            "rounds": args.rounds, "calls_per_round": args.calls, "rows": rows, "labels": labels,

@@ -18,16 +18,31 @@ MODEL = os.path.join(MODELS, "mt10-mlp.safetensors")
 OBS = (np.arange(39, dtype=np.float32) * 0.01 - 0.2).astype(np.float32)
 
 
-@pytest.fixture(scope="module")
-def server():
+def serve(token=None):
+    """A `nina serve` of MODEL on a free port (with NINA_TOKEN=token if given): (exe, process, port)."""
     pytest.importorskip("openpi_client", reason="openpi-client is not installed here (.ci/run installs it)")
     exe = nina_cli()
     if exe is None:
         pytest.skip("no nina binary built (target/debug/nina or $NINA) to serve the model")
     sys.path.insert(0, os.path.join(ROOT, "tools"))
-    from nina_client import spawn_server, stop_server
-    proc, url = spawn_server(exe, MODEL, "cpu")
-    port = int(url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)[1])
+    from nina_client import spawn_server
+    old = os.environ.get("NINA_TOKEN")
+    if token is not None:
+        os.environ["NINA_TOKEN"] = token
+    try:
+        proc, url = spawn_server(exe, MODEL, "cpu")
+    finally:
+        if old is None:
+            os.environ.pop("NINA_TOKEN", None)
+        else:
+            os.environ["NINA_TOKEN"] = old
+    return exe, proc, int(url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)[1])
+
+
+@pytest.fixture(scope="module")
+def server():
+    from nina_client import stop_server
+    exe, proc, port = serve()
     yield exe, port
     stop_server(proc)
 
@@ -100,24 +115,9 @@ def test_errors_reach_the_client_with_nina_s_message(server):
 
 
 def test_an_api_key_is_required_when_the_server_has_a_token():
-    pytest.importorskip("openpi_client", reason="openpi-client is not installed here (.ci/run installs it)")
+    _, proc, port = serve(token="robot-fleet-key")
+    from nina_client import stop_server
     from openpi_client import websocket_client_policy
-    exe = nina_cli()
-    if exe is None:
-        pytest.skip("no nina binary built (target/debug/nina or $NINA) to serve the model")
-    sys.path.insert(0, os.path.join(ROOT, "tools"))
-    from nina_client import spawn_server, stop_server
-    env = dict(os.environ, NINA_TOKEN="robot-fleet-key")
-    old = os.environ.get("NINA_TOKEN")
-    os.environ["NINA_TOKEN"] = env["NINA_TOKEN"]
-    try:
-        proc, url = spawn_server(exe, MODEL, "cpu")
-    finally:
-        if old is None:
-            del os.environ["NINA_TOKEN"]
-        else:
-            os.environ["NINA_TOKEN"] = old
-    port = int(url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)[1])
     try:
         with pytest.raises(Exception) as e:
             websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=port)

@@ -405,7 +405,7 @@ pub fn run(a: Args) -> Result<()> {
     rt.block_on(async move {
         let app = Router::new()
             .route("/ws", get(ws))
-            .route("/", get(ws_openpi))
+            .route("/", get(ws))
             .route("/health", get(health))
             .route("/healthz", get(health))
             .with_state(shared.clone());
@@ -537,25 +537,22 @@ async fn health(
     (code, Json(body)).into_response()
 }
 
+/// `/ws` (nina's protocol) and `/` (the openpi dialect, openpi.rs), with the same access rules,
+/// limits and budgets.
 async fn ws(
     upgrade: WebSocketUpgrade,
+    uri: axum::http::Uri,
     headers: HeaderMap,
     Query(q): Query<HashMap<String, String>>,
     Extension(conn): Extension<net::Conn>,
     State(s): State<Arc<Shared>>,
 ) -> Response {
-    open(upgrade, &headers, &q, conn, s, conn::Dialect::Native)
-}
-
-/// `/`: the openpi dialect (openpi.rs), with the same access rules, limits and budgets.
-async fn ws_openpi(
-    upgrade: WebSocketUpgrade,
-    headers: HeaderMap,
-    Query(q): Query<HashMap<String, String>>,
-    Extension(conn): Extension<net::Conn>,
-    State(s): State<Arc<Shared>>,
-) -> Response {
-    open(upgrade, &headers, &q, conn, s, conn::Dialect::Openpi)
+    let dialect = if uri.path() == "/" {
+        conn::Dialect::Openpi
+    } else {
+        conn::Dialect::Native
+    };
+    open(upgrade, &headers, &q, conn, s, dialect)
 }
 
 /// The access rules, then the WebSocket in `dialect`.
