@@ -381,12 +381,15 @@ pub fn run(
 
 /// Measures the per-unit time of this policy on this machine: a few calls of `rows` chunks for one
 /// observation of zeros (the first one warms up), the fastest kept.
-pub fn measure(policy: &mut Policy, rows: usize) -> Option<f64> {
+pub fn measure(policy: &mut Policy, rows: usize) -> nina_runtime::Result<f64> {
     use nina_runtime::policy::{Noise, Request};
     let rules = policy.rules().clone();
     let req = || -> Request<'static> {
         let h = vec![0.0f32; rules.shape.vlm_dim];
-        let r = Request::sample(h, 1, rows).with_noise(Noise::Seed(0));
+        // Without log p: a baseline (FLOWER, MSE) has none, and for a flow it costs little more.
+        let r = Request::sample(h, 1, rows)
+            .with_noise(Noise::Seed(0))
+            .with_log_prob(false);
         match &rules.encoder {
             Some(e) => r.with_obs(nina_runtime::policy::Observation::State {
                 states: vec![0.0f32; e.config.state_dim].into(),
@@ -398,8 +401,8 @@ pub fn measure(policy: &mut Policy, rows: usize) -> Option<f64> {
     let mut best = f64::INFINITY;
     for _ in 0..3 {
         let t = Instant::now();
-        policy.run(req()).ok()?;
+        policy.run(req())?;
         best = best.min(t.elapsed().as_secs_f64() * 1e6);
     }
-    Some(best / Cost::units(1, rows) as f64)
+    Ok(best / Cost::units(1, rows) as f64)
 }
