@@ -1267,7 +1267,8 @@ async fn work_of_clients_that_left_is_not_computed() {
 
 /// Messages sent in continuation fragments with pings between them stay counted against the
 /// server's partial-frame budget (a ping no longer resets a connection's count): two connections
-/// each holding 3 MiB of fragments cannot both stay under a 4 MiB budget; one is closed with 1013.
+/// each holding 3 MiB of fragments cannot both stay under a 4 MiB budget; one (or both) is closed
+/// with 1013.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fragments_around_pings_stay_counted() {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -1336,7 +1337,12 @@ async fn fragments_around_pings_stay_counted() {
             i += 2 + len;
         }
     }
-    assert_eq!(codes, vec![1013], "close codes of the two connections");
+    // At least one must be closed (both may be, when the second's bytes are read before the
+    // first's last fragments); a ping resetting the count would close neither.
+    assert!(
+        !codes.is_empty() && codes.iter().all(|&c| c == 1013),
+        "close codes of the two connections: {codes:?}"
+    );
     let hv = health_json(&srv.url).await;
     assert!(
         hv["connections"]["pending_frame_bytes"].as_u64().unwrap() <= 4 << 20,
