@@ -55,6 +55,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
+/// The LASA plot shows the square [-PLOT_EXTENT, PLOT_EXTENT]^2 of states.
+const PLOT_EXTENT: f64 = 1.0;
+
 /// The held-out demonstrations the page draws (web/tools/export_demos.py), built in.
 const LASA_DEMOS: &str = include_str!("../../../web/www/lasa_demos.json");
 
@@ -299,12 +302,13 @@ impl View {
         paint::plot_transform(l, t, s)
     }
 
-    /// The state under pixel (x, y), clamped to [-1, 1]^2 (the page's fromEvent).
+    /// The state under pixel (x, y), kept inside the plotted square [-1, 1]^2 (the page's
+    /// fromEvent).
     pub fn state_at(w: u32, h: u32, x: f64, y: f64) -> [f64; 2] {
-        let p = Self::transform(w, h)
-            .inverse()
-            .transform_point2(DVec2::new(x, y));
-        [p.x.clamp(-1.0, 1.0), p.y.clamp(-1.0, 1.0)]
+        let from_px = DAffine2::inverse(&Self::transform(w, h));
+        let p = from_px.transform_point2(DVec2::new(x, y));
+        let inside = |v: f64| v.clamp(-PLOT_EXTENT, PLOT_EXTENT);
+        [inside(p.x), inside(p.y)]
     }
 
     fn backend_text(b: &BackendInfo) -> String {

@@ -162,7 +162,7 @@ impl Renderer {
     }
 
     /// Records the frame into `enc`: uploads the vertices and the matrix, one render pass into `target`.
-    pub fn encode(
+    pub fn record(
         &mut self,
         device: &wgpu::Device,
         queue: &wgpu::Queue,
@@ -297,7 +297,7 @@ impl Offscreen {
         read: bool,
     ) -> Result<Option<Vec<u8>>> {
         let mut enc = device.create_command_encoder(&Default::default());
-        r.encode(device, queue, &mut enc, canvas, &self.view);
+        r.record(device, queue, &mut enc, canvas, &self.view);
         if read {
             enc.copy_texture_to_buffer(
                 wgpu::TexelCopyTextureInfo {

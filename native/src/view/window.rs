@@ -113,7 +113,7 @@ impl App {
         let view = frame.texture.create_view(&Default::default());
         let mut enc = self.gpu.device.create_command_encoder(&Default::default());
         s.renderer
-            .encode(&self.gpu.device, &self.gpu.queue, &mut enc, &canvas, &view);
+            .record(&self.gpu.device, &self.gpu.queue, &mut enc, &canvas, &view);
         self.gpu.queue.submit(Some(enc.finish()));
         s.window.pre_present_notify();
         frame.present();
