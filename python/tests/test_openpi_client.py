@@ -41,8 +41,8 @@ def serve(token=None):
 
 @pytest.fixture(scope="module")
 def server():
-    from nina_client import stop_server
     exe, proc, port = serve()
+    from nina_client import stop_server
     yield exe, port
     stop_server(proc)
 
