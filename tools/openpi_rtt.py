@@ -120,7 +120,8 @@ def main():
                     t0 = time.perf_counter()
                     r = c.infer(obs)
                     times[name].append((time.perf_counter() - t0) * 1e3)
-                    server[name].append(float(r["server_timing"].get("server_ms", r["server_timing"]["infer_ms"])))
+                    st = r["server_timing"]  # nina's own total, or (the floor) openpi's infer_ms
+                    server[name].append(float(st["server_ms"] if "server_ms" in st else st["infer_ms"]))
                     assert r["actions"].shape == (T, D)
     finally:
         native.close()
