@@ -95,6 +95,16 @@ pub fn duration(
     }
 }
 
+/// A non-empty name of at most `max` bytes (keys, labels).
+pub fn name(max: usize) -> impl Fn(&str) -> Result<String, String> + Clone + Send + Sync + 'static {
+    move |s: &str| {
+        if s.is_empty() || s.len() > max {
+            return Err(format!("expected a non-empty name of at most {max} bytes"));
+        }
+        Ok(s.to_string())
+    }
+}
+
 fn finite(s: &str, min: f64, max: f64, what: &str) -> Result<f64, String> {
     let range = || format!("expected {what} in [{min}, {max}]");
     let v: f64 = s.trim().parse().map_err(|_| range())?;

@@ -35,6 +35,12 @@ fn start(extra: &[&str]) -> Server {
 }
 
 fn start_model(model: &std::path::Path, extra: &[&str]) -> Server {
+    spawn_server(model, extra, &[]).0
+}
+
+/// `nina serve --model MODEL --backend cpu --port 0 EXTRA` with `env` set; the server and its
+/// listening line.
+fn spawn_server(model: &std::path::Path, extra: &[&str], env: &[(&str, &str)]) -> (Server, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
         .args([
             "serve",
@@ -46,6 +52,7 @@ fn start_model(model: &std::path::Path, extra: &[&str]) -> Server {
             "0",
         ])
         .args(extra)
+        .envs(env.iter().copied())
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -59,11 +66,12 @@ fn start_model(model: &std::path::Path, extra: &[&str]) -> Server {
         .and_then(|s| s.split('/').next())
         .expect("listening line")
         .to_string();
-    Server {
+    let srv = Server {
         child,
         url: format!("ws://{addr}/ws"),
         _stdout: stdout,
-    }
+    };
+    (srv, line)
 }
 
 fn frame(pairs: Vec<(&str, Value)>) -> Message {
@@ -666,34 +674,7 @@ async fn origins_and_tokens_are_checked_in_the_handshake() {
     assert_eq!(code, 403);
     drop(srv);
 
-    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
-        .args([
-            "serve",
-            "--model",
-            model_path().to_str().unwrap(),
-            "--backend",
-            "cpu",
-            "--port",
-            "0",
-        ])
-        .env("NINA_TOKEN", "s3cret-token")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let addr = line
-        .split("ws://")
-        .nth(1)
-        .and_then(|s| s.split('/').next())
-        .unwrap()
-        .to_string();
-    let srv = Server {
-        child,
-        url: format!("ws://{addr}/ws"),
-        _stdout: out,
-    };
+    let (srv, _) = spawn_server(&model_path(), &[], &[("NINA_TOKEN", "s3cret-token")]);
     let (code, body) = http_get(&srv.url, "/ws", &ws_headers(&[])).await;
     assert_eq!(code, 401, "{body}");
     assert!(body.contains("needs a token"), "{body}");
@@ -1041,38 +1022,15 @@ async fn compact_replies_and_pipelined_requests() {
 
 /// The address of a server's --health-addr listener, from its listening line.
 fn start_with_health(extra: &[&str]) -> (Server, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
-        .args([
-            "serve",
-            "--model",
-            model_path().to_str().unwrap(),
-            "--backend",
-            "cpu",
-        ])
-        .args(["--port", "0", "--health-addr", "127.0.0.1:0"])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let addr = line
-        .split("ws://")
-        .nth(1)
-        .and_then(|s| s.split('/').next())
-        .unwrap();
+    let mut args = vec!["--health-addr", "127.0.0.1:0"];
+    args.extend_from_slice(extra);
+    let (srv, line) = spawn_server(&model_path(), &args, &[]);
     let health = line
         .split(", and http://")
         .nth(1)
         .and_then(|s| s.split('/').next())
         .unwrap_or_else(|| panic!("no health address in {line}"))
         .to_string();
-    let srv = Server {
-        child,
-        url: format!("ws://{addr}/ws"),
-        _stdout: out,
-    };
     (srv, health)
 }
 
@@ -1449,34 +1407,7 @@ async fn access_control_without_surprises() {
     assert!(get(&r, "id").is_nil());
     drop(srv);
 
-    let mut child = Command::new(env!("CARGO_BIN_EXE_nina"))
-        .args([
-            "serve",
-            "--model",
-            model.to_str().unwrap(),
-            "--backend",
-            "cpu",
-            "--port",
-            "0",
-        ])
-        .env("NINA_TOKEN", "s3cret-token")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let addr = line
-        .split("ws://")
-        .nth(1)
-        .and_then(|s| s.split('/').next())
-        .unwrap()
-        .to_string();
-    let srv = Server {
-        child,
-        url: format!("ws://{addr}/ws"),
-        _stdout: out,
-    };
+    let (srv, _) = spawn_server(&model, &[], &[("NINA_TOKEN", "s3cret-token")]);
     for auth in [
         "bearer s3cret-token",
         "BEARER s3cret-token",
@@ -1502,6 +1433,7 @@ fn serve_flags_out_of_range_are_one_error_line() {
         ("--max-compute-ms", "0"),
         ("--max-memory-bytes", "1"),
         ("--row-cost-us", "inf"),
+        ("--obs-key-state", ""),
     ] {
         let out = Command::new(env!("CARGO_BIN_EXE_nina"))
             .args(["serve", "--model", "no-such-model.safetensors", flag, value])

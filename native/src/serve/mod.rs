@@ -138,17 +138,17 @@ pub struct Args {
     batch_window_us: u64,
     /// openpi dialect (the path `/`): the observation keys holding the state, first present wins
     /// (repeatable; default `state` and `observation/state`).
-    #[arg(long = "obs-key-state")]
+    #[arg(long = "obs-key-state", value_parser = crate::flags::name(256))]
     obs_key_state: Vec<String>,
     /// openpi dialect: the key holding the conditioning vector, for models without an encoder.
-    #[arg(long, default_value = "h")]
+    #[arg(long, default_value = "h", value_parser = crate::flags::name(256))]
     obs_key_h: String,
     /// openpi dialect: the key holding the task index (an integer, or one per observation).
-    #[arg(long, default_value = "task")]
+    #[arg(long, default_value = "task", value_parser = crate::flags::name(256))]
     obs_key_task: String,
     /// openpi dialect: the key holding a seed (noise from a fresh stream for it; without it, the
     /// connection's own stream).
-    #[arg(long, default_value = "seed")]
+    #[arg(long, default_value = "seed", value_parser = crate::flags::name(256))]
     obs_key_seed: String,
     /// A second address (HOST:PORT) that serves only /health, with its own connection slots, so
     /// monitoring reaches the server whatever the peers of the main address are doing.
@@ -595,26 +595,16 @@ fn description(s: &Shared) -> serde_json::Value {
 }
 
 fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
-    let mut m = vec![("type", Value::from("metadata")), ("id", id.clone())];
+    let mut m = vec![
+        (Value::from("type"), Value::from("metadata")),
+        (Value::from("id"), id.clone()),
+    ];
     if let Value::Map(entries) = protocol::from_json(&description(s)) {
-        for (k, v) in entries {
-            let key: &'static str = match k.as_str() {
-                Some("config") => "config",
-                Some("backend") => "backend",
-                Some("adapter") => "adapter",
-                Some("model") => "model",
-                Some("encoder") => "encoder",
-                Some("action_stats") => "action_stats",
-                Some("model_card") => "model_card",
-                Some("max_frame_bytes") => "max_frame_bytes",
-                Some("limits") => "limits",
-                Some("protocol") => "protocol",
-                _ => continue,
-            };
-            m.push((key, v));
-        }
+        m.extend(entries);
     }
-    protocol::encode(m)
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, &Value::Map(m)).expect("writing to a Vec cannot fail");
+    out
 }
 
 /// The openpi dialect's first message: the native description plus what an openpi robot loop needs
