@@ -1,4 +1,4 @@
-"""The GIL is released while the model runs (two policies on two threads run in parallel), and one policy
+"""The GIL is released while the model runs (two policies on two threads compute at the same time), and one policy
 shared by several threads is safe (its calls take turns on the policy's lock)."""
 import hashlib
 import os
@@ -53,46 +53,42 @@ def in_two_threads(fn_a, fn_b):
         t.join()
 
 
-def test_two_policies_run_in_parallel(monkeypatch):
+def test_two_policies_compute_at_the_same_time(monkeypatch):
     if (os.cpu_count() or 1) < 2:
-        pytest.skip(f"needs 2 cores to show parallelism, this machine has {os.cpu_count()}")
-    # One worker thread per policy, so that one call occupies one core (the CPU path would otherwise
-    # spread a 256-sample call over every core by itself).
-    monkeypatch.setenv("NINA_CPU_THREADS", "1")
+        pytest.skip(f"needs 2 cores to show two threads computing at once, this machine has {os.cpu_count()}")
+    # What is asserted is concurrency, not speed: while two policies run on two threads, the process uses
+    # more than one core's CPU time per second of wall time. (Were the GIL held, or a lock shared between
+    # policies, one thread would wait, sleeping, and the process would use at most about one core.) Speed is
+    # not asserted: two vCPUs that are hyperthreads of one core share its FMA units, so two calls can take
+    # nearly twice one call's time while running fully in parallel (CI saw 1.79x on such a machine).
+    monkeypatch.setenv("NINA_CPU_THREADS", "1")  # one worker thread per policy: one call occupies one core
     p1 = nina.load("nina-mlp", backend="cpu", seed=1)
     p2 = nina.load("nina-mlp", backend="cpu", seed=2)
     h = np.random.default_rng(0).standard_normal(p1.config["vlm_dim"]).astype(np.float32)
     for p in (p1, p2):
         p.sample(h, n=N, seed=0)                         # warm up
-    # The control: what two threads can gain on this machine right now, with work known to release the GIL
-    # (hashlib hashes large buffers without it), sized like one nina call.
-    data = bytes(1 << 20)
-    per = timed(lambda: hashlib.sha256(data).digest())[0]
-    one_nina = timed(lambda: p1.sample(h, n=N, seed=0))[0]
-    reps = max(1, int(one_nina / max(per, 1e-6)))
-    digest = lambda: [hashlib.sha256(data).digest() for _ in range(reps)]  # noqa: E731
-    # Best of up to 20 interleaved rounds, so that a burst of other load does not decide the result: calls
-    # that serialize (the GIL held) take at least twice the fastest single call in every round, so the
-    # best round cannot pass for them.
-    ones, twos, c_ones, c_twos = [], [], [], []
-    for _ in range(20):
-        c_ones.append(timed(digest)[0])
-        c_twos.append(timed(lambda: in_two_threads(digest, digest))[0])
-        ones.append(timed(lambda: p1.sample(h, n=N, seed=0))[0])
-        twos.append(timed(lambda: in_two_threads(lambda: p1.sample(h, n=N, seed=0),
-                                                 lambda: p2.sample(h, n=N, seed=0)))[0])
-        if len(ones) >= 3 and min(twos) / min(ones) < 1.6:
+
+    def both():
+        in_two_threads(lambda: [p1.sample(h, n=N, seed=0) for _ in range(4)],
+                       lambda: [p2.sample(h, n=N, seed=0) for _ in range(4)])
+
+    # The control: the same measure for work known to release the GIL (hashlib hashes large buffers without
+    # it), so that a machine whose second core is taken by something else skips instead of failing.
+    data = bytes(1 << 22)
+    digest = lambda: [hashlib.sha256(data).digest() for _ in range(8)]  # noqa: E731
+    cores, control = 0.0, 0.0
+    for _ in range(10):                                  # best of up to 10 rounds: a burst of load decides none
+        wall, cpu = timed(both)
+        cores = max(cores, cpu / wall)
+        wall, cpu = timed(lambda: in_two_threads(digest, digest))
+        control = max(control, cpu / wall)
+        if cores > 1.4:
             break
-    control = min(c_twos) / min(c_ones)
-    ratio = min(twos) / min(ones)
-    print(f"one call {min(ones) * 1e3:.1f} ms, two policies on two threads {min(twos) * 1e3:.1f} ms: {ratio:.2f}x "
-          f"(best of {len(ones)} rounds; GIL-free control {control:.2f}x)")
-    if ratio >= 1.6 and control >= 1.5:
-        pytest.skip(f"the machine is busy: two threads of GIL-free hashing took {control:.2f}x one (nina: "
-                    f"{ratio:.2f}x), so no parallelism can show")
-    assert ratio < 1.6, (f"two calls on two threads took {ratio:.2f}x one call ({min(twos) * 1e3:.1f} ms vs "
-                         f"{min(ones) * 1e3:.1f} ms) while GIL-free work took {control:.2f}x: the GIL is not "
-                         f"released")
+    print(f"two policies on two threads used {cores:.2f} cores (GIL-free control {control:.2f})")
+    if cores <= 1.4 and control <= 1.4:
+        pytest.skip(f"the machine is busy: two threads of GIL-free hashing used only {control:.2f} cores")
+    assert cores > 1.4, (f"two policies on two threads used {cores:.2f} cores while GIL-free work used "
+                         f"{control:.2f}: the calls took turns (the GIL or a shared lock is held)")
 
 
 def test_one_policy_shared_by_threads():
