@@ -5,7 +5,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use nina_runtime::baseline::FlowerConfig;
-use nina_runtime::encoder::EncoderConfig;
+use nina_runtime::model::encoder::EncoderConfig;
 use nina_runtime::{FlowConfig, NinaModel};
 
 fuzz_target!(|data: &[u8]| {
@@ -20,7 +20,7 @@ fuzz_target!(|data: &[u8]| {
     let _ = FlowerConfig::from_json(s);
     if let Ok(e) = serde_json::from_str::<EncoderConfig>(s) {
         if e.validate().is_ok() {
-            let _ = nina_runtime::encoder::ObsEncoder::new(e, 16).map(|x| x.n_params());
+            let _ = nina_runtime::model::encoder::ObsEncoder::new(e, 16).map(|x| x.n_params());
         }
     }
 });

@@ -14,7 +14,7 @@ fuzz_target!(|data: &[u8]| {
     if io::policy_kind(&f).ok() != Some(PolicyKind::Nina) {
         return;
     }
-    let Ok(m) = io::model_from_file(&f, None) else {
+    let Ok(m) = nina_runtime::NinaModel::from_file(&f, None) else {
         return;
     };
     let _ = m.param_counts();

@@ -227,7 +227,7 @@ const REFERENCE: PathKind = if cfg!(feature = "burn") {
 impl Subject {
     fn build(name: &str, file: Option<&PathBuf>, seed: u64) -> Result<(String, Subject)> {
         if let Some(f) = file {
-            let m = nina_runtime::io::load_model(f, None)
+            let m = nina_runtime::NinaModel::open(f, None)
                 .with_context(|| format!("loading {}", f.display()))?;
             let stem = f
                 .file_stem()

@@ -32,7 +32,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.source.is_some() {
         m.meta.source = a.source.clone();
     }
-    io::save_model(&m, &a.output)?;
+    m.save(&a.output)?;
     let (all, _) = m.param_counts();
     eprintln!(
         "wrote {} ({}, {all} params, {} tensors)",

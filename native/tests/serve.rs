@@ -4,12 +4,11 @@
 
 use futures_util::{SinkExt, StreamExt};
 use nina_runtime::exec::cpu::CpuExec;
-use nina_runtime::{io, Executor};
+use nina_runtime::Executor;
 use rmpv::Value;
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
-use std::sync::Arc;
 use std::time::Duration;
 use tokio_tungstenite::tungstenite::Message;
 
@@ -162,7 +161,7 @@ fn infer(id: u64, h: &[f32], seed: Option<u64>) -> Message {
 
 /// What the runtime itself returns for a seeded request (the server must be bit-identical).
 fn local(seed: u64, h: &[f32]) -> Vec<f32> {
-    let m = io::load_model(&model_path(), None).unwrap();
+    let m = nina_runtime::NinaModel::open(&model_path(), None).unwrap();
     let mut exec = CpuExec::new(&m).with_threads(1);
     let mut z = vec![0.0; 70];
     nina_runtime::policy::gaussian_noise(

@@ -8,7 +8,6 @@
 pub mod baseline;
 pub mod card;
 pub mod config;
-pub mod encoder;
 pub mod error;
 pub mod exec;
 #[cfg(feature = "burn")]

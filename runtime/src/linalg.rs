@@ -1,5 +1,6 @@
-//! Small dense f64 linear algebra for load-time work on F x F matrices (F = 70): the PLU products and
-//! inverses, orthogonal initialisation. Row-major `Vec<f64>` of n*n.
+//! Small dense linear algebra for load-time work: f64 on F x F matrices (F = 70) for the PLU products
+//! and inverses and orthogonal initialisation, and the transpose every packed layout starts from.
+//! Row-major throughout (f64 matrices as `Vec<f64>` of n*n).
 
 /// C = A B for n x n matrices.
 pub fn matmul(a: &[f64], b: &[f64], n: usize) -> Vec<f64> {
@@ -86,11 +87,13 @@ pub fn lu(a: &[f64], n: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     (p, l, u)
 }
 
-pub fn transpose(a: &[f64], n: usize) -> Vec<f64> {
-    let mut t = vec![0.0; n * n];
-    for i in 0..n {
-        for j in 0..n {
-            t[j * n + i] = a[i * n + j];
+/// A row-major [rows][cols] matrix transposed into [cols][rows] (a PyTorch-layout [out, inp] weight
+/// becomes [inp][out], the layout the CPU and WGSL inner loops run along).
+pub fn transpose<T: Copy + Default>(a: &[T], rows: usize, cols: usize) -> Vec<T> {
+    let mut t = vec![T::default(); a.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = a[r * cols + c];
         }
     }
     t
@@ -137,6 +140,6 @@ mod tests {
         assert!(close(&matmul(&l, &invert_lower(&l, n), n), &eye, 1e-12));
         assert!(close(&matmul(&u, &invert_upper(&u, n), n), &eye, 1e-10));
         let q = orthogonalize(a, n);
-        assert!(close(&matmul(&q, &transpose(&q, n), n), &eye, 1e-12));
+        assert!(close(&matmul(&q, &transpose(&q, n, n), n), &eye, 1e-12));
     }
 }

@@ -47,8 +47,8 @@ fn a_fifo_a_device_and_a_directory_are_refused_before_opening() {
     ] {
         let want = format!("cannot read {}: {what}, not a regular file", p.display());
         assert_eq!(refused(|| TensorFile::open(&p)), want);
-        assert_eq!(refused(|| io::load_model(&p, None)), want);
-        assert_eq!(refused(|| io::read_config(&p)), want);
+        assert_eq!(refused(|| nina_runtime::NinaModel::open(&p, None)), want);
+        assert_eq!(refused(|| nina_runtime::model::file::read_config(&p)), want);
     }
     let _ = std::fs::remove_dir_all(&d);
 }

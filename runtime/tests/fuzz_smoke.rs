@@ -26,7 +26,7 @@ fn exercise(bytes: Vec<u8>) {
     };
     match kind {
         PolicyKind::Nina => {
-            let Ok(m) = io::model_from_file(&f, None) else {
+            let Ok(m) = nina_runtime::NinaModel::from_file(&f, None) else {
                 return;
             };
             let _ = m.param_counts();
@@ -182,7 +182,7 @@ fn mutated_metadata_json_never_panics() {
             let _ = FlowConfig::from_json(&s)
                 .map(|c| nina_runtime::NinaModel::skeleton(c).map(|m| m.param_counts()));
             let _ = nina_runtime::baseline::FlowerConfig::from_json(&s);
-            let _ = serde_json::from_str::<nina_runtime::encoder::EncoderConfig>(&s)
+            let _ = serde_json::from_str::<nina_runtime::model::encoder::EncoderConfig>(&s)
                 .map(|e| e.validate());
             n += 1;
         }

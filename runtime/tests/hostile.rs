@@ -152,7 +152,9 @@ fn with_metadata(file: &str, key: &str, edit: impl Fn(&mut serde_json::Value)) -
 fn load_bytes(label: &str, bytes: Vec<u8>) -> Result<(), String> {
     let f = TensorFile::from_bytes(label, bytes).map_err(msg)?;
     match io::policy_kind(&f).map_err(msg)? {
-        nina_runtime::PolicyKind::Nina => io::model_from_file(&f, None).map(|_| ()).map_err(msg),
+        nina_runtime::PolicyKind::Nina => nina_runtime::NinaModel::from_file(&f, None)
+            .map(|_| ())
+            .map_err(msg),
         _ => nina_runtime::baseline::BaselineFile::from_file(&f)
             .map(|_| ())
             .map_err(msg),
@@ -236,7 +238,10 @@ fn absurd_metadata_sizes_are_refused_at_load() {
 fn a_plu_buffer_that_is_not_a_permutation_is_refused() {
     let f =
         TensorFile::open(&root().join("tests/fixtures/nina/mlp-small/model.safetensors")).unwrap();
-    let cfg = io::read_config(&root().join("tests/fixtures/nina/mlp-small/config.json")).unwrap();
+    let cfg = nina_runtime::model::file::read_config(
+        &root().join("tests/fixtures/nina/mlp-small/config.json"),
+    )
+    .unwrap();
     let model = NinaModel::from_tensors(&f, cfg.clone()).unwrap();
     for (name, edit) in [("nf.layers.2.P", 0usize), ("nf.layers.5.P_inv", 1)] {
         let mut t = model.tensors();
@@ -254,7 +259,8 @@ fn a_plu_buffer_that_is_not_a_permutation_is_refused() {
             }
         }
         let bytes = io::tensors::serialize(&t, Default::default()).unwrap();
-        let err = io::load_model_bytes("plu.safetensors", bytes, Some(cfg.clone())).unwrap_err();
+        let err = nina_runtime::NinaModel::from_bytes("plu.safetensors", bytes, Some(cfg.clone()))
+            .unwrap_err();
         assert!(
             matches!(&err, NinaError::Permutation { name: n, .. } if n == name),
             "{name}: {err}"
@@ -293,7 +299,7 @@ fn a_non_finite_result_is_an_error_naming_where_it_appeared() {
         "{e}"
     );
     // Extreme (finite) weights: the conditioning overflows.
-    let mut m = io::load_model(&shipped("lasa-mlp.safetensors"), None).unwrap();
+    let mut m = nina_runtime::NinaModel::open(&shipped("lasa-mlp.safetensors"), None).unwrap();
     m.cond_proj.weight.iter_mut().for_each(|w| *w *= 1e38);
     let mut p = Policy::open(m, "cpu".parse().unwrap(), None).unwrap();
     let req = Request::sample(Vec::new(), 1, 3).with_obs(Observation::State {

@@ -117,9 +117,9 @@ fn our_format_round_trips_bit_for_bit() {
         let mut m = case.model.clone();
         m.meta.model_card = Some(serde_json::json!({"name": name, "data": "fixture"}));
         m.meta.action_stats = Some(serde_json::json!({"low": [-1.0], "high": [1.0]}));
-        io::save_model(&m, &path).unwrap();
+        m.save(&path).unwrap();
         // Our format needs no config.json: the config is in the metadata.
-        let loaded = io::load_model(&path, None).unwrap();
+        let loaded = nina_runtime::NinaModel::open(&path, None).unwrap();
         assert_eq!(loaded.config, m.config);
         assert_eq!(loaded.steps, m.steps);
         assert_eq!(loaded.cond_proj, m.cond_proj);
@@ -158,10 +158,10 @@ fn paper_sizes_have_the_reference_parameter_counts_and_load() {
     );
     // The paper's NinA-Transformer file (about 154 MB) loads and runs.
     let path = tmp("nina-transformer.safetensors");
-    io::save_model(&tr, &path).unwrap();
+    tr.save(&path).unwrap();
     let size = std::fs::metadata(&path).unwrap().len();
     assert!(size > 150_000_000, "file is {size} bytes");
-    let loaded = io::load_model(&path, None).unwrap();
+    let loaded = nina_runtime::NinaModel::open(&path, None).unwrap();
     assert_eq!(loaded.steps, tr.steps);
     let h: Vec<f32> = (0..1024).map(|i| ((i % 17) as f32 - 8.0) / 8.0).collect();
     let z: Vec<f32> = (0..70).map(|i| ((i % 7) as f32 - 3.0) / 2.0).collect();
@@ -180,7 +180,7 @@ fn fixture_bytes(name: &str) -> Vec<u8> {
 }
 
 fn cfg_of(name: &str) -> FlowConfig {
-    io::read_config(&fixtures_dir().join(name).join("config.json")).unwrap()
+    nina_runtime::model::file::read_config(&fixtures_dir().join(name).join("config.json")).unwrap()
 }
 
 #[test]
@@ -188,7 +188,7 @@ fn bad_files_give_typed_errors_naming_the_problem() {
     let bytes = fixture_bytes("mlp-small");
     let cfg = cfg_of("mlp-small");
     // Truncated.
-    let err = io::load_model_bytes(
+    let err = nina_runtime::NinaModel::from_bytes(
         "truncated.safetensors",
         bytes[..bytes.len() / 2].to_vec(),
         Some(cfg.clone()),
@@ -197,7 +197,7 @@ fn bad_files_give_typed_errors_naming_the_problem() {
     assert!(matches!(err, NinaError::Malformed { .. }), "{err}");
     assert!(err.to_string().contains("truncated.safetensors"), "{err}");
     // Not safetensors at all.
-    let err = io::load_model_bytes(
+    let err = nina_runtime::NinaModel::from_bytes(
         "junk",
         b"hello world, not a model".to_vec(),
         Some(cfg.clone()),
@@ -207,7 +207,7 @@ fn bad_files_give_typed_errors_naming_the_problem() {
     // Wrong shape: the config says h=32 but the file holds h=16.
     let mut wrong = cfg.clone();
     wrong.affine_dim = 32;
-    let err = io::load_model_bytes("m", bytes.clone(), Some(wrong)).unwrap_err();
+    let err = nina_runtime::NinaModel::from_bytes("m", bytes.clone(), Some(wrong)).unwrap_err();
     match &err {
         NinaError::Shape {
             name,
@@ -224,7 +224,7 @@ fn bad_files_give_typed_errors_naming_the_problem() {
     // Missing tensor: more layers than the file holds.
     let mut more = cfg.clone();
     more.n_layers = 5;
-    let err = io::load_model_bytes("m", bytes.clone(), Some(more)).unwrap_err();
+    let err = nina_runtime::NinaModel::from_bytes("m", bytes.clone(), Some(more)).unwrap_err();
     assert!(
         matches!(&err, NinaError::MissingTensor { name, .. } if name == "nf.layers.12.perm"),
         "{err}"
@@ -234,7 +234,7 @@ fn bad_files_give_typed_errors_naming_the_problem() {
         FlowConfig::from_json(r#"{"backbone":"lstm","n_layers":4,"affine_dim":16}"#).unwrap_err();
     assert!(err.to_string().contains("unknown backbone `lstm`"), "{err}");
     // No config anywhere.
-    let err = io::load_model_bytes("m", bytes.clone(), None).unwrap_err();
+    let err = nina_runtime::NinaModel::from_bytes("m", bytes.clone(), None).unwrap_err();
     assert!(err.to_string().contains("nina.config"), "{err}");
     // A NaN weight and a broken permutation, written into an otherwise valid file.
     let f = TensorFile::from_bytes("m", bytes).unwrap();
@@ -246,7 +246,8 @@ fn bad_files_give_typed_errors_naming_the_problem() {
         }
     }
     let nan_bytes = io::tensors::serialize(&t, Default::default()).unwrap();
-    let err = io::load_model_bytes("nan.safetensors", nan_bytes, Some(cfg.clone())).unwrap_err();
+    let err = nina_runtime::NinaModel::from_bytes("nan.safetensors", nan_bytes, Some(cfg.clone()))
+        .unwrap_err();
     assert!(
         matches!(&err, NinaError::NonFiniteWeight { name, index: 0, .. } if name == "nf.layers.2.s"),
         "{err}"
@@ -258,7 +259,8 @@ fn bad_files_give_typed_errors_naming_the_problem() {
         }
     }
     let perm_bytes = io::tensors::serialize(&t, Default::default()).unwrap();
-    let err = io::load_model_bytes("perm.safetensors", perm_bytes, Some(cfg)).unwrap_err();
+    let err =
+        nina_runtime::NinaModel::from_bytes("perm.safetensors", perm_bytes, Some(cfg)).unwrap_err();
     assert!(
         matches!(&err, NinaError::Permutation { name, .. } if name == "nf.layers.3.perm"),
         "{err}"

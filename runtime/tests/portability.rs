@@ -9,7 +9,7 @@ mod common;
 use naga::back::{glsl, hlsl, msl, spv};
 use naga::valid::{Capabilities, ValidationFlags, Validator};
 use nina_runtime::exec::wgsl::{shaders, specialised_sources};
-use nina_runtime::{io, FlowConfig};
+use nina_runtime::FlowConfig;
 use std::path::PathBuf;
 
 /// WebGPU's default limits (what a page gets without asking for more).
@@ -39,7 +39,7 @@ fn configs() -> Vec<(String, FlowConfig)> {
     for e in std::fs::read_dir(root.join("models")).unwrap().flatten() {
         let p = e.path();
         if p.extension().is_some_and(|x| x == "safetensors") {
-            if let Ok(m) = io::load_model(&p, None) {
+            if let Ok(m) = nina_runtime::NinaModel::open(&p, None) {
                 out.push((
                     format!("model {}", p.file_name().unwrap().to_string_lossy()),
                     m.config,

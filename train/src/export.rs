@@ -66,7 +66,9 @@ fn save_weights<B: Backend>(
     path: &Path,
 ) -> Result<()> {
     if let Some(m) = nina_model(p, card.clone(), action_stats.clone()) {
-        return io::save_model(&m, path).with_context(|| format!("writing {}", path.display()));
+        return m
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()));
     }
     let mut t: Vec<(String, OutTensor)> = Vec::new();
     let mut md = HashMap::new();
@@ -200,9 +202,9 @@ fn load_opened<B: Backend>(
 ) -> Result<(Policy<B>, Option<Arch>, Option<NinaModel>)> {
     use crate::models::FlowerPolicy;
     use nina_runtime::baseline::{Flower, FlowerConfig, FlowerWeights};
-    use nina_runtime::encoder::{EncoderConfig, ObsEncoder};
     use nina_runtime::flow::convert::linear;
     use nina_runtime::flow::encoder::Encoder;
+    use nina_runtime::model::encoder::{EncoderConfig, ObsEncoder};
     let md = f.metadata().clone();
     let arch: Option<Arch> = md
         .get("nina.arch")
@@ -211,7 +213,7 @@ fn load_opened<B: Backend>(
         .context("nina.arch")?;
     match md.get(KIND).map(String::as_str) {
         None | Some("nina") => {
-            let m = io::model_from_file(f, None)?;
+            let m = nina_runtime::NinaModel::from_file(f, None)?;
             let p = Policy::Nina(NinaPolicy {
                 head: nina_runtime::flow::NinaHead::with_dropout(
                     &m,

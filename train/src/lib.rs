@@ -34,9 +34,9 @@ pub fn encoder_for(
     data: &Dataset,
     task_dim: usize,
     hidden: usize,
-) -> nina_runtime::encoder::EncoderConfig {
+) -> nina_runtime::model::encoder::EncoderConfig {
     let (mean, std) = data.state_stats();
-    nina_runtime::encoder::EncoderConfig {
+    nina_runtime::model::encoder::EncoderConfig {
         state_dim: data.state_dim,
         num_tasks: encoder_tasks(data),
         task_dim,

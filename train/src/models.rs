@@ -5,10 +5,10 @@
 use burn::nn::Linear;
 use burn::prelude::*;
 use nina_runtime::baseline::{Flower, FlowerConfig, FlowerWeights};
-use nina_runtime::encoder::{EncoderConfig, ObsEncoder};
 use nina_runtime::flow::convert::{gelu, linear};
 use nina_runtime::flow::encoder::Encoder;
 use nina_runtime::flow::{NinaHead, TransDropout};
+use nina_runtime::model::encoder::{EncoderConfig, ObsEncoder};
 use nina_runtime::{Backbone, FlowConfig, NinaModel};
 use serde::{Deserialize, Serialize};
 

@@ -5,8 +5,8 @@
 
 use burn::module::{AutodiffModule, Module, Param, ParamId};
 use burn::prelude::*;
-use nina_runtime::encoder::{EncoderConfig, ObsEncoder};
 use nina_runtime::flow::NinaHead;
+use nina_runtime::model::encoder::{EncoderConfig, ObsEncoder};
 use nina_runtime::{Backbone, FlowConfig, NinaModel};
 use nina_train::models::{Batch, NinaPolicy};
 use nina_train::Policy;

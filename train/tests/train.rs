@@ -95,7 +95,7 @@ fn exported_models_give_the_training_codes_samples_in_the_runtime() {
             &path,
         )
         .unwrap();
-        let loaded = nina_runtime::io::load_model(&path, None).unwrap();
+        let loaded = nina_runtime::NinaModel::open(&path, None).unwrap();
         assert!(loaded.encoder.is_some());
         assert_eq!(loaded.meta.model_card.as_ref().unwrap()["name"], "test");
         let mut runtime = NinaSampler::new(loaded);
@@ -234,7 +234,7 @@ fn flow_steps_override_the_preset_and_survive_export() {
     let path = tmp("flow-steps").join("m.safetensors");
     let arch = t.state.arch.clone();
     export::save(&t.valid_ema(), &arch, serde_json::json!({}), None, &path).unwrap();
-    let m = nina_runtime::io::load_model(&path, None).unwrap();
+    let m = nina_runtime::NinaModel::open(&path, None).unwrap();
     assert_eq!(m.config.n_layers, 3);
     assert_eq!(m.steps.len(), 3);
 }

@@ -247,7 +247,7 @@ struct Fixed {
     backend: BackendInfo,
     config: FlowConfig,
     card: Option<serde_json::Value>,
-    encoder: Option<nina_runtime::encoder::EncoderConfig>,
+    encoder: Option<nina_runtime::model::encoder::EncoderConfig>,
     params: usize,
     source: Option<String>,
     model: Option<Arc<NinaModel>>,

@@ -10,12 +10,12 @@
 
 use super::{FlowerConfig, FlowerRunner, FlowerWeights};
 use crate::config::FlowConfig;
-use crate::encoder::{EncoderConfig, ObsEncoder};
 use crate::error::{NinaError, Result};
 use crate::exec::select::BackendChoice;
 use crate::exec::{check_io, BackendInfo, Executor, ForwardOut, InverseOut, PathKind};
 use crate::io::names::meta;
 use crate::io::TensorFile;
+use crate::model::encoder::{EncoderConfig, ObsEncoder};
 use crate::model::Linear;
 use crate::policy::PolicyKind;
 use burn::backend::NdArray;

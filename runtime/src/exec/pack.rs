@@ -3,18 +3,8 @@
 //! read. One place owns each layout; the kernels get the offsets as constants from here.
 
 use crate::config::{Backbone, FlowConfig};
+use crate::linalg::transpose;
 use crate::model::{Coupling, Linear, NinaModel};
-
-/// Transposes a PyTorch-layout [out, inp] matrix into [inp][out].
-pub fn transpose(w: &[f32], out: usize, inp: usize) -> Vec<f32> {
-    let mut t = vec![0.0; w.len()];
-    for o in 0..out {
-        for i in 0..inp {
-            t[i * out + o] = w[o * inp + i];
-        }
-    }
-    t
-}
 
 /// C = A B for row-major A [n][m], B [m][p], accumulated in f32 (i-k-j order, vectorisable).
 fn matmul(a: &[f32], b: &[f32], n: usize, m: usize, p: usize) -> Vec<f32> {

@@ -36,7 +36,7 @@ pub fn linear<B: Backend>(l: &model::Linear, device: &B::Device) -> Linear<B> {
     // Built directly rather than through LinearConfig::init, whose random initialisation would draw
     // from the backend's global RNG (and make seeded dropout depend on how many layers were built).
     // [out, in] -> [in, out] on the host, so the parameter is a contiguous tensor.
-    let wt = crate::exec::pack::transpose(&l.weight, l.out_dim, l.in_dim);
+    let wt = crate::linalg::transpose(&l.weight, l.out_dim, l.in_dim);
     Linear {
         weight: Param::from_tensor(tensor2::<B>(&wt, l.in_dim, l.out_dim, device)),
         bias: l

@@ -1,8 +1,8 @@
-//! The observation encoder as burn modules (see [`crate::encoder`]): normalised state and task
+//! The observation encoder as burn modules (see [`crate::model::encoder`]): normalised state and task
 //! embedding -> Linear, GELU, ..., Linear -> h.
 
 use super::convert::{gelu, linear, linear_back, tensor1, tensor2, to_vec};
-use crate::encoder::{EncoderConfig, ObsEncoder};
+use crate::model::encoder::{EncoderConfig, ObsEncoder};
 use burn::module::Param;
 use burn::nn::Linear;
 use burn::prelude::*;

@@ -4,7 +4,10 @@
 
 use crate::config::FlowConfig;
 
-pub use crate::model::walk::join;
+/// `prefix.name`.
+pub fn join(prefix: &str, name: &str) -> String {
+    format!("{prefix}.{name}")
+}
 
 pub const COND_PROJ: &str = "cond_proj";
 

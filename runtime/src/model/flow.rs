@@ -2,10 +2,11 @@
 //! pair or a Transformer. Each `new` gives the shape from the config, each `walk` names its tensors.
 
 use super::layers::{LayerNorm, Linear, Mha};
-use super::walk::{join, Init, Walker};
+use super::walk::{Init, Walker};
 use crate::config::{Backbone, FlowConfig};
 use crate::error::{NinaError, Result};
 use crate::io::names;
+use crate::io::names::join;
 use crate::linalg;
 use rand::RngExt;
 
@@ -308,7 +309,7 @@ impl Plu {
         for i in 0..n {
             u_strict[i * n + i] = 0.0;
         }
-        let p_inv = linalg::transpose(&p, n);
+        let p_inv = linalg::transpose(&p, n, n);
         Plu {
             s,
             l: l.iter().map(|&v| v as f32).collect(),

@@ -1,10 +1,18 @@
 //! The reference's building blocks as plain f32 arrays, PyTorch layout (`[out, in]` Linear weights,
 //! row-major), each with the one walk that names its tensors (`walk.rs`).
 
-use super::walk::{join, Init, Walker};
+use super::walk::{Init, Walker};
 use crate::error::Result;
+use crate::io::names::join;
 
 /// `nn.Linear`: y = x W^T + b, `weight` is [out, in] row-major.
+
+/// Exact (erf) GELU, as PyTorch's default `nn.GELU()`, with libm's erff (one value at a time): the
+/// scalar reference the CPU path's vectorised GELU (`exec/cpu/fastmath.rs`) is checked against.
+pub fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct Linear {
     pub weight: Vec<f32>,
@@ -108,7 +116,7 @@ impl Linear {
         for (i, l) in layers.iter().enumerate() {
             x = l.apply(&x);
             if i + 1 < layers.len() {
-                x.iter_mut().for_each(|v| *v = crate::exec::cpu::gelu(*v));
+                x.iter_mut().for_each(|v| *v = gelu(*v));
             }
         }
         x

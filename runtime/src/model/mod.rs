@@ -7,6 +7,8 @@
 //! - `flow.rs`: the couplings (MLP and Transformer conditioners), PLU, the flow step;
 //! - `walk.rs`: the traversal and its four uses (load, random init, save, count).
 
+pub mod encoder;
+pub mod file;
 pub mod flow;
 pub mod layers;
 pub mod walk;
@@ -15,10 +17,10 @@ pub use flow::{Coupling, FlowStep, MlpCoupling, MlpNet, Plu, SubBlock, TransCoup
 pub use layers::{LayerNorm, Linear, Mha, LN_EPS};
 
 use crate::config::FlowConfig;
-use crate::encoder::ObsEncoder;
 use crate::error::Result;
 use crate::io::names;
 use crate::io::tensors::{OutTensor, TensorFile};
+use crate::model::encoder::ObsEncoder;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use walk::{Counter, Initializer, Loader, Saver, Walker};

@@ -57,11 +57,6 @@ pub trait Walker {
     }
 }
 
-/// `prefix.name`.
-pub fn join(prefix: &str, name: &str) -> String {
-    format!("{prefix}.{name}")
-}
-
 fn numel(shape: &[usize]) -> usize {
     shape.iter().product()
 }

@@ -138,7 +138,7 @@ pub fn load_model_spec(spec: &str, config: Option<&Path>, seed: u64) -> Result<L
     }
     let f = TensorFile::open(path)?;
     match io::policy_kind(&f)? {
-        PolicyKind::Nina => Ok(Loaded::Nina(io::model_from_path(path, &f, config)?)),
+        PolicyKind::Nina => Ok(Loaded::Nina(crate::NinaModel::from_path_file(path, &f, config)?)),
         #[cfg(feature = "burn")]
         _ => Ok(Loaded::Baseline(Box::new(
             crate::baseline::BaselineFile::from_file(&f)?
@@ -229,7 +229,7 @@ impl Policy {
 pub fn model_from_bytes(label: &str, bytes: Vec<u8>) -> Result<NinaModel> {
     let f = TensorFile::from_bytes(label, bytes)?;
     match io::policy_kind(&f)? {
-        PolicyKind::Nina => io::model_from_file(&f, None),
+        PolicyKind::Nina => crate::NinaModel::from_file(&f, None),
         other => Err(NinaError::Model {
             file: label.to_string(),
             reason: format!(

@@ -26,9 +26,9 @@ pub use request::{InputNames, Noise, Observation, Request, Work};
 pub use rules::{Direction, Output, PolicyKind, Prepared, Raw, Returns, Rules};
 
 use crate::config::FlowConfig;
-use crate::encoder::ObsEncoder;
 use crate::error::Result;
 use crate::exec::{BackendInfo, ExecStats, Executor};
+use crate::model::encoder::ObsEncoder;
 use crate::model::NinaModel;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

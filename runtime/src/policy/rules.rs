@@ -13,37 +13,12 @@ use super::limits::Limits;
 use super::noise;
 use super::request::{InputNames, Noise, Observation, Request, Work};
 use crate::config::FlowConfig;
-use crate::encoder::ObsEncoder;
 use crate::error::{NinaError, Result};
 use crate::exec::BackendInfo;
+pub use crate::io::PolicyKind;
+use crate::model::encoder::ObsEncoder;
 use rand_chacha::ChaCha8Rng;
 use std::borrow::Cow;
-
-/// What kind of policy a model file holds (`nina.kind`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PolicyKind {
-    /// A NinA flow: sampling and exact log-likelihoods.
-    Nina,
-    /// The FLOWER diffusion baseline (nina-train): sampling only.
-    Flower,
-    /// The MSE regression head (nina-train): one deterministic chunk.
-    Mse,
-}
-
-impl PolicyKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            PolicyKind::Nina => "nina",
-            PolicyKind::Flower => "flower",
-            PolicyKind::Mse => "mse",
-        }
-    }
-
-    /// Whether the policy has an exact log-likelihood (only NinA flows do).
-    pub fn has_density(self) -> bool {
-        self == PolicyKind::Nina
-    }
-}
 
 /// The direction of the executor call a prepared request needs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -2,7 +2,7 @@
 //! reference run into tests/fixtures/nina) and the tolerance checks of the core issue.
 #![allow(dead_code)]
 
-use nina_runtime::io::{self, TensorFile};
+use nina_runtime::io::TensorFile;
 use nina_runtime::NinaModel;
 use std::path::PathBuf;
 
@@ -42,7 +42,8 @@ pub struct Case {
 
 pub fn load_case(name: &str) -> Case {
     let dir = fixtures_dir().join(name);
-    let model = io::load_model(&dir.join("model.safetensors"), None).expect("fixture model loads");
+    let model = nina_runtime::NinaModel::open(&dir.join("model.safetensors"), None)
+        .expect("fixture model loads");
     let v = TensorFile::open(&dir.join("vectors.safetensors")).unwrap();
     let cfg = &model.config;
     let b = v.shape("h").unwrap()[0];

@@ -91,6 +91,21 @@ pub fn exp_unit<const FMA: bool>(x: f32) -> f32 {
     p
 }
 
+/// Whether the AVX2/FMA kernels run. `NINA_CPU_PORTABLE=1` forces the portable kernels (the ones wasm
+/// and other CPUs run), for measuring what the SIMD tiles buy.
+pub(crate) fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::env::var_os("NINA_CPU_PORTABLE").is_none_or(|v| v != "1")
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -282,11 +282,6 @@ pub fn couple_rows<const FMA: bool>(
     }
 }
 
-/// Exact (erf) GELU, as PyTorch's default `nn.GELU()`, with libm's erff (one value at a time).
-pub fn gelu(x: f32) -> f32 {
-    0.5 * x * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2))
-}
-
 /// GELU in place over `rows` rows of `n` values at stride `s` (vectorisable approximation).
 #[inline(always)]
 pub fn gelu_rows<const FMA: bool>(x: &mut [f32], s: usize, rows: usize, n: usize) {

@@ -5,7 +5,7 @@
 use super::kernels::{
     couple_rows, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
 };
-use super::{PluCpu, Scratch};
+use super::step::{PluCpu, Scratch};
 use crate::model::{Coupling, FlowStep, MlpNet};
 
 /// The two hidden layers and the output layer of one conditioner net.

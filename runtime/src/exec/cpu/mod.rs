@@ -7,65 +7,22 @@ pub mod fastmath;
 mod gemm;
 mod kernels;
 mod mlp;
+mod panels;
+mod step;
 mod team;
 mod trans;
 
-pub use kernels::gelu;
 pub use trans::Snapshot;
 
 use super::pack::ContextPack;
 use super::{check_io, log_normal, BackendInfo, Executor, ForwardOut, InverseOut};
 use crate::config::{Backbone, FlowConfig};
 use crate::error::Result;
-use crate::model::{NinaModel, Plu};
+use crate::model::NinaModel;
+use fastmath::has_avx2_fma;
 use kernels::Dense;
+use step::Scratch;
 use team::{Helper, Team};
-
-/// A PLU layer's matrices in f32, computed once in f64.
-pub(crate) struct PluCpu {
-    pub w: Dense,
-    pub w_inv: Dense,
-    pub log_det: f64,
-}
-
-impl PluCpu {
-    fn new(p: &Plu) -> Self {
-        let f32s = |m: Vec<f64>| m.into_iter().map(|v| v as f32).collect::<Vec<_>>();
-        PluCpu {
-            w: Dense::from_cols(&f32s(p.weight_f64()), None, p.dim, p.dim),
-            w_inv: Dense::from_cols(&f32s(p.inverse_f64()), None, p.dim, p.dim),
-            log_det: p.log_det(),
-        }
-    }
-}
-
-/// Whether the AVX2/FMA kernels run. `NINA_CPU_PORTABLE=1` forces the portable kernels (the ones wasm
-/// and other CPUs run), for measuring what the SIMD tiles buy.
-fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::env::var_os("NINA_CPU_PORTABLE").is_none_or(|v| v != "1")
-            && std::is_x86_feature_detected!("avx2")
-            && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Working memory, grown on demand and reused.
-#[derive(Default)]
-pub(crate) struct Scratch {
-    pub a: Vec<f32>,
-    pub b: Vec<f32>,
-    pub e: Vec<f32>,
-    pub s: Vec<f32>,
-    pub t: Vec<f32>,
-    pub x1: Vec<f32>,
-    pub tmp: Vec<f32>,
-    pub scores: Vec<f32>,
-}
 
 enum Steps {
     Mlp(Vec<mlp::MlpStep>),

@@ -10,7 +10,7 @@
 //! machine) has the job taken back by the caller, so a busy machine degrades to one thread instead
 //! of waiting for the scheduler.
 
-use super::gemm::{run_cols, RawGemm};
+use super::panels::{run_cols, RawGemm};
 use std::cell::UnsafeCell;
 use std::hint::spin_loop;
 use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};

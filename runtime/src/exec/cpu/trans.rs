@@ -8,8 +8,8 @@ use super::fastmath::madd;
 use super::kernels::{
     couple_rows, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
 };
+use super::step::{PluCpu, Scratch};
 use super::team::Team;
-use super::{PluCpu, Scratch};
 use crate::config::FlowConfig;
 use crate::model::{Coupling, FlowStep};
 

@@ -2,8 +2,8 @@
 //! Two pipelines from the one file (FORWARD false and true); 2 dispatches per call with the context.
 
 use super::gpu::Gpu;
+use super::host::{bind, pipeline, storage, storage_u32, workgroup_size, Io};
 use super::shaders::{self, Value};
-use super::{bind, pipeline, storage, storage_u32, workgroup_size, Io};
 use crate::error::Result;
 use crate::exec::pack::{MlpLayout, MlpPack};
 use crate::model::NinaModel;

@@ -4,9 +4,13 @@
 //! (`map_async`; native polls the device, the browser drives the callback itself).
 
 pub mod gpu;
+mod host;
 mod mlp;
+mod probe;
 pub mod shaders;
 mod trans;
+
+pub use probe::Probe;
 
 use super::pack::ContextPack;
 use super::{check_io, BackendInfo, ExecStats, ForwardOut, InverseOut, PathKind};
@@ -14,195 +18,8 @@ use crate::config::{Backbone, FlowConfig};
 use crate::error::{NinaError, Result};
 use crate::model::NinaModel;
 use gpu::Gpu;
-use shaders::Value;
+use host::{read, ContextKernel, Io, Params};
 use std::sync::Arc;
-use wgpu::util::DeviceExt;
-
-/// The uniform every kernel reads (16 bytes; `step` selects a layer in multi-dispatch kernels).
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct Params {
-    pub n_obs: u32,
-    pub n_samples: u32,
-    pub rows: u32,
-    pub step: u32,
-}
-
-pub(crate) fn storage(device: &wgpu::Device, label: &str, data: &[f32]) -> wgpu::Buffer {
-    // Zero-length bindings are invalid; keep at least one element.
-    let data: &[f32] = if data.is_empty() { &[0.0] } else { data };
-    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-        label: Some(label),
-        contents: bytemuck::cast_slice(data),
-        usage: wgpu::BufferUsages::STORAGE,
-    })
-}
-
-pub(crate) fn storage_u32(device: &wgpu::Device, label: &str, data: &[u32]) -> wgpu::Buffer {
-    let data: &[u32] = if data.is_empty() { &[0] } else { data };
-    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-        label: Some(label),
-        contents: bytemuck::cast_slice(data),
-        usage: wgpu::BufferUsages::STORAGE,
-    })
-}
-
-/// Compiles one specialised kernel, capturing validation errors instead of panicking.
-pub(crate) async fn pipeline(
-    gpu: &Gpu,
-    name: &str,
-    source: String,
-) -> Result<wgpu::ComputePipeline> {
-    let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
-    let module = gpu
-        .device
-        .create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(name),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
-        });
-    let p = gpu
-        .device
-        .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(name),
-            layout: None,
-            module: &module,
-            entry_point: Some("main"),
-            compilation_options: Default::default(),
-            cache: None,
-        });
-    if let Some(e) = scope.pop().await {
-        return Err(NinaError::backend(
-            "wgsl",
-            format!("{name} failed to compile on {}: {e}", gpu.info),
-        ));
-    }
-    Ok(p)
-}
-
-/// Invocations per workgroup for a kernel whose widest layer has `n` outputs: a multiple of 32,
-/// at most 256 (the WebGPU default limit).
-pub(crate) fn workgroup_size(n: usize) -> usize {
-    n.div_ceil(32).clamp(1, 8) * 32
-}
-
-pub(crate) fn bind(
-    gpu: &Gpu,
-    p: &wgpu::ComputePipeline,
-    buffers: &[&wgpu::Buffer],
-) -> wgpu::BindGroup {
-    let entries: Vec<wgpu::BindGroupEntry> = buffers
-        .iter()
-        .enumerate()
-        .map(|(i, b)| wgpu::BindGroupEntry {
-            binding: i as u32,
-            resource: b.as_entire_binding(),
-        })
-        .collect();
-    gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
-        label: None,
-        layout: &p.get_bind_group_layout(0),
-        entries: &entries,
-    })
-}
-
-/// The context kernel (shaders/context.wgsl) and its weights.
-pub(crate) struct ContextKernel {
-    pipeline: wgpu::ComputePipeline,
-    wp: wgpu::Buffer,
-    m: wgpu::Buffer,
-    pub nctx: usize,
-    wg: usize,
-}
-
-impl ContextKernel {
-    const WG: usize = 256;
-
-    fn constants(sizes: &(usize, usize, usize)) -> Vec<(&'static str, Value)> {
-        let (v, c, nctx) = *sizes;
-        vec![
-            ("V", Value::U32(v)),
-            ("C", Value::U32(c)),
-            ("NCTX", Value::U32(nctx)),
-            ("WG", Value::U32(Self::WG)),
-        ]
-    }
-
-    async fn new(gpu: &Gpu, pack: &ContextPack) -> Result<Self> {
-        let wg = Self::WG;
-        let src = shaders::specialize(
-            "context.wgsl",
-            shaders::CONTEXT,
-            &Self::constants(&(pack.v, pack.c, pack.nctx)),
-        )?;
-        Ok(ContextKernel {
-            pipeline: pipeline(gpu, "context.wgsl", src).await?,
-            wp: storage(&gpu.device, "cond_proj", &pack.wp),
-            m: storage(&gpu.device, "context matrix", &pack.m),
-            nctx: pack.nctx,
-            wg,
-        })
-    }
-
-    fn record(&self, gpu: &Gpu, pass: &mut wgpu::ComputePass, io: &Io, n_obs: usize) {
-        let bg = bind(
-            gpu,
-            &self.pipeline,
-            &[&io.params, &self.wp, &self.m, &io.h, &io.ctx],
-        );
-        pass.set_pipeline(&self.pipeline);
-        pass.set_bind_group(0, &bg, &[]);
-        pass.dispatch_workgroups(self.nctx.div_ceil(self.wg) as u32, n_obs as u32, 1);
-    }
-}
-
-/// Per-call buffers, grown when a bigger batch arrives.
-pub(crate) struct Io {
-    pub params: wgpu::Buffer,
-    pub h: wgpu::Buffer,
-    pub input: wgpu::Buffer,
-    pub output: wgpu::Buffer,
-    pub log_prob: wgpu::Buffer,
-    pub ctx: wgpu::Buffer,
-    pub staging: wgpu::Buffer,
-    /// Scratch for multi-dispatch kernels (the Transformer's activations), per row.
-    pub scratch: wgpu::Buffer,
-    cap_obs: usize,
-    cap_rows: usize,
-}
-
-impl Io {
-    fn new(
-        gpu: &Gpu,
-        cfg: &FlowConfig,
-        nctx: usize,
-        scratch_per_row: usize,
-        obs: usize,
-        rows: usize,
-    ) -> Self {
-        let f = cfg.flat_dim();
-        let mk = |label: &str, floats: usize, usage: wgpu::BufferUsages| {
-            gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some(label),
-                size: (floats.max(1) * 4) as u64,
-                usage,
-                mapped_at_creation: false,
-            })
-        };
-        use wgpu::BufferUsages as U;
-        Io {
-            params: mk("params", 4, U::UNIFORM | U::COPY_DST),
-            h: mk("h", obs * cfg.vlm_dim, U::STORAGE | U::COPY_DST),
-            input: mk("input", rows * f, U::STORAGE | U::COPY_DST | U::COPY_SRC),
-            output: mk("output", rows * f, U::STORAGE | U::COPY_SRC | U::COPY_DST),
-            log_prob: mk("log_prob", rows, U::STORAGE | U::COPY_SRC),
-            ctx: mk("ctx", obs * nctx, U::STORAGE | U::COPY_SRC),
-            staging: mk("staging", rows * (f + 1), U::MAP_READ | U::COPY_DST),
-            scratch: mk("scratch", rows * scratch_per_row, U::STORAGE | U::COPY_SRC),
-            cap_obs: obs,
-            cap_rows: rows,
-        }
-    }
-}
 
 enum Kernels {
     Mlp(mlp::MlpKernels),
@@ -531,157 +348,23 @@ pub fn specialised_sources(cfg: &FlowConfig) -> Result<Vec<(String, String)>> {
     Ok(out)
 }
 
-/// A bare submit-and-readback on a device (shaders/probe.wgsl): upload `n` floats, one trivial
-/// dispatch, copy, map, read. What one call of the fused kernels costs beyond the GPU's own round
-/// trip is measured against it (the browser demo and `nina bench`).
-pub struct Probe {
-    gpu: Arc<Gpu>,
-    pipeline: wgpu::ComputePipeline,
-    x: wgpu::Buffer,
-    y: wgpu::Buffer,
-    staging: wgpu::Buffer,
-    bind: wgpu::BindGroup,
-    n: usize,
-    wg: usize,
-}
-
-impl Probe {
-    /// `n` floats each way (e.g. a chunk's T x D).
-    pub async fn new(gpu: Arc<Gpu>, n: usize) -> Result<Self> {
-        let n = n.max(1);
-        let wg = 64;
-        let src = shaders::specialize(
-            "probe.wgsl",
-            shaders::PROBE,
-            &[("N", Value::U32(n)), ("WG", Value::U32(wg))],
-        )?;
-        let pipeline = pipeline(&gpu, "probe.wgsl", src).await?;
-        let bytes = (n * 4) as u64;
-        let buf = |label: &str, usage| {
-            gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some(label),
-                size: bytes,
-                usage,
-                mapped_at_creation: false,
-            })
-        };
-        use wgpu::BufferUsages as U;
-        let x = buf("probe.x", U::STORAGE | U::COPY_DST);
-        let y = buf("probe.y", U::STORAGE | U::COPY_SRC);
-        let staging = buf("probe.staging", U::MAP_READ | U::COPY_DST);
-        let bind = bind(&gpu, &pipeline, &[&x, &y]);
-        Ok(Probe {
-            gpu,
-            pipeline,
-            x,
-            y,
-            staging,
-            bind,
-            n,
-            wg,
-        })
-    }
-
-    /// One round trip: returns x + 1, computed on the GPU.
-    pub async fn run(&self, x: &[f32]) -> Result<Vec<f32>> {
-        if x.len() != self.n {
-            return Err(NinaError::input(
-                "x",
-                format!("expected {} values, got {}", self.n, x.len()),
-            ));
-        }
-        let g = &self.gpu;
-        g.queue.write_buffer(&self.x, 0, bytemuck::cast_slice(x));
-        let mut enc = g.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = enc.begin_compute_pass(&Default::default());
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &self.bind, &[]);
-            pass.dispatch_workgroups(self.n.div_ceil(self.wg) as u32, 1, 1);
-        }
-        let bytes = (self.n * 4) as u64;
-        enc.copy_buffer_to_buffer(&self.y, 0, &self.staging, 0, bytes);
-        g.queue.submit(Some(enc.finish()));
-        read(g, &self.staging, bytes).await
-    }
-}
-
-/// Maps `bytes` of a MAP_READ buffer and copies them out as f32.
-async fn read(gpu: &Gpu, buf: &wgpu::Buffer, bytes: u64) -> Result<Vec<f32>> {
-    let slice = buf.slice(..bytes);
-    let (tx, rx) = futures_channel::oneshot::channel();
-    slice.map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    #[cfg(target_arch = "wasm32")]
-    let _ = gpu;
+/// Runs a call to completion on native (polling the device); in the browser the device cannot be
+/// blocked on, so the blocking calls refuse and the policy layer awaits the async ones.
+fn blocking<T>(call: impl std::future::Future<Output = Result<T>>) -> Result<T> {
     #[cfg(not(target_arch = "wasm32"))]
-    gpu.device
-        .poll(wgpu::PollType::wait_indefinitely())
-        .map_err(|e| NinaError::backend("wgsl", format!("waiting for {}: {e}", gpu.info)))?;
-    rx.await
-        .map_err(|_| NinaError::backend("wgsl", "readback was cancelled"))?
-        .map_err(|e| NinaError::backend("wgsl", format!("readback failed: {e}")))?;
-    let out = {
-        let view = slice.get_mapped_range();
-        bytemuck::cast_slice::<u8, f32>(&view).to_vec()
-    };
-    buf.unmap();
-    Ok(out)
-}
-
-/// In the browser the device cannot be blocked on: the policy layer awaits `inverse_async` and
-/// `forward_async`; the blocking calls refuse.
-#[cfg(target_arch = "wasm32")]
-impl super::Executor for WgslExec {
-    fn info(&self) -> &BackendInfo {
-        &self.info
+    {
+        pollster::block_on(call)
     }
-
-    fn config(&self) -> &FlowConfig {
-        &self.cfg
-    }
-
-    fn inverse(&mut self, _: &[f32], _: usize, _: &[f32], _: usize) -> Result<InverseOut> {
+    #[cfg(target_arch = "wasm32")]
+    {
+        drop(call);
         Err(NinaError::backend(
             "wgsl",
             "the browser cannot block on the GPU: await the async call",
         ))
     }
-
-    fn forward(&mut self, _: &[f32], _: usize, _: &[f32], _: usize) -> Result<ForwardOut> {
-        Err(NinaError::backend(
-            "wgsl",
-            "the browser cannot block on the GPU: await the async call",
-        ))
-    }
-
-    fn stats(&self) -> ExecStats {
-        self.stats
-    }
-
-    fn inverse_async<'a>(
-        &'a mut self,
-        h: &'a [f32],
-        n_obs: usize,
-        z: &'a [f32],
-        n_samples: usize,
-    ) -> super::LocalFuture<'a, Result<InverseOut>> {
-        Box::pin(WgslExec::inverse_async(self, h, n_obs, z, n_samples))
-    }
-
-    fn forward_async<'a>(
-        &'a mut self,
-        h: &'a [f32],
-        n_obs: usize,
-        x: &'a [f32],
-        n_samples: usize,
-    ) -> super::LocalFuture<'a, Result<ForwardOut>> {
-        Box::pin(WgslExec::forward_async(self, h, n_obs, x, n_samples))
-    }
 }
 
-#[cfg(not(target_arch = "wasm32"))]
 impl super::Executor for WgslExec {
     fn info(&self) -> &BackendInfo {
         &self.info
@@ -698,7 +381,7 @@ impl super::Executor for WgslExec {
         z: &[f32],
         n_samples: usize,
     ) -> Result<InverseOut> {
-        pollster::block_on(self.inverse_async(h, n_obs, z, n_samples))
+        blocking(self.inverse_async(h, n_obs, z, n_samples))
     }
 
     fn forward(
@@ -708,7 +391,7 @@ impl super::Executor for WgslExec {
         x: &[f32],
         n_samples: usize,
     ) -> Result<ForwardOut> {
-        pollster::block_on(self.forward_async(h, n_obs, x, n_samples))
+        blocking(self.forward_async(h, n_obs, x, n_samples))
     }
 
     fn stats(&self) -> ExecStats {

@@ -4,8 +4,8 @@
 //! uniform buffer through a dynamic offset.
 
 use super::gpu::Gpu;
+use super::host::{storage, storage_u32, workgroup_size, Io};
 use super::shaders::{self, Value};
-use super::{storage, storage_u32, Io};
 use crate::config::FlowConfig;
 use crate::error::{NinaError, Result};
 use crate::exec::pack::{ln_linear_offsets, TransLayout, TransPack};
@@ -140,7 +140,7 @@ fn specs(cfg: &FlowConfig) -> Vec<Spec> {
         cfg.flat_dim(),
     );
     let u = Value::U32;
-    let row_wg = super::workgroup_size(f.max(t2 * h));
+    let row_wg = workgroup_size(f.max(t2 * h));
     let embed = |fwd: bool| Spec {
         name: if fwd {
             "trans_embed.wgsl (forward)"
@@ -224,7 +224,7 @@ fn specs(cfg: &FlowConfig) -> Vec<Spec> {
             ("T2", u(t2)),
             ("D", u(d)),
             ("F", u(f)),
-            ("WG", u(super::workgroup_size(f))),
+            ("WG", u(workgroup_size(f))),
             ("PLU", Value::Bool(cfg.use_plu)),
             ("FORWARD", Value::Bool(fwd)),
             ("OBLK", u(lay.oblk)),

@@ -6,8 +6,9 @@
 
 use crate::error::{NinaError, Result};
 use crate::io::names;
+use crate::io::names::join;
 use crate::io::tensors::{OutTensor, TensorFile};
-use crate::model::walk::{join, Counter, Init, Initializer, Loader, Saver, Walker};
+use crate::model::walk::{Counter, Init, Initializer, Loader, Saver, Walker};
 use crate::model::Linear;
 use serde::{Deserialize, Serialize};
 

@@ -1,0 +1,253 @@
+//! The panel layout of the CPU path's weights and the raw kernels over it (see `gemm.rs`, the safe
+//! entry point, for the design): the tiles that compute a range of output columns of one product from
+//! raw pointers, so that the team's helper thread (`team.rs`) can run half of a product that `gemm.rs`
+//! split. Below both: neither imports the other through here.
+
+use super::fastmath::madd;
+
+/// Output widths are padded to this in the weight layout.
+pub const PAD: usize = 16;
+
+pub fn padded(out: usize) -> usize {
+    out.div_ceil(PAD) * PAD
+}
+
+/// Index of W[i, o] in the panel layout of an `inp`-input matrix.
+#[inline(always)]
+pub fn panel_index(inp: usize, i: usize, o: usize) -> usize {
+    (o / PAD) * inp * PAD + i * PAD + o % PAD
+}
+
+/// A row-major [inp][ws] matrix in the panel layout.
+pub fn to_panels(row_major: &[f32], inp: usize, ws: usize) -> Vec<f32> {
+    assert!(ws % PAD == 0 && row_major.len() == inp * ws);
+    let mut w = vec![0.0; inp * ws];
+    for i in 0..inp {
+        for o in 0..ws {
+            w[panel_index(inp, i, o)] = row_major[i * ws + o];
+        }
+    }
+    w
+}
+
+/// One product's operands as raw pointers, so that two threads can each compute a disjoint range of
+/// output columns of the same `y` (`super::team`). Built only by `gemm_on` after its bounds checks.
+#[derive(Clone, Copy)]
+pub(crate) struct RawGemm {
+    pub x: *const f32,
+    pub xs: usize,
+    pub rows: usize,
+    pub w: *const f32,
+    pub ws: usize,
+    pub inp: usize,
+    pub out: usize,
+    /// Null: no bias.
+    pub bias: *const f32,
+    pub y: *mut f32,
+    pub ys: usize,
+    pub accumulate: bool,
+}
+
+// SAFETY: a RawGemm is only handed to the team's helper while the thread that built it waits for the
+// helper to finish (`Team::split`), and the two threads write disjoint column ranges of `y`.
+unsafe impl Send for RawGemm {}
+
+impl RawGemm {
+    /// Multiply-adds of the whole product (what decides whether splitting it pays).
+    pub fn macs(&self) -> usize {
+        self.rows * self.inp * self.ws
+    }
+}
+
+/// One portable tile: rows r0..r0+R, the panel at output o0 (16 accumulators per row, fixed sizes
+/// so the compiler keeps them in vector registers).
+///
+/// # Safety
+/// As `panels_portable`, for rows r0..r0+R and columns o0..o0+16.
+#[inline(always)]
+unsafe fn portable_tile<const FMA: bool, const R: usize>(g: &RawGemm, r0: usize, o0: usize) {
+    let n = g.out.saturating_sub(o0).min(PAD);
+    let panel = g.w.add(o0 * g.inp);
+    let mut acc = [[0.0f32; PAD]; R];
+    for (r, a) in acc.iter_mut().enumerate() {
+        if g.accumulate {
+            std::ptr::copy_nonoverlapping(g.y.add((r0 + r) * g.ys + o0), a.as_mut_ptr(), n);
+        } else if !g.bias.is_null() {
+            // The bias has ws entries, so a whole panel's worth is in bounds.
+            std::ptr::copy_nonoverlapping(g.bias.add(o0), a.as_mut_ptr(), PAD);
+        }
+    }
+    for i in 0..g.inp {
+        let w = &*(panel.add(i * PAD) as *const [f32; PAD]);
+        for (r, a) in acc.iter_mut().enumerate() {
+            let xi = *g.x.add((r0 + r) * g.xs + i);
+            for k in 0..PAD {
+                a[k] = madd::<FMA>(xi, w[k], a[k]);
+            }
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        std::ptr::copy_nonoverlapping(a.as_ptr(), g.y.add((r0 + r) * g.ys + o0), n);
+    }
+}
+
+/// The portable form (any target; auto-vectorised, e.g. to simd128 on wasm32): per panel, tiles of
+/// 4 rows, then single rows (3- and 2-row tiles compiled to spilling code in measurements: kept
+/// out). Output columns `c0..c1` (`c0` a multiple of `PAD`).
+///
+/// # Safety
+/// `g` was built by `gemm_on` (pointers valid for its extents), `c0 <= c1 <= ws`, and no other
+/// thread touches columns `c0..c1` of `y` meanwhile.
+#[inline(always)]
+unsafe fn panels_portable<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
+    let end = c1.min(g.out);
+    let mut o0 = c0;
+    while o0 < end {
+        let mut r0 = 0;
+        while r0 + 4 <= g.rows {
+            portable_tile::<FMA, 4>(g, r0, o0);
+            r0 += 4;
+        }
+        while r0 < g.rows {
+            portable_tile::<FMA, 1>(g, r0, o0);
+            r0 += 1;
+        }
+        o0 += PAD;
+    }
+}
+
+/// AVX2 + FMA register-blocked tiles (x86_64; called only when the CPU has both).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::RawGemm;
+    use std::arch::x86_64::*;
+
+    /// Loads 8 accumulators' initial values: y (accumulate), the bias, or zero.
+    #[inline(always)]
+    unsafe fn init(src: Option<*const f32>, n: usize) -> __m256 {
+        match src {
+            Some(p) if n >= 8 => _mm256_loadu_ps(p),
+            Some(p) => {
+                let mut t = [0.0f32; 8];
+                std::ptr::copy_nonoverlapping(p, t.as_mut_ptr(), n);
+                _mm256_loadu_ps(t.as_ptr())
+            }
+            None => _mm256_setzero_ps(),
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn store(dst: *mut f32, v: __m256, n: usize) {
+        if n >= 8 {
+            _mm256_storeu_ps(dst, v);
+        } else if n > 0 {
+            let mut t = [0.0f32; 8];
+            _mm256_storeu_ps(t.as_mut_ptr(), v);
+            std::ptr::copy_nonoverlapping(t.as_ptr(), dst, n);
+        }
+    }
+
+    /// Rows r0..r0+R, outputs o0..o0+8*V (o0 a multiple of 16, V even; R * V <= 12 accumulator
+    /// registers).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn tile<const R: usize, const V: usize>(g: &RawGemm, r0: usize, o0: usize) {
+        debug_assert!(o0 + 8 * V <= g.ws && r0 + R <= g.rows);
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        for (r, row) in acc.iter_mut().enumerate() {
+            for (v, a) in row.iter_mut().enumerate() {
+                let o = o0 + 8 * v;
+                let n = g.out.saturating_sub(o).min(8);
+                let src = if g.accumulate {
+                    Some(g.y.add((r0 + r) * g.ys + o) as *const f32)
+                } else if g.bias.is_null() {
+                    None
+                } else {
+                    Some(g.bias.add(o))
+                };
+                // The bias has ws entries, so a full load is always in bounds.
+                *a = init(src, if g.accumulate { n } else { 8 });
+            }
+        }
+        // Vector v's weights: panel (o0 + 8v) / 16, lanes (o0 + 8v) % 16 of each input's 16.
+        let mut wp = [g.w; V];
+        for (v, p) in wp.iter_mut().enumerate() {
+            let o = o0 + 8 * v;
+            *p = g.w.add((o / 16) * g.inp * 16 + o % 16);
+        }
+        for i in 0..g.inp {
+            let mut wv = [_mm256_setzero_ps(); V];
+            for (v, slot) in wv.iter_mut().enumerate() {
+                *slot = _mm256_loadu_ps(wp[v].add(i * 16));
+            }
+            for (r, row) in acc.iter_mut().enumerate() {
+                let a = _mm256_set1_ps(*g.x.add((r0 + r) * g.xs + i));
+                for (v, slot) in row.iter_mut().enumerate() {
+                    *slot = _mm256_fmadd_ps(a, wv[v], *slot);
+                }
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (v, a) in row.iter().enumerate() {
+                let o = o0 + 8 * v;
+                store(
+                    g.y.add((r0 + r) * g.ys + o),
+                    *a,
+                    g.out.saturating_sub(o).min(8),
+                );
+            }
+        }
+    }
+}
+
+/// Output columns `c0..c1` (multiples of `PAD`, `c1 <= ws`) of the product described by `g`.
+///
+/// # Safety
+/// As `panels_portable`; with `FMA` the CPU has AVX2 and FMA.
+#[inline(always)]
+pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if FMA {
+        let end = c1.min(g.out);
+        if g.rows == 1 {
+            let mut o0 = c0;
+            while o0 + 64 <= c1 {
+                avx2::tile::<1, 8>(g, 0, o0);
+                o0 += 64;
+            }
+            // The last 1..=3 panels as one tile: one dependent FMA chain per accumulator, so a
+            // panel at a time (2 chains) would wait on the FMA latency.
+            match end.saturating_sub(o0).div_ceil(16) {
+                0 => {}
+                1 => avx2::tile::<1, 2>(g, 0, o0),
+                2 => avx2::tile::<1, 4>(g, 0, o0),
+                _ => avx2::tile::<1, 6>(g, 0, o0),
+            }
+            return;
+        }
+        // Panels outer, rows inner: a panel (inp x 16 floats) comes from memory once and every row
+        // tile reuses it from L1/L2 (rows outer re-read all of W per row group: the paper
+        // Transformer at batch 64 was bandwidth-bound on that). 6-row tiles while more than 6 rows
+        // remain, then one tile for the last 1..=6 (4-row tiles keep only 8 FMAs in flight, at the
+        // FMA latency x throughput limit: slower on small products, docs/performance.md).
+        let mut o0 = c0;
+        while o0 < end {
+            let mut r0 = 0;
+            while g.rows - r0 > 6 {
+                avx2::tile::<6, 2>(g, r0, o0);
+                r0 += 6;
+            }
+            match g.rows - r0 {
+                0 => {}
+                1 => avx2::tile::<1, 2>(g, r0, o0),
+                2 => avx2::tile::<2, 2>(g, r0, o0),
+                3 => avx2::tile::<3, 2>(g, r0, o0),
+                4 => avx2::tile::<4, 2>(g, r0, o0),
+                5 => avx2::tile::<5, 2>(g, r0, o0),
+                _ => avx2::tile::<6, 2>(g, r0, o0),
+            }
+            o0 += 16;
+        }
+        return;
+    }
+    panels_portable::<FMA>(g, c0, c1)
+}
