@@ -1,7 +1,7 @@
 //! The benchmark plot: median latency per chunk, one group per (machine, adapter, path), one bar per
 //! model, log scale, one panel per batch size.
 
-use crate::bench::Record;
+use crate::bench::records::Record;
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
 use std::path::Path;

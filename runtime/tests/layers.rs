@@ -200,7 +200,7 @@ fn modules(src: &Path) -> BTreeMap<String, Module> {
             } else if p.extension().is_some_and(|x| x == "rs") {
                 let name = match stem.as_str() {
                     "mod" => prefix.to_string(),
-                    "lib" if prefix == "crate" => "crate".to_string(),
+                    "lib" | "main" if prefix == "crate" => "crate".to_string(),
                     _ => format!("{prefix}::{stem}"),
                 };
                 let code = without_tests(&code_only(&std::fs::read_to_string(&p).unwrap()));
@@ -484,8 +484,11 @@ fn defining(
 }
 
 fn graph() -> (BTreeMap<String, Module>, BTreeMap<String, BTreeSet<String>>) {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let mods = modules(&src);
+    graph_of(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src"))
+}
+
+fn graph_of(src: &Path) -> (BTreeMap<String, Module>, BTreeMap<String, BTreeSet<String>>) {
+    let mods = modules(src);
     let all: BTreeMap<String, Named> = mods
         .iter()
         .map(|(m, x)| {
@@ -504,6 +507,24 @@ fn graph() -> (BTreeMap<String, Module>, BTreeMap<String, BTreeSet<String>>) {
             if let Some(abs) = absolute(p, m, &mods) {
                 let name = abs.rsplit("::").next().unwrap().to_string();
                 reexports.entry(m.clone()).or_default().push((name, abs));
+            }
+        }
+    }
+    // `#[macro_export] macro_rules! name` is named `crate::name`, but defined where it is written.
+    for (m, x) in &mods {
+        let mut rest = x.code.as_str();
+        while let Some(at) = rest.find("#[macro_export]") {
+            rest = &rest[at + 15..];
+            if let Some(def) = rest.trim_start().strip_prefix("macro_rules!") {
+                let name: String = def
+                    .trim_start()
+                    .chars()
+                    .take_while(|c| is_ident(*c))
+                    .collect();
+                reexports
+                    .entry("crate".to_string())
+                    .or_default()
+                    .push((name.clone(), format!("{m}::{name}")));
             }
         }
     }
@@ -638,6 +659,28 @@ fn runtime_imports_flow_one_way() {
         "runtime/src does not flow one way:\n  upward imports:\n    {}\n  circles:\n    {}",
         upward.join("\n    "),
         circles_text.join("\n    ")
+    );
+}
+
+#[test]
+fn no_crate_imports_in_a_circle() {
+    // The other crates have no stated layering, but no two of their files import each other either
+    // (bench.rs and plot.rs did).
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut found = Vec::new();
+    for krate in ["native/src", "web/src", "python/src", "train/src"] {
+        let (mods, edges) = graph_of(&root.join(krate));
+        assert!(!mods.is_empty(), "no modules under {krate}");
+        found.extend(
+            circles(&edges)
+                .into_iter()
+                .map(|c| format!("{krate}: {}", c.join(" <-> "))),
+        );
+    }
+    assert!(
+        found.is_empty(),
+        "import circles:\n  {}",
+        found.join("\n  ")
     );
 }
 

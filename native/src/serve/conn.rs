@@ -14,7 +14,8 @@
 //!   dropped unrun (the model thread skips jobs whose reply channel is closed).
 
 use super::protocol::{self, Floats, Frame, Parsed};
-use super::{net, openpi, worker, Shared};
+use super::shared::{self, Shared, MAX_ID_BYTES};
+use super::{net, openpi, worker};
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use futures_util::stream::FuturesOrdered;
 use futures_util::{SinkExt, StreamExt};
@@ -81,7 +82,7 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn, dialect: Di
     let (mut tx, mut rx) = socket.split();
     if dialect == Dialect::Openpi {
         // openpi's client reads the server's metadata before anything else.
-        let meta = Message::Binary(super::openpi_metadata(&s).into());
+        let meta = Message::Binary(shared::openpi_metadata(&s).into());
         if !matches!(
             tokio::time::timeout(SEND_TIMEOUT, tx.send(meta)).await,
             Ok(Ok(()))
@@ -177,9 +178,6 @@ pub async fn run(socket: WebSocket, s: Arc<Shared>, conn: net::Conn, dialect: Di
     }
 }
 
-/// Largest echoed `id`, encoded.
-pub const MAX_ID_BYTES: usize = 256;
-
 /// Values a request makes the server draw or send: past this much, its CPU work runs on a blocking
 /// thread so the async threads keep answering everyone else.
 const LARGE: usize = 1 << 16;
@@ -240,7 +238,7 @@ fn accept(
     let fail = |id: Value, e: &str| ready(form.error(id, e));
     match frame {
         Err(e) => fail(id, &e),
-        Ok(Frame::Metadata) => ready(Out::Bin(super::metadata(s, &id))),
+        Ok(Frame::Metadata) => ready(Out::Bin(shared::metadata(s, &id))),
         Ok(Frame::Reset { seed }) => {
             *rng = ChaCha8Rng::seed_from_u64(seed);
             ready(Out::Bin(protocol::encode(vec![

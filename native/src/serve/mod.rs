@@ -18,7 +18,10 @@ mod conn;
 mod net;
 mod openpi;
 mod protocol;
+mod shared;
 mod worker;
+
+use shared::{Access, Opts, Shared};
 
 use anyhow::{Context, Result};
 use axum::extract::ws::WebSocketUpgrade;
@@ -27,9 +30,8 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Extension, Json, Router};
-use nina_runtime::policy::{Limits, PolicyInfo, Rules};
+use nina_runtime::policy::Limits;
 use protocol::Floats;
-use rmpv::Value;
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -154,125 +156,6 @@ pub struct Args {
     /// monitoring reaches the server whatever the peers of the main address are doing.
     #[arg(long)]
     health_addr: Option<std::net::SocketAddr>,
-}
-
-/// The options the connections read.
-pub struct Opts {
-    idle: Duration,
-    max_in_flight: usize,
-    max_compute: Duration,
-    floats: Floats,
-}
-
-/// Who may connect.
-struct Access {
-    origins: Vec<String>,
-    /// `*` was given with --allow-unsafe-origin.
-    any_origin: bool,
-    hosts: Vec<String>,
-    token: Option<String>,
-}
-
-impl Access {
-    fn check(&self, headers: &HeaderMap, query: &HashMap<String, String>) -> Result<(), Response> {
-        if let Some(host) = headers.get("host") {
-            let h = host.to_str().unwrap_or("");
-            if !self.host_ok(h) {
-                let msg = format!(
-                    "host `{h}` is not a name this server answers to (loopback names and IP addresses are; add others with --allow-host)"
-                );
-                return Err((StatusCode::FORBIDDEN, msg).into_response());
-            }
-        }
-        if let Some(origin) = headers.get("origin") {
-            let o = origin.to_str().unwrap_or("").trim_end_matches('/');
-            if !self.any_origin
-                && !self
-                    .origins
-                    .iter()
-                    .any(|a| a.trim_end_matches('/').eq_ignore_ascii_case(o))
-            {
-                let msg = format!(
-                    "origin `{o}` is not allowed: a web page may connect only from an origin given with --allow-origin"
-                );
-                return Err((StatusCode::FORBIDDEN, msg).into_response());
-            }
-        }
-        if let Some(want) = &self.token {
-            // RFC 7235: the scheme is case-insensitive. `Api-Key` is openpi's client's scheme.
-            let bearer = headers
-                .get("authorization")
-                .and_then(|v| v.to_str().ok())
-                .and_then(|v| v.trim().split_once(' '))
-                .filter(|(scheme, _)| {
-                    scheme.eq_ignore_ascii_case("bearer") || scheme.eq_ignore_ascii_case("api-key")
-                })
-                .map(|(_, t)| t.trim());
-            let given = bearer.or(query.get("token").map(String::as_str));
-            let ok = given.is_some_and(|g| {
-                use subtle::ConstantTimeEq;
-                g.len() == want.len() && bool::from(g.as_bytes().ct_eq(want.as_bytes()))
-            });
-            if !ok {
-                let msg = if given.is_some() {
-                    "wrong token"
-                } else {
-                    "this server needs a token: send `Authorization: Bearer TOKEN` (openpi's client: `Api-Key TOKEN`; or `?token=TOKEN`)"
-                };
-                return Err((StatusCode::UNAUTHORIZED, msg).into_response());
-            }
-        }
-        Ok(())
-    }
-
-    /// IP literals (a rebinding attack needs a name), loopback names, and --allow-host names.
-    fn host_ok(&self, host: &str) -> bool {
-        let name = match host.strip_prefix('[') {
-            Some(rest) => {
-                return rest
-                    .split(']')
-                    .next()
-                    .is_some_and(|ip| ip.parse::<std::net::Ipv6Addr>().is_ok())
-            }
-            None => host.rsplit_once(':').map_or(host, |(n, port)| {
-                if port.chars().all(|c| c.is_ascii_digit()) {
-                    n
-                } else {
-                    host
-                }
-            }),
-        };
-        let name = name.trim_end_matches('.');
-        name.parse::<std::net::Ipv4Addr>().is_ok()
-            || name.eq_ignore_ascii_case("localhost")
-            || name.to_ascii_lowercase().ends_with(".localhost")
-            || self
-                .hosts
-                .iter()
-                .any(|a| a.trim_end_matches('.').eq_ignore_ascii_case(name))
-    }
-}
-
-pub struct Shared {
-    rules: Arc<Rules>,
-    info: PolicyInfo,
-    /// The model file's name (not its path: that stays on this machine).
-    name: String,
-    backend: String,
-    adapter: Option<String>,
-    queue: Arc<worker::Queue>,
-    cost: Arc<worker::Cost>,
-    openpi_keys: openpi::Keys,
-    batch_budget: Duration,
-    max_frame: usize,
-    served: AtomicU64,
-    state: Arc<worker::State>,
-    opts: Opts,
-    access: Access,
-    counters: Arc<net::Counters>,
-    budget: Arc<net::Budget>,
-    slots: Arc<Semaphore>,
-    max_connections: usize,
 }
 
 /// The access rules the flags ask for, or what is wrong with them.
@@ -572,60 +455,4 @@ fn open(
         .max_message_size(s.max_frame)
         .on_upgrade(move |socket| conn::run(socket, s, conn, dialect))
         .into_response()
-}
-
-/// What a client learns of the server: the model, its shapes, the backend and every limit.
-fn description(s: &Shared) -> serde_json::Value {
-    serde_json::json!({
-        "config": s.rules.shape,
-        "backend": s.backend,
-        "adapter": s.adapter,
-        "model": {"name": s.name, "kind": s.info.kind.as_str(), "params": s.info.params, "format": s.info.format},
-        "encoder": s.rules.encoder.as_ref().map(|e| &e.config),
-        "action_stats": s.info.action_stats,
-        "model_card": s.info.model_card,
-        "max_frame_bytes": s.max_frame,
-        "limits": {"max_obs": s.rules.limits.max_obs, "max_samples": s.rules.limits.max_samples,
-                   "max_rows": s.rules.limits.max_rows, "max_result_bytes": s.rules.limits.max_result_bytes,
-                   "max_in_flight": s.opts.max_in_flight, "max_compute_ms": s.opts.max_compute.as_millis() as u64,
-                   "max_memory_bytes": s.budget.limit, "max_id_bytes": conn::MAX_ID_BYTES,
-                   "chunk_cost_us": s.cost.per_unit_us()},
-        "protocol": 2,
-    })
-}
-
-fn metadata(s: &Shared, id: &Value) -> Vec<u8> {
-    let mut m = vec![
-        (Value::from("type"), Value::from("metadata")),
-        (Value::from("id"), id.clone()),
-    ];
-    if let Value::Map(entries) = protocol::from_json(&description(s)) {
-        m.extend(entries);
-    }
-    let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, &Value::Map(m)).expect("writing to a Vec cannot fail");
-    out
-}
-
-/// The openpi dialect's first message: the native description plus what an openpi robot loop needs
-/// (the chunk shape, the observation keys read, the fixed keys).
-fn openpi_metadata(s: &Shared) -> Vec<u8> {
-    let mut d = description(s);
-    let k = &s.openpi_keys;
-    d["openpi"] = serde_json::json!({
-        "chunk_shape": [s.rules.shape.act_window_size, s.rules.shape.action_dim],
-        "action_horizon": s.rules.shape.act_window_size,
-        "action_dim": s.rules.shape.action_dim,
-        "observation_keys": if s.rules.encoder.is_some() {
-            serde_json::json!({"state": k.state, "task": k.task, "seed": k.seed})
-        } else {
-            serde_json::json!({"h": k.h, "seed": k.seed})
-        },
-        "optional_keys": [openpi::NUM_SAMPLES, openpi::TEMPERATURE, openpi::RESET_SEED],
-        "reply_keys": ["actions", "log_prob", "server_timing", "backend"],
-    });
-    let mut out = Vec::new();
-    rmpv::encode::write_value(&mut out, &protocol::from_json(&d))
-        .expect("writing to a Vec cannot fail");
-    out
 }

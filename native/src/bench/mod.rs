@@ -4,6 +4,9 @@
 //! (ndarray on the CPU, wgpu on each adapter) with its context K/V cached across the Euler steps.
 //! Records keep stable names (docs/benchmarks.md) so files from several machines merge.
 
+pub mod records;
+mod table;
+
 use crate::flags;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -16,10 +19,11 @@ use nina_runtime::exec::PathKind;
 use nina_runtime::policy::{Limits, Noise, Policy, Request};
 use nina_runtime::{FlowConfig, NinaModel};
 use rand::SeedableRng;
-use serde::{Deserialize, Serialize};
+pub use records::{machine, now, versions, BenchFile, Record};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use table::{short, table};
 
 /// At most this many `--batch` sizes.
 const MAX_BATCHES: usize = 64;
@@ -73,95 +77,6 @@ pub struct Args {
 }
 
 /// One measured (model, path, adapter, batch).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Record {
-    pub model: String,
-    pub path: String,
-    pub adapter: String,
-    /// Vulkan, Metal, Dx12, Gl, BrowserWebGpu, or cpu.
-    pub api: String,
-    /// Host that produced the record (set for merged files).
-    #[serde(default)]
-    pub machine: String,
-    pub batch: usize,
-    /// Building the executor: weight upload, pipeline compile.
-    pub setup_ms: f64,
-    /// The first call after setup (includes lazy compilation and autotuning).
-    pub first_call_ms: f64,
-    pub median_ms: f64,
-    pub p10_ms: f64,
-    pub p90_ms: f64,
-    /// median / batch.
-    pub per_sample_us: f64,
-    pub runs: usize,
-    /// Compute dispatches and queue submissions per call (fused path; 0 = not counted: burn paths).
-    pub dispatches: usize,
-    pub submissions: usize,
-    /// max |output - reference output| on the same inputs (reference: burn-ndarray).
-    pub max_abs_diff: f64,
-    /// "ok", "mismatch" (outputs disagree with the reference), or why it did not run.
-    pub status: String,
-    /// Every timed call, ms, in the order run (the figures above are taken from these).
-    #[serde(default)]
-    pub samples_ms: Vec<f64>,
-    /// What this record's outputs were checked against (`burn-ndarray`, `cpu`, or `wasm32 cpu` in the
-    /// browser benchmark page).
-    #[serde(default)]
-    pub reference: String,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Machine {
-    pub cpu: String,
-    pub cores: usize,
-    pub os: String,
-    pub hostname: String,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct BenchFile {
-    pub machine: Machine,
-    pub adapters: Vec<nina_runtime::exec::AdapterInfo>,
-    pub versions: serde_json::Value,
-    pub date: String,
-    /// The source revision that produced the file (git describe, or the page's build), when known.
-    #[serde(default)]
-    pub revision: String,
-    /// Where it ran when not a native `nina bench` (the browser benchmark page: its user agent).
-    #[serde(default)]
-    pub runner: String,
-    pub results: Vec<Record>,
-}
-
-pub fn machine() -> Machine {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
-    Machine {
-        cpu,
-        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        os: format!("{} {}", std::env::consts::OS, std::env::consts::ARCH),
-        hostname: std::fs::read_to_string("/etc/hostname")
-            .map(|s| s.trim().to_string())
-            .unwrap_or_default(),
-    }
-}
-
-pub fn versions() -> serde_json::Value {
-    serde_json::json!({
-        "nina": env!("CARGO_PKG_VERSION"),
-        "burn": "0.21.0",
-        "wgpu": "29.0.4",
-        "profile": if cfg!(debug_assertions) { "debug" } else { "release" },
-    })
-}
-
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() - 1) as f64 * p).round() as usize;
     sorted[i]
@@ -604,21 +519,6 @@ fn merge(a: &Args) -> Result<()> {
     output(&merged, a)
 }
 
-fn short(s: &str, n: usize) -> String {
-    if s.chars().count() > n {
-        format!("{}...", s.chars().take(n - 3).collect::<String>())
-    } else {
-        s.to_string()
-    }
-}
-
-pub fn now() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    format!("unix {secs}")
-}
-
 pub fn adapters_list() -> Vec<nina_runtime::exec::AdapterInfo> {
     use nina_runtime::exec::wgsl::gpu;
     gpu::enumerate().1.iter().map(gpu::adapter_info).collect()
@@ -662,106 +562,4 @@ fn measure(
         rec.status = "mismatch".into();
     }
     Ok(())
-}
-
-fn ok(r: &Record) -> bool {
-    r.status == "ok"
-}
-
-/// The Markdown report: every record, the fast paths' speed-up over burn op by op, and each NinA
-/// model's speed-up over each diffusion preset on the same adapter.
-pub fn table(f: &BenchFile) -> String {
-    let mut s = String::new();
-    s.push_str(&format!(
-        "\nmachine: {} ({} cores, {}), nina {} ({} build)\n\n",
-        f.machine.cpu,
-        f.machine.cores,
-        f.machine.os,
-        f.versions["nina"].as_str().unwrap_or("?"),
-        f.versions["profile"].as_str().unwrap_or("?")
-    ));
-    s.push_str("| model | path | adapter | api | batch | setup ms | first call ms | median ms | p10 ms | p90 ms | per sample us | dispatches | submissions | max abs diff | status |\n");
-    s.push_str("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
-    for r in &f.results {
-        if !(ok(r) || r.status == "mismatch") {
-            s.push_str(&format!(
-                "| {} | {} | {} | {} | {} | | | | | | | | | | {} |\n",
-                r.model, r.path, r.adapter, r.api, r.batch, r.status
-            ));
-            continue;
-        }
-        s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.1} | {:.2} | {:.4} | {:.4} | {:.4} | {:.1} | {} | {} | {:.1e} | {} |\n",
-            r.model, r.path, r.adapter, r.api, r.batch, r.setup_ms, r.first_call_ms, r.median_ms, r.p10_ms, r.p90_ms, r.per_sample_us, r.dispatches, r.submissions, r.max_abs_diff, r.status
-        ));
-    }
-    let same_place = |a: &Record, b: &Record| {
-        a.adapter == b.adapter && a.api == b.api && a.machine == b.machine && a.batch == b.batch
-    };
-    let mut lines = Vec::new();
-    for r in f.results.iter().filter(|r| ok(r)) {
-        let base = match r.path.as_str() {
-            "cpu" => "burn-ndarray",
-            "wgsl" => "burn-wgpu",
-            _ => continue,
-        };
-        if let Some(b) = f
-            .results
-            .iter()
-            .find(|b| b.path == base && b.model == r.model && same_place(b, r) && ok(b))
-        {
-            lines.push(format!(
-                "| {} | {} | {} {} | {} vs {} | {:.1}x |\n",
-                r.model,
-                r.batch,
-                r.adapter,
-                r.api,
-                r.path,
-                b.path,
-                b.median_ms / r.median_ms
-            ));
-        }
-    }
-    if !lines.is_empty() {
-        s.push_str("\nFast paths against burn op by op on the same adapter:\n\n| model | batch | adapter | paths | speed-up |\n|---|---:|---|---|---:|\n");
-        lines.into_iter().for_each(|l| s.push_str(&l));
-    }
-    // NinA's best path on each adapter against each diffusion preset on the same adapter.
-    let mut lines = Vec::new();
-    for n in f
-        .results
-        .iter()
-        .filter(|r| ok(r) && r.model.starts_with("nina"))
-    {
-        let best = f
-            .results
-            .iter()
-            .filter(|b| ok(b) && b.model == n.model && same_place(b, n))
-            .min_by(|a, b| a.median_ms.total_cmp(&b.median_ms));
-        if best.map(|b| b.path != n.path).unwrap_or(true) {
-            continue;
-        }
-        for d in f
-            .results
-            .iter()
-            .filter(|d| ok(d) && d.model.starts_with("flower") && same_place(d, n))
-        {
-            lines.push(format!(
-                "| {} ({}) | {} ({}) | {} {} | {} | {:.1}x |\n",
-                n.model,
-                n.path,
-                d.model,
-                d.path,
-                n.adapter,
-                n.api,
-                n.batch,
-                d.median_ms / n.median_ms
-            ));
-        }
-    }
-    if !lines.is_empty() {
-        s.push_str("\nNinA against the diffusion baseline (4 Euler steps) on the same adapter, per chunk:\n\n| NinA | diffusion | adapter | batch | speed-up |\n|---|---|---|---:|---:|\n");
-        lines.into_iter().for_each(|l| s.push_str(&l));
-    }
-    s
 }
