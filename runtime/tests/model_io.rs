@@ -9,7 +9,8 @@ use nina_runtime::exec::cpu::CpuExec;
 use nina_runtime::flow::convert::{tensor2, to_vec};
 use nina_runtime::flow::NinaHead;
 use nina_runtime::io::{self, TensorFile};
-use nina_runtime::{Executor, FlowConfig, NinaError, NinaModel, Policy};
+use nina_runtime::policy::Noise;
+use nina_runtime::{Executor, FlowConfig, NinaError, NinaModel, Policy, Request};
 use std::sync::Arc;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -166,11 +167,12 @@ fn paper_sizes_have_the_reference_parameter_counts_and_load() {
     let h: Vec<f32> = (0..1024).map(|i| ((i % 17) as f32 - 8.0) / 8.0).collect();
     let z: Vec<f32> = (0..70).map(|i| ((i % 7) as f32 - 3.0) / 2.0).collect();
     let mut p = Policy::new(Arc::new(loaded), Box::new(CpuExec::new(&tr)));
-    let s = p.sample_and_log_prob(&h, 1, &z, 1).unwrap();
-    assert!(s.actions.iter().all(|v| v.is_finite()) && s.log_prob[0].is_finite());
-    p.set_clamp(false);
-    let x = p.sample_with_noise(&h, 1, &z, 1).unwrap();
-    let back = p.latent(&x, &h, 1, 1).unwrap();
+    let given = || Request::sample(&h[..], 1, 1).with_noise(Noise::Given(z[..].into()));
+    let s = p.run(given()).unwrap();
+    let lp = s.log_prob.as_ref().expect("a NinA policy gives log p");
+    assert!(s.values.iter().all(|v| v.is_finite()) && lp[0].is_finite());
+    let x = p.run(given().with_clamp(false)).unwrap().values;
+    let back = p.run(Request::latent(&h[..], 1, &x[..], 1)).unwrap().values;
     assert!(max_abs_diff(&back, &z) < 1e-3);
     std::fs::remove_file(&path).ok();
 }

@@ -325,57 +325,6 @@ impl Policy {
         self.samples(req)
     }
 
-    /// Actions and their exact log-likelihood for caller-supplied base noise z ([B, n, T, D]).
-    pub fn sample_and_log_prob(
-        &mut self,
-        h: &[f32],
-        n_obs: usize,
-        z: &[f32],
-        n_samples: usize,
-    ) -> Result<Samples> {
-        let req = Request::sample(h, n_obs, n_samples)
-            .with_noise(Noise::Given(z.into()))
-            .with_clamp(self.clamp)
-            .with_log_prob(self.kind().has_density());
-        self.samples(req)
-    }
-
-    /// Actions for caller-supplied base noise z, for reproducibility across machines.
-    pub fn sample_with_noise(
-        &mut self,
-        h: &[f32],
-        n_obs: usize,
-        z: &[f32],
-        n_samples: usize,
-    ) -> Result<Vec<f32>> {
-        Ok(self.sample_and_log_prob(h, n_obs, z, n_samples)?.actions)
-    }
-
-    /// log p(actions | h) in nats, [B, n].
-    pub fn log_prob(
-        &mut self,
-        actions: &[f32],
-        h: &[f32],
-        n_obs: usize,
-        n_samples: usize,
-    ) -> Result<Vec<f32>> {
-        let o = self.run(Request::log_prob(h, n_obs, actions, n_samples))?;
-        Ok(o.log_prob.unwrap_or_default())
-    }
-
-    /// The base-space point z = flow(actions | h), [B, n, T, D].
-    pub fn latent(
-        &mut self,
-        actions: &[f32],
-        h: &[f32],
-        n_obs: usize,
-        n_samples: usize,
-    ) -> Result<Vec<f32>> {
-        Ok(self
-            .run(Request::latent(h, n_obs, actions, n_samples))?
-            .values)
-    }
-
     /// Runs the model's observation encoder: states [B, state_dim] and task ids [B] to h
     /// [B, vlm_dim], under the same checks as a request.
     pub fn encode(&self, states: &[f32], tasks: &[usize]) -> Result<Vec<f32>> {
