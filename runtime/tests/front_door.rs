@@ -84,6 +84,51 @@ fn front_ends_go_through_the_policy_layer() {
     );
 }
 
+/// What the training crate may not use: it trains burn modules (their `forward` and `inverse` are its
+/// business), but it evaluates exported models as users run them, through `Policy`, never an executor.
+const TRAIN_FORBIDDEN: &[(&str, &str)] = &[
+    ("Executor", "the executor trait"),
+    ("CpuExec", "the CPU executor"),
+    ("WgslExec", "the fused-kernel executor"),
+    ("BurnExec", "the burn executor"),
+    ("select::build", "executor construction"),
+    ("check_io", "the input checks"),
+    ("check_finite", "the input checks"),
+];
+
+#[test]
+fn the_training_crate_evaluates_through_the_policy_layer() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../train/src");
+    let mut files = Vec::new();
+    rust_files(&dir, &mut files);
+    assert!(
+        files.iter().any(|f| f.ends_with("eval.rs")),
+        "no train/src/eval.rs in {files:?}"
+    );
+    let mut found = Vec::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            for (pat, what) in TRAIN_FORBIDDEN {
+                if code.contains(pat) {
+                    found.push(format!(
+                        "{}:{}: `{pat}` ({what}): {}",
+                        f.display(),
+                        i + 1,
+                        line.trim()
+                    ));
+                }
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "the training crate must evaluate through nina_runtime::Policy:\n{}",
+        found.join("\n")
+    );
+}
+
 /// The guard itself finds what it looks for (so a renamed directory cannot make it pass vacuously).
 #[test]
 fn the_guard_sees_a_violation() {

@@ -7,8 +7,8 @@ use crate::data::{Dataset, Sample};
 use crate::models::{Arch, Policy};
 use anyhow::Result;
 use burn::prelude::*;
-use nina_runtime::exec::cpu::CpuExec;
-use nina_runtime::{Executor, NinaModel};
+use nina_runtime::policy::{Noise, Observation, Request};
+use nina_runtime::NinaModel;
 use rand::SeedableRng;
 use serde::Serialize;
 
@@ -17,20 +17,18 @@ pub trait Sampler {
     fn chunk(&mut self, state: &[f32], task: usize, seed: u64) -> Result<Vec<f32>>;
 }
 
-/// NinA through the runtime's CPU path, on the exported model (what users run).
+/// NinA through the runtime's policy layer on the CPU path, on the exported model: the same request a
+/// user's `nina sample --seed` or `Policy::run` makes (encoder, seeded noise, clamp), one thread.
 pub struct NinaSampler {
-    pub model: NinaModel,
-    pub exec: CpuExec,
+    pub policy: nina_runtime::Policy,
     /// Scale of the base noise (1 = the model's distribution; below 1 concentrates on the modes).
     pub temperature: f32,
 }
 
 impl NinaSampler {
     pub fn new(model: NinaModel) -> Self {
-        let exec = CpuExec::new(&model).with_threads(1);
         NinaSampler {
-            model,
-            exec,
+            policy: nina_runtime::Policy::on_cpu(model, 1, None),
             temperature: 1.0,
         }
     }
@@ -38,21 +36,16 @@ impl NinaSampler {
 
 impl Sampler for NinaSampler {
     fn chunk(&mut self, state: &[f32], task: usize, seed: u64) -> Result<Vec<f32>> {
-        let enc = self
-            .model
-            .encoder
-            .as_ref()
-            .ok_or_else(|| anyhow::anyhow!("model has no encoder"))?;
-        let h = enc.encode(state, &[task])?;
-        let mut z = vec![0.0; self.model.config.flat_dim()];
-        nina_runtime::policy::gaussian_noise(
-            &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
-            &mut z,
-            self.temperature,
-        );
-        let mut x = self.exec.inverse(&h, 1, &z, 1)?.actions;
-        x.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
-        Ok(x)
+        let obs = Observation::State {
+            states: state.into(),
+            tasks: vec![task].into(),
+        };
+        let req = Request::sample(Vec::new(), 1, 1)
+            .with_obs(obs)
+            .with_noise(Noise::Seed(seed))
+            .with_temperature(self.temperature)
+            .with_log_prob(false);
+        Ok(self.policy.run(req)?.values)
     }
 }
 
@@ -157,13 +150,14 @@ pub struct Report {
 
 /// NLL per dimension of a NinA model on a split's chunks (runtime forward pass, no training noise).
 pub fn nll_per_dim(model: &NinaModel, data: &Dataset, horizon: usize, split: Split) -> Result<f64> {
-    let enc = model
-        .encoder
-        .as_ref()
-        .ok_or_else(|| anyhow::anyhow!("model has no encoder"))?;
+    anyhow::ensure!(model.encoder.is_some(), "model has no encoder");
     let samples: Vec<Sample> = data.samples(split.held_out());
     anyhow::ensure!(!samples.is_empty(), "no {split:?} episodes in the dataset");
-    let mut exec = CpuExec::new(model);
+    let mut policy = nina_runtime::Policy::on_cpu(
+        model.clone(),
+        nina_runtime::exec::cpu::default_threads(),
+        None,
+    );
     let mut total = 0.0;
     for chunk in samples.chunks(256) {
         let mut states = Vec::new();
@@ -174,8 +168,12 @@ pub fn nll_per_dim(model: &NinaModel, data: &Dataset, horizon: usize, split: Spl
             tasks.push(data.episodes[s.episode].task);
             data.chunk(s, horizon, &mut x);
         }
-        let h = enc.encode(&states, &tasks)?;
-        let lp = exec.forward(&h, chunk.len(), &x, 1)?.log_prob;
+        let obs = Observation::State {
+            states: states.into(),
+            tasks: tasks.into(),
+        };
+        let req = Request::log_prob(Vec::new(), chunk.len(), x, 1).with_obs(obs);
+        let lp = policy.run(req)?.log_prob.unwrap_or_default();
         total += lp.iter().map(|&v| v as f64).sum::<f64>();
     }
     Ok(-total / (samples.len() * model.config.flat_dim()) as f64)
