@@ -119,6 +119,12 @@ fn our_format_round_trips_bit_for_bit() {
         m.meta.model_card = Some(serde_json::json!({"name": name, "data": "fixture"}));
         m.meta.action_stats = Some(serde_json::json!({"low": [-1.0], "high": [1.0]}));
         m.save(&path).unwrap();
+        // The same model gives the same bytes every time (the header's keys in one order, not a hash
+        // map's), and a saved file loaded and saved again is the same file.
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(m.to_bytes().unwrap(), bytes, "{name}: two saves differ");
+        let again = nina_runtime::NinaModel::from_bytes("again", bytes.clone(), None).unwrap();
+        assert_eq!(again.to_bytes().unwrap(), bytes, "{name}: load and save changed the file");
         // Our format needs no config.json: the config is in the metadata.
         let loaded = nina_runtime::NinaModel::open(&path, None).unwrap();
         assert_eq!(loaded.config, m.config);

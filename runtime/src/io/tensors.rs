@@ -273,10 +273,30 @@ pub fn serialize(
     } else {
         Some(metadata)
     };
-    safetensors::serialize(items, meta).map_err(|e| NinaError::Malformed {
+    let bytes = safetensors::serialize(items, meta).map_err(|e| NinaError::Malformed {
         path: "<output>".into(),
         reason: e.to_string(),
-    })
+    })?;
+    Ok(canonical_header(bytes))
+}
+
+/// The same file with its JSON header's keys in sorted order (metadata and tensor entries): safetensors
+/// writes them in a `HashMap`'s order, which differs from process to process, so the same model saved
+/// twice gave different bytes. Offsets are relative to the data, so only the length prefix changes;
+/// the header is padded with spaces to a multiple of 8 bytes, as safetensors pads it.
+fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let header: serde_json::Value =
+        serde_json::from_slice(&bytes[8..8 + n]).expect("safetensors writes a JSON header");
+    let mut text = serde_json::to_vec(&header).expect("a JSON value serialises");
+    while (8 + text.len()) % 8 != 0 {
+        text.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
 }
 
 /// Writes bytes to a file, naming the path on failure.
