@@ -3,7 +3,9 @@
 //! on any wgpu adapter through fused WGSL kernels, or op by op through burn.
 //!
 //! Data flows one way: a model file -> [`io`] -> [`model::NinaModel`] -> an [`exec`] path ->
-//! [`policy::Policy`] -> a front end.
+//! [`policy::Policy`] -> a front end. No file imports from a layer above its own and no files import
+//! each other in a circle: runtime/tests/layers.rs checks both (the layers are listed there and in
+//! docs/architecture.md).
 
 pub mod baseline;
 pub mod card;

@@ -124,7 +124,11 @@ fn our_format_round_trips_bit_for_bit() {
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(m.to_bytes().unwrap(), bytes, "{name}: two saves differ");
         let again = nina_runtime::NinaModel::from_bytes("again", bytes.clone(), None).unwrap();
-        assert_eq!(again.to_bytes().unwrap(), bytes, "{name}: load and save changed the file");
+        assert_eq!(
+            again.to_bytes().unwrap(),
+            bytes,
+            "{name}: load and save changed the file"
+        );
         // Our format needs no config.json: the config is in the metadata.
         let loaded = nina_runtime::NinaModel::open(&path, None).unwrap();
         assert_eq!(loaded.config, m.config);

@@ -455,15 +455,9 @@ impl NinaPolicy {
             let t0 = now_ms();
             let choice = choice_of(&backend)?;
             let seed = seed_of(seed)?;
-            let cfg = FlowConfig::preset(&name).ok_or_else(|| {
-                js_err(format!(
-                    "unknown preset `{name}` (nina-mlp, nina-transformer)"
-                ))
-            })?;
-            let mut model = NinaModel::random(cfg, seed).map_err(js_err)?;
-            model.meta.source = Some(format!(
-                "preset {name}, seeded random weights (seed {seed})"
-            ));
+            let model = NinaModel::preset(&name, seed)
+                .unwrap_or_else(|| Err(NinaModel::unknown_preset(&name)))
+                .map_err(js_err)?;
             bind(model, choice, t0).await.map(Into::into)
         })
     }

@@ -17,7 +17,7 @@ use nina_runtime::exec::burn::{NdArray, Wgpu};
 use nina_runtime::exec::select::BackendChoice;
 use nina_runtime::exec::PathKind;
 use nina_runtime::policy::{Limits, Noise, Policy, Request};
-use nina_runtime::{FlowConfig, NinaModel};
+use nina_runtime::NinaModel;
 use rand::SeedableRng;
 pub use records::{machine, now, versions, BenchFile, Record};
 use std::path::PathBuf;
@@ -149,11 +149,8 @@ impl Subject {
                 .map_or("model".into(), |s| s.to_string_lossy().into_owned());
             return Ok((stem, Subject::Nina(Arc::new(m))));
         }
-        if let Some(cfg) = FlowConfig::preset(name) {
-            return Ok((
-                name.to_string(),
-                Subject::Nina(Arc::new(NinaModel::random(cfg, seed)?)),
-            ));
+        if let Some(m) = NinaModel::preset(name, seed) {
+            return Ok((name.to_string(), Subject::Nina(Arc::new(m?))));
         }
         #[cfg(feature = "burn")]
         if let Some(cfg) = FlowerConfig::preset(name) {

@@ -124,6 +124,27 @@ impl NinaModel {
 
     /// Seeded random weights with the reference's initialisation (PyTorch defaults, orthogonal PLU,
     /// random permutations): for benchmarks at the paper's sizes and as the training start point.
+    /// A preset at the paper's size (`nina-mlp`, `nina-transformer`: `FlowConfig::preset`) with
+    /// seeded random weights, its source saying so; `None` for a name that is no preset. The one
+    /// preset rule: `nina sample --model nina-mlp`, `nina bench`, the browser's `preset`.
+    pub fn preset(name: &str, seed: u64) -> Option<Result<Self>> {
+        let cfg = FlowConfig::preset(name)?;
+        Some(Self::random(cfg, seed).map(|mut m| {
+            m.meta.source = Some(format!(
+                "preset {name}, seeded random weights (seed {seed})"
+            ));
+            m
+        }))
+    }
+
+    /// The error for a name that is neither a file nor a preset.
+    pub fn unknown_preset(name: &str) -> crate::NinaError {
+        crate::NinaError::input(
+            "model",
+            format!("unknown preset `{name}` (nina-mlp, nina-transformer)"),
+        )
+    }
+
     pub fn random(config: FlowConfig, seed: u64) -> Result<Self> {
         let mut m = Self::skeleton(config)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

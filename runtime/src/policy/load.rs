@@ -4,7 +4,6 @@
 //! and refuse the same ones with the same words.
 
 use super::{Limits, Policy, PolicyKind};
-use crate::config::FlowConfig;
 use crate::error::{NinaError, Result};
 use crate::exec::select::{self, BackendChoice};
 use crate::io::{self, TensorFile};
@@ -128,12 +127,8 @@ impl Loaded {
 pub fn load_model_spec(spec: &str, config: Option<&Path>, seed: u64) -> Result<Loaded> {
     let path = Path::new(spec);
     if !path.exists() {
-        if let Some(cfg) = FlowConfig::preset(spec) {
-            let mut m = NinaModel::random(cfg, seed)?;
-            m.meta.source = Some(format!(
-                "preset {spec}, seeded random weights (seed {seed})"
-            ));
-            return Ok(Loaded::Nina(m));
+        if let Some(m) = NinaModel::preset(spec, seed) {
+            return Ok(Loaded::Nina(m?));
         }
     }
     let f = TensorFile::open(path)?;
