@@ -48,6 +48,24 @@ fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
     }
 }
 
+/// Every line of `files` (comments left out) that uses one of `patterns`, as `file:line: ...`.
+fn scan(files: &[PathBuf], patterns: &[(&str, &str)]) -> Vec<String> {
+    let mut found = Vec::new();
+    for f in files {
+        let text = std::fs::read_to_string(f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            for (pat, what) in patterns {
+                if code.contains(pat) {
+                    let at = format!("{}:{}", f.display(), i + 1);
+                    found.push(format!("{at}: `{pat}` ({what}): {}", line.trim()));
+                }
+            }
+        }
+    }
+    found
+}
+
 #[test]
 fn front_ends_go_through_the_policy_layer() {
     let dirs = front_ends();
@@ -60,23 +78,7 @@ fn front_ends_go_through_the_policy_layer() {
         rust_files(d, &mut files);
     }
     assert!(files.len() >= 10, "too few front-end files: {files:?}");
-    let mut found = Vec::new();
-    for f in &files {
-        let text = std::fs::read_to_string(f).unwrap();
-        for (i, line) in text.lines().enumerate() {
-            let code = line.split("//").next().unwrap_or("");
-            for (pat, what) in FORBIDDEN {
-                if code.contains(pat) {
-                    found.push(format!(
-                        "{}:{}: `{pat}` ({what}): {}",
-                        f.display(),
-                        i + 1,
-                        line.trim()
-                    ));
-                }
-            }
-        }
-    }
+    let found = scan(&files, FORBIDDEN);
     assert!(
         found.is_empty(),
         "front ends must go through nina_runtime::policy:\n{}",
@@ -105,23 +107,7 @@ fn the_training_crate_evaluates_through_the_policy_layer() {
         files.iter().any(|f| f.ends_with("eval.rs")),
         "no train/src/eval.rs in {files:?}"
     );
-    let mut found = Vec::new();
-    for f in &files {
-        let text = std::fs::read_to_string(f).unwrap();
-        for (i, line) in text.lines().enumerate() {
-            let code = line.split("//").next().unwrap_or("");
-            for (pat, what) in TRAIN_FORBIDDEN {
-                if code.contains(pat) {
-                    found.push(format!(
-                        "{}:{}: `{pat}` ({what}): {}",
-                        f.display(),
-                        i + 1,
-                        line.trim()
-                    ));
-                }
-            }
-        }
-    }
+    let found = scan(&files, TRAIN_FORBIDDEN);
     assert!(
         found.is_empty(),
         "the training crate must evaluate through nina_runtime::Policy:\n{}",
