@@ -1,5 +1,5 @@
 //! The one place every front end reads a model, data or config file (`io::read_bounded`, through
-//! `TensorFile::open`, `load_model`, `read_config`, nina-train's `Dataset::open` and `--init`): a path
+//! `TensorFile::open`, `NinaModel::open`, `model::file::read_config`, nina-train's `Dataset::open` and `--init`): a path
 //! that is not a regular file is refused before it is opened (a FIFO blocked the open forever), and a
 //! file past the size bound is refused from its metadata (a sparse file was read until allocation
 //! failed).
