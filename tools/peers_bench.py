@@ -41,7 +41,7 @@ def percentile(sorted_ms, p):
 
 
 def time_runs(f, seconds, first_ms):
-    """nina bench's protocol (native/src/bench.rs time_runs)."""
+    """nina bench's protocol (native/src/bench/mod.rs time_runs)."""
     slow = first_ms > seconds * 250.0
     for _ in range(1 if slow else 3):
         f()
