@@ -1,7 +1,7 @@
 // nina browser benchmark (bench.html): NinA policies on the fused WGSL kernels (WebGPU) and the CPU
 // path in wasm, plus a bare submit-and-readback probe, at batch 1 and 64; every path checked against the
 // wasm CPU path on the same noise before it is timed. Writes a file in the `nina bench --json` schema
-// (native/src/bench.rs, docs/benchmarks.md) that `nina bench --merge` reads beside native files.
+// (native/src/bench/records.rs, docs/benchmarks.md) that `nina bench --merge` reads beside native files.
 //
 // URL parameters: ?autorun=1 (run without a click), ?seconds=S (time budget per record, default 1),
 // ?runs=N (a fixed number of timed calls instead), ?models=a,b (nina-mlp, nina-transformer, lasa-mlp,
