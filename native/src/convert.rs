@@ -4,11 +4,9 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Input model: a reference state_dict (with --config or a config.json beside it) or our format.
-    #[arg(long)]
-    model: String,
-    #[arg(long)]
-    config: Option<PathBuf>,
+    /// The input: a reference state_dict (with --config or a config.json beside it) or our format.
+    #[command(flatten)]
+    m: crate::load::ModelFlags,
     /// Output file in our self-describing format (config and card in the metadata).
     #[arg(long)]
     output: PathBuf,
@@ -21,7 +19,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let mut m = crate::load::model(&a.model, a.config.as_deref(), 0)?;
+    let mut m = crate::load::model(&a.m.model, a.m.config.as_deref(), 0)?;
     if let Some(card) = &a.card {
         let text = io::read_text(card, io::MAX_JSON_FILE_BYTES)?;
         m.meta.model_card = Some(

@@ -7,12 +7,8 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model file, or a preset name.
-    #[arg(long)]
-    model: String,
-    /// config.json for a reference state_dict without embedded config.
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    m: crate::load::ModelFlags,
     /// safetensors with `h` [B, vlm_dim], `z` [B, T, D] and `actions` [B, T, D] (either of the last
     /// two may be absent).
     #[arg(long)]
@@ -20,12 +16,8 @@ pub struct Args {
     /// Output safetensors: `sample` (inverse of z, unclamped), `latent`, `log_prob` (of `actions`).
     #[arg(long)]
     output: PathBuf,
-    /// Execution path: auto, cpu, wgpu, burn-ndarray, burn-wgpu.
-    #[arg(long, default_value = "auto")]
-    backend: String,
-    /// Which GPU adapter (a substring of its name or API, or `#N` from `nina adapters`).
-    #[arg(long)]
-    adapter: Option<String>,
+    #[command(flatten)]
+    run: crate::load::BackendFlags,
 }
 
 /// How `nina infer`'s errors name the tensors of its input file.
@@ -43,10 +35,14 @@ const NAMES: InputNames = InputNames {
 
 pub fn run(a: Args) -> Result<()> {
     // Reject a bad --backend before any file is read.
-    let backend = crate::load::backend(&a.backend)?;
+    let backend = a.run.choice()?;
     let t0 = Instant::now();
-    let mut policy =
-        crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
+    let mut policy = crate::load::policy(
+        &a.m.model,
+        a.m.config.as_deref(),
+        backend,
+        a.run.adapter.as_deref(),
+    )?;
     let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
     let cfg = policy.config().clone();
     let vectors = TensorFile::open(&a.input)?;

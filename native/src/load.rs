@@ -6,7 +6,47 @@ use nina_runtime::exec::select::BackendChoice;
 use nina_runtime::policy::load::{load_model_spec, Loaded};
 use nina_runtime::policy::{LoadOptions, Policy};
 use nina_runtime::NinaModel;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// `--model` and `--config`, as every command that opens one model by flag names them (flattened into
+/// `sample`, `infer`, `serve`, `convert`).
+#[derive(clap::Args)]
+pub struct ModelFlags {
+    /// Model file (ours, a reference state_dict, or a nina-train baseline), or a preset name
+    /// (nina-mlp, nina-transformer: the paper's sizes with seeded random weights).
+    #[arg(long)]
+    pub model: String,
+    /// config.json for a reference state_dict without an embedded config.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+impl ModelFlags {
+    /// The model, before a backend is chosen.
+    pub fn loaded(&self) -> Result<Loaded> {
+        loaded(&self.model, self.config.as_deref(), 0)
+    }
+}
+
+/// `--backend` and `--adapter`, as every command that runs a model names them (flattened into
+/// `sample`, `infer`, `serve`, `view`).
+#[derive(clap::Args)]
+pub struct BackendFlags {
+    /// Execution path: auto (a hardware GPU's fused kernels if there is one, else the CPU path), cpu,
+    /// wgpu, burn-ndarray, burn-wgpu.
+    #[arg(long, default_value = "auto")]
+    pub backend: String,
+    /// Which GPU adapter (a substring of its name or API, or `#N` from `nina adapters`).
+    #[arg(long)]
+    pub adapter: Option<String>,
+}
+
+impl BackendFlags {
+    /// `--backend` parsed, before anything is read, so a typo costs nothing.
+    pub fn choice(&self) -> Result<BackendChoice> {
+        backend(&self.backend)
+    }
+}
 
 /// Parses `--backend` before anything is read, so a typo costs nothing.
 pub fn backend(name: &str) -> Result<BackendChoice> {

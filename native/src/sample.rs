@@ -16,11 +16,8 @@ pub const MAX_TEMPERATURE: f32 = 1000.0;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model file, or a preset name.
-    #[arg(long)]
-    model: String,
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    m: crate::load::ModelFlags,
     /// The observation: the raw state (models with an encoder) or h, comma-separated.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     obs: Vec<f32>,
@@ -39,10 +36,8 @@ pub struct Args {
     /// Return the raw inverse (no final clamp to [-1, 1]).
     #[arg(long)]
     no_clamp: bool,
-    #[arg(long, default_value = "auto")]
-    backend: String,
-    #[arg(long)]
-    adapter: Option<String>,
+    #[command(flatten)]
+    run: crate::load::BackendFlags,
     /// Write {model, obs, task, z, expected, expected_log_prob, backend} here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -52,8 +47,8 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let backend = crate::load::backend(&a.backend)?;
-    let loaded = crate::load::loaded(&a.model, a.config.as_deref(), 0)?;
+    let backend = a.run.choice()?;
+    let loaded = a.m.loaded()?;
     // The request is validated (and its noise drawn) before any device is started.
     let rules = loaded.rules(Limits::default());
     let density = rules.kind.has_density();
@@ -73,14 +68,14 @@ pub fn run(a: Args) -> Result<()> {
         names: InputNames::CLI,
     };
     let prepared = rules.prepare(req, &mut ChaCha8Rng::seed_from_u64(0))?;
-    let mut policy = crate::load::start(loaded, backend, a.adapter.as_deref())?;
+    let mut policy = crate::load::start(loaded, backend, a.run.adapter.as_deref())?;
     let out = policy.execute(&prepared).context("sampling")?;
     eprintln!("backend: {}", out.backend);
     let cfg = policy.config();
     let (t, d) = (cfg.act_window_size, cfg.action_dim);
     if let Some(p) = &a.json {
         let v = serde_json::json!({
-            "model": a.model_url.clone().unwrap_or_else(|| a.model.clone()),
+            "model": a.model_url.clone().unwrap_or_else(|| a.m.model.clone()),
             "kind": policy.kind().as_str(),
             "obs": a.obs, "task": a.task, "n": a.n, "seed": a.seed, "clamp": !a.no_clamp,
             "temperature": a.temperature,

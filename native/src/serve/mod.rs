@@ -33,7 +33,6 @@ use axum::{Extension, Json, Router};
 use nina_runtime::policy::Limits;
 use protocol::Floats;
 use std::collections::HashMap;
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -53,16 +52,10 @@ const GIB: usize = 1 << 30;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model file, or a preset name.
-    #[arg(long)]
-    model: String,
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Execution path: auto, cpu, wgpu, burn-ndarray, burn-wgpu.
-    #[arg(long, default_value = "auto")]
-    backend: String,
-    #[arg(long)]
-    adapter: Option<String>,
+    #[command(flatten)]
+    m: crate::load::ModelFlags,
+    #[command(flatten)]
+    run: crate::load::BackendFlags,
     #[arg(long, default_value = "127.0.0.1")]
     host: String,
     /// 0 picks a free port (printed on stdout).
@@ -195,9 +188,13 @@ fn access(a: &Args) -> Result<Access> {
 
 pub fn run(a: Args) -> Result<()> {
     let access = access(&a)?;
-    let backend = crate::load::backend(&a.backend)?;
-    let mut policy =
-        crate::load::policy(&a.model, a.config.as_deref(), backend, a.adapter.as_deref())?;
+    let backend = a.run.choice()?;
+    let mut policy = crate::load::policy(
+        &a.m.model,
+        a.m.config.as_deref(),
+        backend,
+        a.run.adapter.as_deref(),
+    )?;
     policy.set_limits(
         Limits {
             max_rows: a.max_rows,
@@ -240,9 +237,9 @@ pub fn run(a: Args) -> Result<()> {
     );
     let slots = Arc::new(Semaphore::new(a.max_connections));
     let shared = Arc::new(Shared {
-        name: std::path::Path::new(&a.model)
+        name: std::path::Path::new(&a.m.model)
             .file_name()
-            .map_or_else(|| a.model.clone(), |n| n.to_string_lossy().into_owned()),
+            .map_or_else(|| a.m.model.clone(), |n| n.to_string_lossy().into_owned()),
         backend: info.to_string(),
         adapter: info.adapter.as_ref().map(|x| x.to_string()),
         rules,

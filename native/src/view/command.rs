@@ -36,11 +36,9 @@ pub struct Args {
     /// Chunks per sample at most, in [1, 1000].
     #[arg(long, default_value_t = rollout::MAX_CHUNKS, allow_negative_numbers = true, value_parser = flags::count(1, 1000))]
     max_chunks: usize,
-    #[arg(long, default_value = "auto")]
-    backend: String,
-    /// The adapter for the policy and the drawing (a name substring or #N).
-    #[arg(long)]
-    adapter: Option<String>,
+    /// The path and adapter for the policy; the drawing uses the same adapter.
+    #[command(flatten)]
+    run: crate::load::BackendFlags,
     /// Render offscreen (no window system) and write this PNG.
     #[arg(long)]
     screenshot: Option<PathBuf>,
@@ -72,12 +70,12 @@ fn parse_size(s: &str) -> Result<(u32, u32)> {
 
 impl View {
     fn open(a: &Args) -> Result<(View, Arc<nina_runtime::exec::wgsl::gpu::Gpu>)> {
-        let backend = crate::load::backend(&a.backend)?;
+        let backend = a.run.choice()?;
         let loaded = crate::load::loaded(&a.model, a.config.as_deref(), 0)?;
-        let policy = crate::load::start(loaded, backend, a.adapter.as_deref())?;
+        let policy = crate::load::start(loaded, backend, a.run.adapter.as_deref())?;
         // The runtime opens each adapter once per process: on the wgsl path this is the policy's own
         // device (checked below).
-        let gpu = nina_runtime::exec::wgsl::gpu::shared(a.adapter.as_deref(), true)
+        let gpu = nina_runtime::exec::wgsl::gpu::shared(a.run.adapter.as_deref(), true)
             .map_err(|e| anyhow::anyhow!("no wgpu adapter to draw with: {e}"))?;
         let b = policy.backend();
         let shared = b.path == PathKind::Wgsl && b.adapter.as_ref() == Some(&gpu.info);
