@@ -41,20 +41,10 @@ fn nina(a: &Args, m: &nina_runtime::NinaModel) -> Result<()> {
     let trainable = info.trainable_params.unwrap_or(all);
     let tensors = info.tensors.max(m.tensors().len());
     if a.json {
-        let v = serde_json::json!({
-            "model": a.model,
-            "kind": "nina",
-            "config": m.config,
-            "format": info.format,
-            "params": all,
-            "trainable_params": trainable,
-            "tensors": tensors,
-            "unused_tensors": info.unused_tensors,
-            "encoder": m.encoder.as_ref().map(|e| &e.config),
-            "action_stats": info.action_stats,
-            "model_card": info.model_card,
-            "source": info.source,
-        });
+        let mut v = info.describe(&m.config, m.encoder.as_ref().map(|e| &e.config));
+        v["model"] = a.model.clone().into();
+        v["trainable_params"] = trainable.into();
+        v["tensors"] = tensors.into();
         outln!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
@@ -109,17 +99,10 @@ fn nina(a: &Args, m: &nina_runtime::NinaModel) -> Result<()> {
 fn baseline(a: &Args, b: &nina_runtime::baseline::BaselineFile) -> Result<()> {
     let c = &b.shape;
     if a.json {
-        let v = serde_json::json!({
-            "model": a.model,
-            "kind": b.kind.as_str(),
-            "chunk": [c.act_window_size, c.action_dim],
-            "vlm_dim": c.vlm_dim,
-            "params": b.head_params(),
-            "encoder_params": b.encoder_params(),
-            "encoder": b.encoder.as_ref().map(|e| &e.config),
-            "action_stats": b.action_stats,
-            "model_card": b.model_card,
-        });
+        let mut v = PolicyInfo::of_baseline(b).describe(c, b.encoder.as_ref().map(|e| &e.config));
+        v["model"] = a.model.clone().into();
+        v["chunk"] = serde_json::json!([c.act_window_size, c.action_dim]);
+        v["vlm_dim"] = c.vlm_dim.into();
         outln!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }

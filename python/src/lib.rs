@@ -98,20 +98,10 @@ impl PyPolicy {
         let backend = b.to_string();
         let adapter = b.adapter.as_ref().map(|a| a.to_string());
         let info = policy.info();
-        let info_json = serde_json::json!({
-            "kind": info.kind.as_str(),
-            "params": info.params,
-            "trainable_params": info.trainable_params,
-            "encoder_params": info.encoder_params,
-            "format": info.format,
-            "tensors": info.tensors,
-            "unused_tensors": info.unused_tensors,
-            "action_stats": info.action_stats,
-            "source": info.source,
-            "path": b.path.as_str(),
-            "adapter": adapter,
-        })
-        .to_string();
+        let mut desc = info.describe(&cfg, policy.encoder().map(|e| &e.config));
+        desc["path"] = b.path.as_str().into();
+        desc["adapter"] = adapter.clone().into();
+        let info_json = desc.to_string();
         let enc = policy.encoder().map(|e| &e.config);
         let ser = |e: serde_json::Error| pyo3::exceptions::PyRuntimeError::new_err(e.to_string());
         Ok(PyPolicy {

@@ -142,14 +142,23 @@ pub struct Shared {
 
 /// What a client learns of the server: the model, its shapes, the backend and every limit.
 pub fn description(s: &Shared) -> serde_json::Value {
+    // The policy's own description (PolicyInfo::describe): its config, encoder, action statistics and
+    // card at the top, the rest under `model` with the file's name.
+    let mut model = s
+        .info
+        .describe(&s.rules.shape, s.rules.encoder.as_ref().map(|e| &e.config));
+    let mut top = |key: &str| model.as_object_mut().and_then(|m| m.remove(key));
+    let (config, encoder) = (top("config"), top("encoder"));
+    let (action_stats, model_card) = (top("action_stats"), top("model_card"));
+    model["name"] = s.name.clone().into();
     serde_json::json!({
-        "config": s.rules.shape,
+        "config": config,
         "backend": s.backend,
         "adapter": s.adapter,
-        "model": {"name": s.name, "kind": s.info.kind.as_str(), "params": s.info.params, "format": s.info.format},
-        "encoder": s.rules.encoder.as_ref().map(|e| &e.config),
-        "action_stats": s.info.action_stats,
-        "model_card": s.info.model_card,
+        "model": model,
+        "encoder": encoder,
+        "action_stats": action_stats,
+        "model_card": model_card,
         "max_frame_bytes": s.max_frame,
         "limits": {"max_obs": s.rules.limits.max_obs, "max_samples": s.rules.limits.max_samples,
                    "max_rows": s.rules.limits.max_rows, "max_result_bytes": s.rules.limits.max_result_bytes,

@@ -16,6 +16,13 @@ pub enum PolicyKind {
     Mse,
 }
 
+/// A kind serialises as its `nina.kind` name (`"nina"`, `"flower"`, `"mse"`).
+impl serde::Serialize for PolicyKind {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(self.as_str())
+    }
+}
+
 impl PolicyKind {
     pub fn as_str(self) -> &'static str {
         match self {

@@ -4,6 +4,7 @@
 //! and refuse the same ones with the same words.
 
 use super::{Limits, Policy, PolicyKind};
+use crate::config::FlowConfig;
 use crate::error::{NinaError, Result};
 use crate::exec::select::{self, BackendChoice};
 use crate::io::{self, TensorFile};
@@ -38,7 +39,7 @@ impl Default for LoadOptions {
 
 /// What a loaded policy is, beside its rules: for `nina info`, the server's `metadata` and the
 /// bindings' properties.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct PolicyInfo {
     pub kind: PolicyKind,
     /// Parameters of the head (with the encoder for NinA models, as `nina info` counts).
@@ -70,6 +71,38 @@ impl PolicyInfo {
             model_card: m.meta.model_card.clone(),
             source: m.meta.source.clone(),
         }
+    }
+
+    /// What a trained baseline file (FLOWER, MSE) is.
+    #[cfg(feature = "burn")]
+    pub fn of_baseline(b: &crate::baseline::BaselineFile) -> Self {
+        PolicyInfo {
+            kind: b.kind.policy_kind(),
+            params: b.head_params(),
+            trainable_params: None,
+            encoder_params: b.encoder_params(),
+            format: crate::model::ModelFormat::Nina.as_str().to_string(),
+            tensors: 0,
+            unused_tensors: Vec::new(),
+            action_stats: b.action_stats.clone(),
+            model_card: b.model_card.clone(),
+            source: None,
+        }
+    }
+
+    /// The one description of a policy every front end starts from (`nina info --json`, the server's
+    /// metadata, the Python package's `info`): these fields under their own names, with the head's
+    /// config and its encoder's description beside them. A front end adds what only it knows (the
+    /// file's name, the backend, its limits).
+    pub fn describe(
+        &self,
+        config: &FlowConfig,
+        encoder: Option<&crate::model::encoder::EncoderConfig>,
+    ) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("a PolicyInfo serialises");
+        v["config"] = serde_json::to_value(config).expect("a FlowConfig serialises");
+        v["encoder"] = serde_json::to_value(encoder).expect("an EncoderConfig serialises");
+        v
     }
 }
 
@@ -171,18 +204,7 @@ impl Policy {
             Loaded::Baseline(b) => {
                 let exec = b.executor_for(backend, adapter)?;
                 let kind = b.kind.policy_kind();
-                let info = PolicyInfo {
-                    kind,
-                    params: b.head_params(),
-                    trainable_params: None,
-                    encoder_params: b.encoder_params(),
-                    format: crate::model::ModelFormat::Nina.as_str().to_string(),
-                    tensors: 0,
-                    unused_tensors: Vec::new(),
-                    action_stats: b.action_stats.clone(),
-                    model_card: b.model_card.clone(),
-                    source: None,
-                };
+                let info = PolicyInfo::of_baseline(&b);
                 let rules = super::Rules::new(b.shape.clone(), b.encoder.clone(), kind);
                 Ok(Self::assemble(rules, exec, None, info))
             }
