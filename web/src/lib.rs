@@ -4,167 +4,29 @@
 //! CLI, the server and Python); the binding only awaits the GPU between its two steps. No burn in
 //! this build: only the runtime's loaders and fast paths.
 
+mod adapter;
+mod js;
+mod probe;
+
+use adapter::{browser_adapter, describe, webgpu, BrowserAdapter};
+use js::{js_err, now_ms, to_js};
 use js_sys::{Float32Array, Promise};
 use nina_runtime::exec::select::BackendChoice;
-use nina_runtime::exec::wgsl::gpu::Gpu;
 use nina_runtime::exec::{BackendInfo, ExecStats, PathKind};
 use nina_runtime::policy::load::model_from_bytes;
 use nina_runtime::policy::{InputNames, Noise, Observation, Output, Request, Work};
 use nina_runtime::{FlowConfig, NinaError, NinaModel, Policy};
+use probe::{NinaProbe, MAX_PROBE_FLOATS};
 use serde::Serialize;
 use std::cell::{Cell, RefCell, RefMut};
 use std::rc::Rc;
 use std::sync::Arc;
 use wasm_bindgen::prelude::*;
-use wasm_bindgen_futures::{future_to_promise, JsFuture};
+use wasm_bindgen_futures::future_to_promise;
 
 #[wasm_bindgen(start)]
 pub fn start() {
     console_error_panic_hook::set_once();
-}
-
-thread_local! {
-    /// One WebGPU device per page: a second request would fail or waste memory, and switching
-    /// backends back and forth must not leak devices.
-    static GPU: RefCell<Option<Arc<Gpu>>> = const { RefCell::new(None) };
-}
-
-fn now_ms() -> f64 {
-    web_sys::window()
-        .and_then(|w| w.performance())
-        .map_or_else(js_sys::Date::now, |p| p.now())
-}
-
-fn js_err(e: impl std::fmt::Display) -> JsValue {
-    JsError::new(&e.to_string()).into()
-}
-
-fn to_js<T: Serialize + ?Sized>(v: &T) -> JsValue {
-    v.serialize(&serde_wasm_bindgen::Serializer::json_compatible())
-        .unwrap_or(JsValue::NULL)
-}
-
-/// What the browser says about its WebGPU adapter (`GPUAdapter.info`, `isFallbackAdapter`): wgpu's
-/// own adapter info is mostly empty in a browser.
-#[derive(Clone, Debug, Default, Serialize)]
-struct BrowserAdapter {
-    vendor: String,
-    architecture: String,
-    device: String,
-    description: String,
-    is_fallback_adapter: bool,
-    /// Any sign of a software rasteriser, in words (`None`: none seen).
-    software: Option<String>,
-}
-
-impl BrowserAdapter {
-    /// A software rasteriser in words, when there is any sign of one.
-    fn software(&self) -> Option<String> {
-        let text = format!(
-            "{} {} {} {}",
-            self.vendor, self.architecture, self.device, self.description
-        )
-        .to_lowercase();
-        let known = [
-            "swiftshader",
-            "llvmpipe",
-            "lavapipe",
-            "software",
-            "basic render",
-        ];
-        if self.is_fallback_adapter {
-            Some(format!(
-                "the browser reports a fallback adapter{}",
-                self.named()
-            ))
-        } else if known.iter().any(|k| text.contains(k)) {
-            Some(format!("a software rasteriser{}", self.named()))
-        } else {
-            None
-        }
-    }
-
-    fn named(&self) -> String {
-        let name = [
-            &self.description,
-            &self.device,
-            &self.architecture,
-            &self.vendor,
-        ]
-        .into_iter()
-        .find(|s| !s.is_empty());
-        name.map(|n| format!(" ({n})")).unwrap_or_default()
-    }
-}
-
-fn get(o: &JsValue, k: &str) -> JsValue {
-    js_sys::Reflect::get(o, &k.into()).unwrap_or(JsValue::UNDEFINED)
-}
-
-fn get_str(o: &JsValue, k: &str) -> String {
-    get(o, k).as_string().unwrap_or_default()
-}
-
-/// Asks `navigator.gpu` for an adapter and reads what it says about itself; `Err` says why there is
-/// none.
-async fn browser_adapter() -> Result<BrowserAdapter, String> {
-    let window = web_sys::window().ok_or("no window")?;
-    let gpu = get(&window.navigator(), "gpu");
-    if gpu.is_undefined() || gpu.is_null() {
-        return Err("navigator.gpu is not available".into());
-    }
-    let request = get(&gpu, "requestAdapter")
-        .dyn_into::<js_sys::Function>()
-        .map_err(|_| "navigator.gpu.requestAdapter is not a function")?;
-    let promise = request
-        .call0(&gpu)
-        .map_err(|e| format!("requestAdapter() threw: {e:?}"))?;
-    let adapter = JsFuture::from(Promise::from(promise))
-        .await
-        .map_err(|e| format!("requestAdapter() failed: {e:?}"))?;
-    if adapter.is_null() || adapter.is_undefined() {
-        return Err("no WebGPU adapter (requestAdapter() offered none)".into());
-    }
-    let info = get(&adapter, "info");
-    let fallback = get(&info, "isFallbackAdapter")
-        .as_bool()
-        .or_else(|| get(&adapter, "isFallbackAdapter").as_bool())
-        .unwrap_or(false);
-    let mut a = BrowserAdapter {
-        vendor: get_str(&info, "vendor"),
-        architecture: get_str(&info, "architecture"),
-        device: get_str(&info, "device"),
-        description: get_str(&info, "description"),
-        is_fallback_adapter: fallback,
-        software: None,
-    };
-    a.software = a.software();
-    Ok(a)
-}
-
-/// `webgpuAdapter()`'s answer: the adapter the browser offers, or why there is none.
-#[derive(Serialize)]
-struct AdapterReport<'a> {
-    available: bool,
-    reason: Option<&'a str>,
-    #[serde(flatten)]
-    adapter: Option<&'a BrowserAdapter>,
-}
-
-/// What the browser says about its WebGPU adapter, without opening a device: `{ available: true,
-/// vendor, architecture, device, description, is_fallback_adapter, software }` (`software`: a sign
-/// of a software rasteriser in words, or null), or `{ available: false, reason }`. The same reading
-/// `auto` decides on.
-#[wasm_bindgen(js_name = webgpuAdapter)]
-pub fn webgpu_adapter() -> Promise {
-    future_to_promise(async move {
-        let b = browser_adapter().await;
-        Ok(to_js(&AdapterReport {
-            available: b.is_ok(),
-            reason: b.as_ref().err().map(String::as_str),
-            adapter: b.as_ref().ok(),
-        }))
-    })
 }
 
 /// The package's own version and build profile: `{ nina, profile }`.
@@ -176,25 +38,6 @@ pub fn build_info() -> JsValue {
     }))
 }
 
-/// The page's WebGPU device (opened once). An `Arc` because the runtime's GPU paths share a device
-/// that way natively; the browser has one thread.
-#[allow(clippy::arc_with_non_send_sync)]
-async fn webgpu() -> Result<Arc<Gpu>, String> {
-    if let Some(g) = GPU.with(|g| g.borrow().clone()) {
-        return Ok(g);
-    }
-    let g = Gpu::request_default().await.map_err(|e| match e {
-        NinaError::Backend { reason, .. } if reason.starts_with("no adapter") => {
-            "no WebGPU adapter (requestAdapter() offered none)".to_string()
-        }
-        NinaError::Backend { reason, .. } => format!("device request failed: {reason}"),
-        other => other.to_string(),
-    })?;
-    let g = Arc::new(g);
-    GPU.with(|slot| *slot.borrow_mut() = Some(g.clone()));
-    Ok(g)
-}
-
 #[derive(Serialize)]
 struct Info<'a> {
     path: &'a str,
@@ -203,28 +46,6 @@ struct Info<'a> {
     browser_adapter: Option<&'a BrowserAdapter>,
     fallback_reason: Option<&'a str>,
     description: String,
-}
-
-fn describe(info: &BackendInfo, browser: Option<&BrowserAdapter>) -> String {
-    let named = browser.map(|b| b.named()).unwrap_or_default();
-    match (&info.adapter, info.path) {
-        (Some(a), PathKind::Wgsl) if !a.name.is_empty() => {
-            format!(
-                "WebGPU: fused WGSL kernels on {} ({})",
-                a.name, a.device_type
-            )
-        }
-        (Some(_), PathKind::Wgsl) if !named.is_empty() => {
-            format!("WebGPU: fused WGSL kernels on the browser's adapter{named}")
-        }
-        (Some(_), PathKind::Wgsl) => {
-            "WebGPU: fused WGSL kernels on the browser's adapter (its name is not exposed)".into()
-        }
-        _ => match &info.fallback_reason {
-            Some(r) => format!("CPU path in wasm (WebGPU not used: {r})"),
-            None => "CPU path in wasm (chosen)".to_string(),
-        },
-    }
 }
 
 /// A loaded policy.
@@ -314,58 +135,6 @@ async fn bind(model: NinaModel, choice: BackendChoice, t0: f64) -> Result<NinaPo
         load_ms: now_ms() - t0,
         setup_ms,
     })
-}
-
-/// The most floats a probe moves each way (64 MiB).
-const MAX_PROBE_FLOATS: u32 = 1 << 24;
-
-/// A bare submit-and-readback round trip on the page's WebGPU device (shaders/probe.wgsl): upload
-/// `floats` values, one trivial dispatch (y = x + 1), read y back.
-#[wasm_bindgen]
-pub struct NinaProbe {
-    probe: Rc<nina_runtime::exec::wgsl::Probe>,
-    x: Rc<Vec<f32>>,
-    setup_ms: f64,
-}
-
-#[wasm_bindgen]
-impl NinaProbe {
-    /// One round trip: resolves to `{ ms, maxAbsDiff }`, `maxAbsDiff` = max |y - (x + 1)| (0 when the
-    /// kernel and the readback are right).
-    pub fn run(&self) -> Promise {
-        let (probe, x) = (self.probe.clone(), self.x.clone());
-        future_to_promise(async move {
-            let t0 = now_ms();
-            let y = probe.run(&x).await.map_err(js_err)?;
-            let ms = now_ms() - t0;
-            if y.len() != x.len() {
-                return Err(js_err(format!(
-                    "the probe read back {} values, expected {}",
-                    y.len(),
-                    x.len()
-                )));
-            }
-            let diff = x
-                .iter()
-                .zip(&y)
-                .map(|(a, b)| (a + 1.0 - b).abs() as f64)
-                .fold(0.0, f64::max);
-            let obj = js_sys::Object::new();
-            let _ = js_sys::Reflect::set(&obj, &"ms".into(), &JsValue::from_f64(ms));
-            let _ = js_sys::Reflect::set(&obj, &"maxAbsDiff".into(), &JsValue::from_f64(diff));
-            Ok(obj.into())
-        })
-    }
-
-    /// Milliseconds spent compiling the probe's pipeline and creating its buffers.
-    #[wasm_bindgen(js_name = setupMs)]
-    pub fn setup_ms(&self) -> f64 {
-        self.setup_ms
-    }
-
-    pub fn floats(&self) -> u32 {
-        self.x.len() as u32
-    }
 }
 
 fn samples_result(o: Output, ms: f64) -> JsValue {
@@ -487,7 +256,7 @@ impl NinaPolicy {
             self.fixed.config.flat_dim(),
         );
         future_to_promise(async move {
-            let gpu = GPU.with(|g| g.borrow().clone());
+            let gpu = adapter::opened();
             let (true, Some(gpu)) = (on_gpu, gpu) else {
                 return Ok(JsValue::NULL);
             };
@@ -582,7 +351,7 @@ impl NinaPolicy {
                     "input `floats`: must be 1 to {MAX_PROBE_FLOATS}, got {floats}"
                 )));
             }
-            let gpu = GPU.with(|g| g.borrow().clone());
+            let gpu = adapter::opened();
             let (true, Some(gpu)) = (on_gpu, gpu) else {
                 return Ok(JsValue::NULL);
             };

@@ -5,14 +5,13 @@ use super::walk::{Init, Walker};
 use crate::error::Result;
 use crate::io::names::join;
 
-/// `nn.Linear`: y = x W^T + b, `weight` is [out, in] row-major.
-
 /// Exact (erf) GELU, as PyTorch's default `nn.GELU()`, with libm's erff (one value at a time): the
 /// scalar reference the CPU path's vectorised GELU (`exec/cpu/fastmath.rs`) is checked against.
 pub fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
+/// `nn.Linear`: y = x W^T + b, `weight` is [out, in] row-major.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Linear {
     pub weight: Vec<f32>,
