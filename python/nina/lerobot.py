@@ -74,12 +74,8 @@ class NinaPolicy:
         self.task_key = task_key
         self.task = task
         self.temperature = float(temperature)
-        stats = policy.action_stats if unnormalize else None
-        if stats:
-            self._low = np.asarray(stats["low"], np.float32)
-            self._scale = (np.asarray(stats["high"], np.float32) - self._low) * np.float32(0.5)
-        else:
-            self._low = self._scale = None
+        # The runtime maps units (Policy.to_task_units / to_flow_units, one implementation).
+        self._units = bool(unnormalize and policy.action_stats)
         self._has_encoder = policy.encoder is not None
         self._queue = collections.deque()
         self._queue_batch = None
@@ -143,9 +139,7 @@ class NinaPolicy:
         return kw, obs.ndim == 1, device
 
     def _unnormalize(self, a):
-        if self._low is None:
-            return a
-        return (self._low + (a + np.float32(1.0)) * self._scale).astype(np.float32, copy=False)
+        return self.policy.to_task_units(a) if self._units else a
 
     def _chunk(self, batch):
         kw, single, device = self._inputs(batch)
@@ -185,8 +179,8 @@ class NinaPolicy:
         kw, single, _ = self._inputs(batch)
         a, _ = _to_numpy(batch[self.action_key])
         a = np.asarray(a, np.float32)
-        if self._low is not None:
-            a = (a - self._low) / self._scale - np.float32(1.0)
+        if self._units:
+            a = self.policy.to_flow_units(a)
         return self.policy.log_prob(actions=a, **kw)
 
     def __repr__(self):

@@ -11,6 +11,7 @@ mod errors;
 use arrays::{floats, tasks, to_numpy, Floats};
 use nina_runtime::exec::select::BackendChoice;
 use nina_runtime::exec::PathKind;
+use nina_runtime::model::ActionStats;
 use nina_runtime::policy::{
     InputNames, Limits, LoadOptions, Noise, Observation, Output, Policy, Request, Work,
 };
@@ -44,6 +45,8 @@ struct PyPolicy {
     encoder_json: Option<String>,
     card_json: Option<String>,
     info_json: String,
+    /// The model's action statistics, parsed once (an error is raised when they are used).
+    stats: Result<Option<ActionStats>, String>,
 }
 
 /// The observations of a call, as read from Python.
@@ -117,6 +120,7 @@ impl PyPolicy {
             encoder_json: enc.map(serde_json::to_string).transpose().map_err(ser)?,
             card_json: info.model_card.as_ref().map(|c| c.to_string()),
             info_json,
+            stats: policy.action_stats().map_err(|e| e.to_string()),
             backend,
             inner: Mutex::new(policy),
         })
@@ -232,6 +236,43 @@ impl PyPolicy {
             n_samples,
             shape: s,
         })
+    }
+
+    fn map_units<'py>(
+        &self,
+        py: Python<'py>,
+        actions: &Bound<'py, PyAny>,
+        to_task: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let stats = match &self.stats {
+            Ok(Some(s)) => s,
+            Ok(None) => {
+                return Err(errors::input(
+                    py,
+                    "action_stats",
+                    "this model has none (no `nina.action_stats` in its file): its actions are in the flow's units",
+                ))
+            }
+            Err(e) => return Err(errors::raise(py, errors::Class::Input, e.clone(), None)),
+        };
+        let x = floats(NAMES.actions, actions)?;
+        let shape = x.shape().to_vec();
+        if shape.last() != Some(&self.d) {
+            let d = self.d;
+            return Err(errors::input(
+                py,
+                NAMES.actions,
+                format!("expected a last axis of {d} (the action dimension), got shape {shape:?}"),
+            ));
+        }
+        let mut v = x.data().to_vec();
+        let r = if to_task {
+            stats.to_task(&mut v)
+        } else {
+            stats.to_flow(&mut v)
+        };
+        r.map_err(|e| errors::to_py(py, e))?;
+        Ok(to_numpy(py, v, shape)?.into_any())
     }
 
     fn log_prob_array<'py>(
@@ -440,6 +481,26 @@ impl PyPolicy {
     #[getter]
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         json(py, &self.info_json)
+    }
+
+    /// Actions from the flow's [-1, 1] to the task's units with the model's `action_stats` (any
+    /// shape whose last axis is the action dimension D), float32; the runtime's one implementation
+    /// (`ActionStats::to_task`). ValueError when the model has no action_stats.
+    fn to_task_units<'py>(
+        &self,
+        py: Python<'py>,
+        actions: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.map_units(py, actions, true)
+    }
+
+    /// The inverse of `to_task_units`: the task's units to the flow's [-1, 1].
+    fn to_flow_units<'py>(
+        &self,
+        py: Python<'py>,
+        actions: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.map_units(py, actions, false)
     }
 
     /// How to map actions from [-1, 1] to the task's units ({"low": [D], "high": [D]}), or None.

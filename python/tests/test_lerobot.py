@@ -146,6 +146,26 @@ def test_action_stats_map(tmp_path):
     assert NinaPolicy.from_pretrained(MT10, backend="cpu").policy.action_stats is None
 
 
+def test_units_map_is_the_runtime_s_and_exact(tmp_path):
+    # Policy.to_task_units / to_flow_units: the runtime's one implementation (ActionStats), the same bits
+    # as the f32 formula written out, any shape whose last axis is D, and errors that name the problem.
+    p = nina.load(with_action_stats(tmp_path, [-2.0, 0.0], [2.0, 10.0]), backend="cpu")
+    a = np.random.default_rng(0).uniform(-1, 1, (3, 8, 2)).astype(np.float32)
+    low, scale = np.float32([-2.0, 0.0]), (np.float32([2.0, 10.0]) - np.float32([-2.0, 0.0])) * np.float32(0.5)
+    task = p.to_task_units(a)
+    assert task.dtype == np.float32 and task.shape == a.shape
+    np.testing.assert_array_equal(task, low + (a + np.float32(1.0)) * scale)
+    np.testing.assert_array_equal(p.to_flow_units(task), (task - low) / scale - np.float32(1.0))
+    np.testing.assert_allclose(p.to_flow_units(task), a, atol=1e-6)
+    with pytest.raises(ValueError, match="last axis of 2"):
+        p.to_task_units(np.zeros((4, 3), np.float32))
+    with pytest.raises(ValueError, match="has none"):
+        nina.load(LASA, backend="cpu").to_task_units(a)
+    bad = nina.load(with_action_stats(tmp_path, [0.0, 1.0], [1.0, 1.0]), backend="cpu")
+    with pytest.raises(ValueError, match="dimension 1: high 1 is not above low 1"):
+        bad.to_task_units(a)
+
+
 def test_array_like_inputs():
     class Tensorish:
         def __init__(self, a):

@@ -7,6 +7,7 @@
 //! - `flow.rs`: the couplings (MLP and Transformer conditioners), PLU, the flow step;
 //! - `walk.rs`: the traversal and its four uses (load, random init, save, count).
 
+pub mod action_stats;
 pub mod encoder;
 pub mod file;
 pub mod flow;
@@ -14,6 +15,7 @@ pub mod layers;
 pub mod walk;
 
 pub use flow::{Coupling, FlowStep, MlpCoupling, MlpNet, Plu, SubBlock, TransCoupling, TransHead};
+pub use action_stats::ActionStats;
 pub use layers::{LayerNorm, Linear, Mha, LN_EPS};
 
 use crate::config::FlowConfig;

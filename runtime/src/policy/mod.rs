@@ -114,6 +114,17 @@ impl Policy {
     }
 
     /// Parameters, format, card and provenance.
+    /// The model's action statistics (`nina.action_stats`) for this head's action dimension, `None`
+    /// when the file has none; malformed statistics are an error naming the field.
+    pub fn action_stats(&self) -> Result<Option<crate::model::ActionStats>> {
+        let d = self.config().action_dim;
+        self.info()
+            .action_stats
+            .as_ref()
+            .map(|v| crate::model::ActionStats::from_json(v, d))
+            .transpose()
+    }
+
     pub fn info(&self) -> &PolicyInfo {
         &self.info
     }
