@@ -27,7 +27,10 @@ impl ActionStats {
             if a.len() != action_dim {
                 return Err(NinaError::input(
                     &name,
-                    format!("has {} values, the head has {action_dim} action dimensions", a.len()),
+                    format!(
+                        "has {} values, the head has {action_dim} action dimensions",
+                        a.len()
+                    ),
                 ));
             }
             a.iter()
@@ -56,7 +59,10 @@ impl ActionStats {
         if a.len() % d != 0 {
             return Err(NinaError::input(
                 "actions",
-                format!("{} values are not a whole number of {d}-dimensional actions", a.len()),
+                format!(
+                    "{} values are not a whole number of {d}-dimensional actions",
+                    a.len()
+                ),
             ));
         }
         Ok(())
@@ -89,14 +95,21 @@ mod tests {
 
     #[test]
     fn maps_both_ways_and_names_bad_stats() {
-        let s = ActionStats::from_json(&serde_json::json!({"low": [-2.0, 0.0], "high": [2.0, 10.0]}), 2)
-            .unwrap();
+        let s = ActionStats::from_json(
+            &serde_json::json!({"low": [-2.0, 0.0], "high": [2.0, 10.0]}),
+            2,
+        )
+        .unwrap();
         let mut a = vec![-1.0, -1.0, 0.0, 1.0, 1.0, 0.5];
         s.to_task(&mut a).unwrap();
         assert_eq!(a, [-2.0, 0.0, 0.0, 10.0, 2.0, 7.5]);
         s.to_flow(&mut a).unwrap();
         assert_eq!(a, [-1.0, -1.0, 0.0, 1.0, 1.0, 0.5]);
-        assert!(s.to_task(&mut [0.0; 3]).unwrap_err().to_string().contains("3 values"));
+        assert!(s
+            .to_task(&mut [0.0; 3])
+            .unwrap_err()
+            .to_string()
+            .contains("3 values"));
         let bad = |v: serde_json::Value| ActionStats::from_json(&v, 2).unwrap_err().to_string();
         assert!(bad(serde_json::json!({"low": [0, 0]})).contains("action_stats.high"));
         assert!(bad(serde_json::json!({"low": [0], "high": [1]})).contains("has 1 values"));

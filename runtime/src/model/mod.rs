@@ -14,8 +14,8 @@ pub mod flow;
 pub mod layers;
 pub mod walk;
 
-pub use flow::{Coupling, FlowStep, MlpCoupling, MlpNet, Plu, SubBlock, TransCoupling, TransHead};
 pub use action_stats::ActionStats;
+pub use flow::{Coupling, FlowStep, MlpCoupling, MlpNet, Plu, SubBlock, TransCoupling, TransHead};
 pub use layers::{LayerNorm, Linear, Mha, LN_EPS};
 
 use crate::config::FlowConfig;
