@@ -2,8 +2,8 @@
 //! one backend-name parser, one set of limits for every front end).
 
 use anyhow::{Context, Result};
-use nina_runtime::exec::select::BackendChoice;
 use nina_runtime::policy::load::{load_model_spec, Loaded};
+use nina_runtime::policy::BackendChoice;
 use nina_runtime::policy::{LoadOptions, Policy};
 use nina_runtime::NinaModel;
 use std::path::{Path, PathBuf};

@@ -9,9 +9,9 @@ mod arrays;
 mod errors;
 
 use arrays::{floats, tasks, to_numpy, Floats};
-use nina_runtime::exec::select::BackendChoice;
-use nina_runtime::exec::PathKind;
 use nina_runtime::model::ActionStats;
+use nina_runtime::policy::BackendChoice;
+use nina_runtime::policy::PathKind;
 use nina_runtime::policy::{
     InputNames, Limits, LoadOptions, Noise, Observation, Output, Policy, Request, Work,
 };

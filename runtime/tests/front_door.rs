@@ -86,6 +86,43 @@ fn front_ends_go_through_the_policy_layer() {
     );
 }
 
+/// The only parts of `nina_runtime::exec` a front end names: the GPU device and its diagnostic probe
+/// (a window or a page shares the policy's device), the burn backends `nina bench` times, and the CPU
+/// path's thread count `nina adapters` reports. Everything else a front end needs of the execution
+/// layer (the backend a result came from, path names, the backend choice) `nina_runtime::policy`
+/// re-exports.
+const EXEC_ALLOWED: &[&str] = &[
+    "nina_runtime::exec::wgsl::gpu",
+    "nina_runtime::exec::wgsl::Probe",
+    "nina_runtime::exec::burn::",
+    "nina_runtime::exec::cpu::default_threads",
+];
+
+#[test]
+fn front_ends_import_the_policy_layer_not_the_executors() {
+    let mut files = Vec::new();
+    for d in &front_ends() {
+        rust_files(d, &mut files);
+    }
+    let mut found = Vec::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            for (at, _) in code.match_indices("nina_runtime::exec") {
+                if !EXEC_ALLOWED.iter().any(|a| code[at..].starts_with(a)) {
+                    found.push(format!("{}:{}: {}", f.display(), i + 1, line.trim()));
+                }
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "front ends import these from nina_runtime::policy (or the device from exec::wgsl::gpu):\n{}",
+        found.join("\n")
+    );
+}
+
 /// What the training crate may not use: it trains burn modules (their `forward` and `inverse` are its
 /// business), but it evaluates exported models as users run them, through `Policy`, never an executor.
 const TRAIN_FORBIDDEN: &[(&str, &str)] = &[

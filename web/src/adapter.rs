@@ -5,7 +5,7 @@
 use crate::js::{get, get_str, to_js};
 use js_sys::Promise;
 use nina_runtime::exec::wgsl::gpu::Gpu;
-use nina_runtime::exec::{BackendInfo, PathKind};
+use nina_runtime::policy::{BackendInfo, PathKind};
 use nina_runtime::NinaError;
 use serde::Serialize;
 use std::cell::RefCell;

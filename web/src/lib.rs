@@ -11,9 +11,9 @@ mod probe;
 use adapter::{browser_adapter, describe, webgpu, BrowserAdapter};
 use js::{js_err, now_ms, to_js};
 use js_sys::{Float32Array, Promise};
-use nina_runtime::exec::select::BackendChoice;
-use nina_runtime::exec::{BackendInfo, ExecStats, PathKind};
 use nina_runtime::policy::load::model_from_bytes;
+use nina_runtime::policy::BackendChoice;
+use nina_runtime::policy::{BackendInfo, ExecStats, PathKind};
 use nina_runtime::policy::{InputNames, Noise, Observation, Output, Request, Work};
 use nina_runtime::{FlowConfig, NinaError, NinaModel, Policy};
 use probe::{NinaProbe, MAX_PROBE_FLOATS};
@@ -41,7 +41,7 @@ pub fn build_info() -> JsValue {
 #[derive(Serialize)]
 struct Info<'a> {
     path: &'a str,
-    adapter: Option<&'a nina_runtime::exec::AdapterInfo>,
+    adapter: Option<&'a nina_runtime::policy::AdapterInfo>,
     /// What the browser says about its adapter (also when the CPU path was chosen over it).
     browser_adapter: Option<&'a BrowserAdapter>,
     fallback_reason: Option<&'a str>,

@@ -14,8 +14,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use nina_runtime::baseline::{FlowerConfig, FlowerRunner, FlowerWeights};
 #[cfg(feature = "burn")]
 use nina_runtime::exec::burn::{NdArray, Wgpu};
-use nina_runtime::exec::select::BackendChoice;
-use nina_runtime::exec::PathKind;
+use nina_runtime::policy::BackendChoice;
+use nina_runtime::policy::PathKind;
 use nina_runtime::policy::{Limits, Noise, Policy, Request};
 use nina_runtime::NinaModel;
 use rand::SeedableRng;
@@ -516,7 +516,7 @@ fn merge(a: &Args) -> Result<()> {
     output(&merged, a)
 }
 
-pub fn adapters_list() -> Vec<nina_runtime::exec::AdapterInfo> {
+pub fn adapters_list() -> Vec<nina_runtime::policy::AdapterInfo> {
     use nina_runtime::exec::wgsl::gpu;
     gpu::enumerate().1.iter().map(gpu::adapter_info).collect()
 }

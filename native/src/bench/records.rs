@@ -51,7 +51,7 @@ pub struct Machine {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct BenchFile {
     pub machine: Machine,
-    pub adapters: Vec<nina_runtime::exec::AdapterInfo>,
+    pub adapters: Vec<nina_runtime::policy::AdapterInfo>,
     pub versions: serde_json::Value,
     pub date: String,
     /// The source revision that produced the file (git describe, or the page's build), when known.

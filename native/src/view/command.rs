@@ -7,7 +7,7 @@ use super::{lasa_data, render, rollout, rollout::Params, View};
 use crate::flags;
 use crate::outln;
 use anyhow::{bail, Context, Result};
-use nina_runtime::exec::PathKind;
+use nina_runtime::policy::PathKind;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;

@@ -49,7 +49,7 @@ use crate::outln;
 use anyhow::{Context, Result};
 pub use command::{run, Args};
 use glam::{DAffine2, DVec2, Vec2};
-use nina_runtime::exec::BackendInfo;
+use nina_runtime::policy::BackendInfo;
 use nina_runtime::policy::Policy;
 use paint::{hex, sample_color, to_px, Canvas};
 use rollout::{Params, Rollout};

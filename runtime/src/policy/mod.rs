@@ -17,6 +17,10 @@ pub mod noise;
 pub mod request;
 pub mod rules;
 
+/// What a front end needs of the execution layer, named here so front ends import the policy layer
+/// only: the backend a result came from, the path names and the backend choice.
+pub use crate::exec::select::BackendChoice;
+pub use crate::exec::{AdapterInfo, BackendInfo, ExecStats, PathKind};
 pub use limits::Limits;
 pub use load::{LoadOptions, PolicyInfo};
 /// The noise rule's generator, for the training crate's evaluation and for tests that reproduce a
@@ -27,7 +31,7 @@ pub use rules::{Direction, Output, PolicyKind, Prepared, Raw, Returns, Rules};
 
 use crate::config::FlowConfig;
 use crate::error::Result;
-use crate::exec::{BackendInfo, ExecStats, Executor};
+use crate::exec::Executor;
 use crate::model::encoder::ObsEncoder;
 use crate::model::NinaModel;
 use rand::SeedableRng;
