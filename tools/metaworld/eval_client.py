@@ -60,11 +60,13 @@ class InProcessClient:
         self.last_reply = None
 
     def metadata(self):
+        # The server's layout of the same description (PolicyInfo::describe, which p.info is too): config,
+        # encoder, action_stats and model_card at the top, the rest under `model` with the file's name.
         p = self.policy
-        info = p.info
-        return {"config": p.config, "backend": p.backend, "adapter": p.adapter,
-                "model": {"name": os.path.basename(self.model), "kind": p.kind, "params": info["params"],
-                          "format": info["format"]},
+        top = ("config", "encoder", "action_stats", "model_card", "path", "adapter")
+        model = {k: v for k, v in p.info.items() if k not in top}
+        model["name"] = os.path.basename(self.model)
+        return {"config": p.config, "backend": p.backend, "adapter": p.adapter, "model": model,
                 "encoder": p.encoder, "action_stats": p.action_stats, "model_card": p.card}
 
     def reset(self, seed):
