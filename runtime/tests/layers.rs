@@ -213,6 +213,17 @@ fn modules(src: &Path) -> BTreeMap<String, Module> {
     out
 }
 
+/// How often `name` stands as a whole word in `code`.
+fn words(code: &str, name: &str) -> usize {
+    code.match_indices(name)
+        .filter(|(at, _)| {
+            let before = code[..*at].chars().next_back();
+            let after = code[at + name.len()..].chars().next();
+            !before.is_some_and(is_ident) && !after.is_some_and(is_ident)
+        })
+        .count()
+}
+
 fn is_ident(c: char) -> bool {
     c.is_alphanumeric() || c == '_'
 }
@@ -532,11 +543,17 @@ fn graph_of(src: &Path) -> (BTreeMap<String, Module>, BTreeMap<String, BTreeSet<
     for (m, n) in &all {
         let set = edges.entry(m.clone()).or_default();
         // A `pub use` is a facade, not a dependency: every path through it is resolved to the file that
-        // defines the name (above), so a parent re-exporting its children's names imports nothing.
+        // defines the name (above), so a parent re-exporting its children's names imports nothing;
+        // unless the file's own code uses the name too, which makes it an import like any other.
+        let code = &mods[m].code;
+        let uses_itself = |p: &str| {
+            let name = p.rsplit("::").next().unwrap_or("");
+            !name.is_empty() && name != "*" && words(code, name) > 1
+        };
         let private = n
             .uses
             .iter()
-            .filter(|(_, public)| !public)
+            .filter(|(p, public)| !public || uses_itself(p))
             .map(|(p, _)| p.clone());
         let paths = private.chain(n.inline.iter().cloned());
         for p in paths {

@@ -11,6 +11,7 @@
 //! Shapes: `h` is [B, vlm_dim]; actions, latents and noise are [B, n, T, D] flattened row-major (B
 //! observations, n samples per observation), with T and D from the model's config.
 
+pub mod info;
 pub mod limits;
 pub mod load;
 pub mod noise;
@@ -21,8 +22,9 @@ pub mod rules;
 /// only: the backend a result came from, the path names and the backend choice.
 pub use crate::exec::select::BackendChoice;
 pub use crate::exec::{AdapterInfo, BackendInfo, ExecStats, PathKind};
+pub use info::PolicyInfo;
 pub use limits::Limits;
-pub use load::{LoadOptions, PolicyInfo};
+pub use load::LoadOptions;
 /// The noise rule's generator, for the training crate's evaluation and for tests that reproduce a
 /// request's noise; front ends draw noise through `Rules::prepare`.
 pub use noise::{gaussian_noise, seeded_noise};
