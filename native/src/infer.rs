@@ -34,15 +34,8 @@ const NAMES: InputNames = InputNames {
 };
 
 pub fn run(a: Args) -> Result<()> {
-    // Reject a bad --backend before any file is read.
-    let backend = a.run.choice()?;
     let t0 = Instant::now();
-    let mut policy = crate::load::policy(
-        &a.m.model,
-        a.m.config.as_deref(),
-        backend,
-        a.run.adapter.as_deref(),
-    )?;
+    let mut policy = crate::load::policy_of(&a.m, &a.run)?;
     let setup_ms = t0.elapsed().as_secs_f64() * 1e3;
     let cfg = policy.config().clone();
     let vectors = TensorFile::open(&a.input)?;

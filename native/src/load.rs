@@ -41,6 +41,18 @@ pub struct BackendFlags {
     pub adapter: Option<String>,
 }
 
+/// The policy the flags ask for: `--backend` parsed before any file is read, then the model opened on
+/// it (`infer` and `serve`).
+pub fn policy_of(m: &ModelFlags, run: &BackendFlags) -> Result<Policy> {
+    let backend = run.choice()?;
+    policy(
+        &m.model,
+        m.config.as_deref(),
+        backend,
+        run.adapter.as_deref(),
+    )
+}
+
 impl BackendFlags {
     /// `--backend` parsed, before anything is read, so a typo costs nothing.
     pub fn choice(&self) -> Result<BackendChoice> {

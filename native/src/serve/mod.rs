@@ -188,13 +188,7 @@ fn access(a: &Args) -> Result<Access> {
 
 pub fn run(a: Args) -> Result<()> {
     let access = access(&a)?;
-    let backend = a.run.choice()?;
-    let mut policy = crate::load::policy(
-        &a.m.model,
-        a.m.config.as_deref(),
-        backend,
-        a.run.adapter.as_deref(),
-    )?;
+    let mut policy = crate::load::policy_of(&a.m, &a.run)?;
     policy.set_limits(
         Limits {
             max_rows: a.max_rows,
