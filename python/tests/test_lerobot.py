@@ -157,6 +157,10 @@ def test_units_map_is_the_runtime_s_and_exact(tmp_path):
     np.testing.assert_array_equal(task, low + (a + np.float32(1.0)) * scale)
     np.testing.assert_array_equal(p.to_flow_units(task), (task - low) / scale - np.float32(1.0))
     np.testing.assert_allclose(p.to_flow_units(task), a, atol=1e-6)
+    with pytest.raises(ValueError, match="non-finite value nan at index 1|non-finite value NaN at index 1"):
+        p.to_task_units(np.array([[0.0, np.nan]], np.float32))
+    with pytest.raises(ValueError, match="leaves the f32 range"):
+        p.to_task_units(np.array([[3e38, 0.0]], np.float32))
     with pytest.raises(ValueError, match="last axis of 2"):
         p.to_task_units(np.zeros((4, 3), np.float32))
     with pytest.raises(ValueError, match="has none"):

@@ -65,7 +65,24 @@ impl ActionStats {
                 ),
             ));
         }
+        if let Some(i) = a.iter().position(|v| !v.is_finite()) {
+            return Err(NinaError::input(
+                "actions",
+                format!("non-finite value {} at index {i}", a[i]),
+            ));
+        }
         Ok(())
+    }
+
+    /// A mapped value past f32 (a huge input) is an error, not an infinity returned as a success.
+    fn finite(a: &[f32]) -> Result<()> {
+        match a.iter().position(|v| !v.is_finite()) {
+            None => Ok(()),
+            Some(i) => Err(NinaError::input(
+                "actions",
+                format!("value at index {i} leaves the f32 range when mapped"),
+            )),
+        }
     }
 
     /// Flow actions (in [-1, 1]) to the task's units, in place; the last axis is the action's.
@@ -75,7 +92,7 @@ impl ActionStats {
         for (i, v) in a.iter_mut().enumerate() {
             *v = self.low[i % d] + (*v + 1.0) * self.scale[i % d];
         }
-        Ok(())
+        Self::finite(a)
     }
 
     /// The task's units to flow actions, in place (the inverse of `to_task`).
@@ -85,7 +102,7 @@ impl ActionStats {
         for (i, v) in a.iter_mut().enumerate() {
             *v = (*v - self.low[i % d]) / self.scale[i % d] - 1.0;
         }
-        Ok(())
+        Self::finite(a)
     }
 }
 
@@ -110,6 +127,9 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("3 values"));
+        let err = |a: &mut [f32]| s.to_task(a).unwrap_err().to_string();
+        assert!(err(&mut [0.0, f32::NAN]).contains("non-finite value NaN at index 1"));
+        assert!(err(&mut [3e38, 0.0]).contains("leaves the f32 range"));
         let bad = |v: serde_json::Value| ActionStats::from_json(&v, 2).unwrap_err().to_string();
         assert!(bad(serde_json::json!({"low": [0, 0]})).contains("action_stats.high"));
         assert!(bad(serde_json::json!({"low": [0], "high": [1]})).contains("has 1 values"));
