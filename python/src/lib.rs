@@ -329,6 +329,28 @@ impl PyPolicy {
         Ok((to_numpy(py, out.values, shape)?.into_any(), lp))
     }
 
+    /// The base noise `sample(seed=seed, n=n, temperature=temperature)` draws for `rows` observations
+    /// ([rows, n, T, D]; [n, T, D] for rows=None, one 1-D observation), float32: seeded requests merged
+    /// into one `sample_with_noise` call give the chunks each would have given alone. The request
+    /// limits and the temperature are checked first.
+    #[pyo3(signature = (seed, *, n=1, rows=None, temperature=1.0))]
+    fn noise<'py>(
+        &self,
+        py: Python<'py>,
+        seed: u64,
+        n: usize,
+        rows: Option<usize>,
+        temperature: f32,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let rules = self.lock().rules().clone();
+        let z = rules
+            .seeded_noise(seed, rows.unwrap_or(1), n, temperature, &NAMES)
+            .map_err(|e| errors::to_py(py, e))?;
+        let mut shape: Vec<usize> = rows.into_iter().collect();
+        shape.extend([n, self.t, self.d]);
+        Ok(to_numpy(py, z, shape)?.into_any())
+    }
+
     /// Actions for given base noise z: [B, n, T, D] or [B, T, D] (n = 1), or without the B axis for
     /// a 1-D observation. The result has z's shape, float32; clamped to [-1, 1] unless clamp=False.
     /// With return_log_prob=True, returns (actions, log_prob) with log_prob of z's shape less (T, D).

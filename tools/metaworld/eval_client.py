@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""MetaWorld MT10 benchmark client for `nina serve` (issue "MetaWorld MT10 benchmark").
+"""MetaWorld MT10 / MT50 benchmark client for `nina serve`, openpi's client, or the Python package.
 
 For each task and each held-out seed 1000+k (k < --episodes), builds the goal-observable env with that
 seed (tools/metaworld/mw_common.py; training demos use seeds 0..19), resets it, resets the connection's
@@ -11,7 +11,7 @@ the step limit (--max-steps, default the env's max path length, 500). With --num
 executed (best-of-N by exact likelihood, which only a flow gives cheaply). Records success, episode length
 (steps taken) and the round-trip latency of every request, writes a JSON report and prints a table.
 
-The model must have an observation encoder (state_dim 39) trained with the task ids of mw_common.MT10_TASKS.
+The model must have an observation encoder (state_dim 39) trained with the task ids of the suite's list.
 If the model's metadata carries `action_stats`, actions are mapped from [-1, 1] with them; actions are
 clipped to [-1, 1] before they reach the env.
 
@@ -32,8 +32,24 @@ an episode's first one carries `reset_seed` (the native client's `reset`), so th
 same chunks, and the same report, as through nina's own client.
 
     python tools/metaworld/eval_client.py --openpi ws://127.0.0.1:8000/ --episodes 50
+
+--suite mt50 runs MetaWorld's MT50 (50 tasks; task ids are positions in mw_common.MT50_TASKS); the default
+`auto` takes the suite whose task count the model's encoder has (10 or 50).
+
+--ray fans the episodes out over Ray (https://docs.ray.io): --workers N actors (default: the CPUs Ray
+sees), each with its own client of the chosen mode (each loads the policy in-process, or each opens its own
+connection to --url / --openpi), one episode per call. Every episode restarts its noise stream with its own
+seed, so which worker runs it, and in what order, changes nothing: the report's outcome (every episode's
+seed, success, length and requests, so every rate) is the same as a run without Ray, whatever N
+(`outcome()` below is what compares equal; latencies and wall time are measurements and differ).
+`ray.init()` starts a local Ray by default; --address HOST:PORT (or `auto`) joins a running cluster, whose
+nodes need this repository at the same path and the same Python packages (metaworld, and nina for
+--in-process).
+
+    python tools/metaworld/eval_client.py --in-process models/mt50-mlp.safetensors --ray --workers 2
 """
 import argparse
+import functools
 import json
 import os
 import sys
@@ -190,7 +206,7 @@ def check_model(meta):
         print(f"warning: model action_dim {D}, MetaWorld needs 4", file=sys.stderr)
     enc = meta.get("encoder")
     if not enc:
-        raise SystemExit("the served model has no observation encoder; MT10 evaluation sends raw 39-d obs")
+        raise SystemExit("the served model has no observation encoder; MetaWorld evaluation sends raw 39-d obs")
     if int(enc.get("state_dim", 39)) != 39:
         raise SystemExit(f"the model's encoder expects state_dim {enc.get('state_dim')}, MetaWorld obs are 39-d")
     stats = meta.get("action_stats")
@@ -206,22 +222,36 @@ def check_model(meta):
 
 
 def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exec_steps=None, max_steps=None,
-             temperature=1.0, num_samples=1, select="first"):
-    """Runs `episodes` episodes (seeds seed_base + k) of each task in `task_ids` against the connected
-    server and returns the JSON report (per-task success, lengths, latencies, the conditions)."""
-    meta = client.metadata()
-    cfg = meta.get("config") or {}
-    T, action_map = check_model(meta)
-    exec_steps = T if exec_steps is None else max(1, min(exec_steps, T))
+             temperature=1.0, num_samples=1, select="first", suite="mt10", ray_workers=None):
+    """Runs `episodes` episodes (seeds seed_base + k) of each task in `task_ids` (ids in `suite`) and returns
+    the JSON report (per-task success, lengths, latencies, the conditions). `client` is a client, or with
+    `ray_workers` a picklable function that makes one (each Ray worker calls it once)."""
+    tasks = mw_common.suite_tasks(suite)
     t_start = time.time()
+    plan = [(tid, seed_base + k) for tid in task_ids for k in range(episodes)]
+    if ray_workers is None:
+        meta = client.metadata()
+        T, action_map = check_model(meta)
+        exec_steps = T if exec_steps is None else max(1, min(exec_steps, T))
+        runner = {"kind": "single process"}
+
+        def episodes_of(tid):
+            return [run_episode(client, tasks[tid], tid, seed, T, exec_steps, max_steps, temperature,
+                                num_samples, select, action_map) for t, seed in plan if t == tid]
+    else:
+        meta, done, runner = run_on_ray(client, ray_workers, tasks, plan, exec_steps, max_steps, temperature,
+                                        num_samples, select)
+        T, _ = check_model(meta)
+        exec_steps = T if exec_steps is None else max(1, min(exec_steps, T))
+
+        def episodes_of(tid):
+            return [done[(t, seed)] for t, seed in plan if t == tid]
+    cfg = meta.get("config") or {}
     per_task = {}
     all_lat = []
     for tid in task_ids:
-        task = mw_common.MT10_TASKS[tid]
-        eps = []
-        for k in range(episodes):
-            eps.append(run_episode(client, task, tid, seed_base + k, T, exec_steps, max_steps,
-                                   temperature, num_samples, select, action_map))
+        task = tasks[tid]
+        eps = episodes_of(tid)
         lat = [x for e in eps for x in e["latency_ms"]]
         srv = [x for e in eps for x in e["server_ms"]]
         all_lat += lat
@@ -238,13 +268,13 @@ def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exe
             "per_episode": [{k: e[k] for k in ("seed", "success", "length", "requests")} for e in eps],
         }
         r = per_task[task]
-        print(f"{task:24s} {r['successes']:3d}/{r['episodes']:<3d} len {r['mean_length']:6.1f} "
+        print(f"{task:28s} {r['successes']:3d}/{r['episodes']:<3d} len {r['mean_length']:6.1f} "
               f"rtt p50 {r['latency']['median_ms'] or 0:7.2f} ms p90 {r['latency']['p90_ms'] or 0:7.2f} ms",
               flush=True)
     rates = [r["success_rate"] for r in per_task.values()]
     return {
-        "benchmark": "metaworld-mt10",
-        "url": client.url,
+        "benchmark": f"metaworld-{suite}",
+        "url": meta.get("url") or getattr(client, "url", None),
         "model": meta.get("model"),
         "backend": meta.get("backend"),
         "adapter": meta.get("adapter"),
@@ -260,20 +290,96 @@ def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exe
         "mean_success_rate": float(np.mean(rates)) if rates else None,
         "latency": lat_stats(all_lat),
         "tasks": per_task,
+        "runner": runner,
         "versions": mw_common.versions(),
         "wall_seconds": round(time.time() - t_start, 1),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
 
 
+# What a run measures rather than decides: left out when two reports are compared for their outcome.
+MEASURED = ("url", "latency", "runner", "wall_seconds", "time")
+MEASURED_PER_TASK = ("latency", "server_latency")
+
+
+def outcome(report):
+    """The report without its measurements (latencies, wall time, the runner and where it ran): two runs
+    of the same model, backend, episodes and seeds give equal outcomes, on Ray or not, with any workers."""
+    out = {k: v for k, v in report.items() if k not in MEASURED}
+    out["tasks"] = {t: {k: v for k, v in r.items() if k not in MEASURED_PER_TASK} for t, r in report["tasks"].items()}
+    return out
+
+
+class _EpisodeWorker:
+    """A Ray actor's state: one client, made once by `make_client`, and the model's action map."""
+
+    def __init__(self, make_client):
+        mw_common.quiet_warnings()
+        self.client = make_client()
+        self.meta = self.client.metadata()
+        self.T, self.action_map = check_model(self.meta)
+
+    def metadata(self):
+        import socket
+        return dict(self.meta, url=getattr(self.client, "url", None), node=socket.gethostname(), pid=os.getpid())
+
+    def episode(self, task, tid, seed, exec_steps, max_steps, temperature, num_samples, select):
+        steps = self.T if exec_steps is None else max(1, min(exec_steps, self.T))
+        return (tid, seed), run_episode(self.client, task, tid, seed, self.T, steps, max_steps, temperature,
+                                        num_samples, select, self.action_map)
+
+
+def run_on_ray(make_client, workers, tasks, plan, exec_steps, max_steps, temperature, num_samples, select):
+    """Runs every (task id, seed) of `plan` on `workers` Ray actors (None: one per CPU Ray sees), one
+    episode per call, and returns the first worker's metadata, {(task id, seed): episode} and the runner's
+    description. Ray must be initialised (main() does it)."""
+    import ray
+    from ray.util import ActorPool
+    n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    Worker = ray.remote(num_cpus=1)(_EpisodeWorker)
+    actors = [Worker.remote(make_client) for _ in range(n)]
+    metas = ray.get([a.metadata.remote() for a in actors])
+    first = metas[0]
+    for m in metas[1:]:  # every worker must serve the same policy, or the report would mix two
+        if (m.get("config"), m.get("backend"), m.get("action_stats")) != (first.get("config"), first.get("backend"), first.get("action_stats")):
+            raise SystemExit(f"Ray workers disagree on the policy: {m.get('url')} on {m['node']} gives "
+                             f"{m.get('config')} on {m.get('backend')}, {first.get('url')} gives {first.get('config')} on {first.get('backend')}")
+    pool = ActorPool(actors)
+    done = dict(pool.map_unordered(
+        lambda a, unit: a.episode.remote(tasks[unit[0]], unit[0], unit[1], exec_steps, max_steps, temperature,
+                                         num_samples, select), plan))
+    runner = {"kind": "ray", "ray": ray.__version__, "workers": n,
+              "nodes": sorted({m["node"] for m in metas}),
+              "address": ray.get_runtime_context().gcs_address}
+    for a in actors:
+        ray.kill(a)
+    return first, done, runner
+
+
 def print_table(report):
-    print(f"{'task':24s} {'success':>9s} {'len':>6s} {'rtt p50':>9s} {'rtt p90':>9s}")
+    print(f"{'task':28s} {'success':>9s} {'len':>6s} {'rtt p50':>9s} {'rtt p90':>9s}")
     for task, r in report["tasks"].items():
-        print(f"{task:24s} {r['success_rate']*100:8.1f}% {r['mean_length']:6.1f} "
+        print(f"{task:28s} {r['success_rate']*100:8.1f}% {r['mean_length']:6.1f} "
               f"{r['latency']['median_ms'] or 0:7.2f}ms {r['latency']['p90_ms'] or 0:7.2f}ms")
     L = report["latency"]
-    print(f"{'mean':24s} {report['mean_success_rate']*100:8.1f}% {'':6s} "
+    print(f"{'mean':28s} {report['mean_success_rate']*100:8.1f}% {'':6s} "
           f"{L['median_ms'] or 0:7.2f}ms {L['p90_ms'] or 0:7.2f}ms")
+
+
+def ray_env():
+    """The runtime environment of this job's Ray workers: this repository's tools on their import path."""
+    paths = [HERE, os.path.dirname(HERE)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    return {"env_vars": {"PYTHONPATH": os.pathsep.join(paths)}}
+
+
+def suite_of(meta):
+    """The suite whose task count the model's encoder has."""
+    n_tasks = int((meta.get("encoder") or {}).get("num_tasks", 10))
+    for name, tasks in mw_common.SUITES.items():
+        if len(tasks) == n_tasks:
+            return name
+    raise SystemExit(f"the model's encoder has {n_tasks} tasks; no MetaWorld suite has that many "
+                     f"({', '.join(f'{k}: {len(v)}' for k, v in mw_common.SUITES.items())}); give --suite")
 
 
 def main():
@@ -288,7 +394,9 @@ def main():
                     help="--openpi: the server's token, sent as `Authorization: Api-Key KEY` (default $NINA_TOKEN)")
     ap.add_argument("--backend", default="cpu", help="execution path for --in-process (auto, cpu, wgpu)")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task (seeds seed_base + k)")
-    ap.add_argument("--tasks", default=",".join(mw_common.MT10_TASKS), help="comma-separated MT10 task names")
+    ap.add_argument("--suite", choices=["auto"] + sorted(mw_common.SUITES), default="auto",
+                    help="MetaWorld suite (auto: the one whose task count the model's encoder has)")
+    ap.add_argument("--tasks", default=None, help="comma-separated task names (default: the whole suite)")
     ap.add_argument("--out", default="mt10_eval.json")
     ap.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: env max, 500)")
     ap.add_argument("--exec-steps", type=int, default=None, help="execute only the first k actions of a chunk")
@@ -298,20 +406,41 @@ def main():
     ap.add_argument("--select", choices=["first", "max-log-prob"], default="first",
                     help="which of the --num-samples chunks to execute: the first, or the one with the highest "
                          "log p(chunk | obs) (NinA models return exact log-likelihoods)")
+    ap.add_argument("--ray", action="store_true", help="fan the episodes out over Ray workers (see above)")
+    ap.add_argument("--workers", type=int, default=None, help="--ray: number of workers (default: Ray's CPU count)")
+    ap.add_argument("--address", default=None,
+                    help="--ray: a running Ray cluster's address (HOST:PORT or auto); default: start a local one")
     args = ap.parse_args()
+    if args.workers is not None and not 1 <= args.workers <= 4096:
+        ap.error(f"--workers {args.workers}: give 1 to 4096")
+    if (args.workers is not None or args.address) and not args.ray:
+        ap.error("--workers and --address need --ray")
 
     mw_common.quiet_warnings()
-    task_ids = mw_common.mt10_task_ids([t for t in args.tasks.split(",") if t])
     if args.in_process:
-        client = InProcessClient(args.in_process, args.backend)
+        make_client = functools.partial(InProcessClient, args.in_process, args.backend)
     elif args.openpi:
-        client = OpenpiClient(args.openpi, args.api_key)
+        make_client = functools.partial(OpenpiClient, args.openpi, args.api_key)
     else:
         from nina_client import NinaClient
-        client = NinaClient(args.url)
-    report = evaluate(client, task_ids, args.episodes, args.seed_base, args.exec_steps, args.max_steps,
-                      args.temperature, args.num_samples, args.select)
-    client.close()
+        make_client = functools.partial(NinaClient, args.url)
+    client = None if args.ray else make_client()
+    suite = args.suite
+    if suite == "auto":  # on Ray the driver runs no episode: one client here only to read the task count
+        probe = client or make_client()
+        suite = suite_of(probe.metadata())
+        if probe is not client:
+            probe.close()
+    names = mw_common.suite_tasks(suite) if args.tasks is None else [t for t in args.tasks.split(",") if t]
+    task_ids = mw_common.task_ids(names, suite)
+    if args.ray:
+        import ray
+        ray.init(address=args.address, runtime_env=ray_env(), log_to_driver=False)
+    report = evaluate(make_client if args.ray else client, task_ids, args.episodes, args.seed_base,
+                      args.exec_steps, args.max_steps, args.temperature, args.num_samples, args.select,
+                      suite=suite, ray_workers=(args.workers or 0) if args.ray else None)
+    if client is not None:
+        client.close()
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1)
     print()

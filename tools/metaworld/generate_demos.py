@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Scripted-expert demonstrations for the 10 MetaWorld MT10 tasks -> data/metaworld_mt10.safetensors.
+"""Scripted-expert demonstrations for MetaWorld MT10 or MT50 -> data/metaworld_<suite>.safetensors.
 
-For every task (metaworld 3.x names, `reach-v3` ... `window-close-v3`, task index = position in
-mw_common.MT10_TASKS) and every training seed 0..19 (--episodes), builds the goal-observable env with that
+For every task of the suite (--suite mt10 or mt50; metaworld 3.x names, task index = position in
+mw_common.MT10_TASKS or MT50_TASKS) and every training seed 0..19 (--episodes), builds the goal-observable env with that
 seed (mw_common.make_env), resets it and rolls out the task's scripted policy from `metaworld.policies`
 (actions clipped to [-1, 1]). An episode stops `--extra-steps` (default 10) steps after the first step
 with info["success"], or at the env's max path length (500). Only successful episodes are stored
@@ -13,6 +13,7 @@ Evaluation (tools/metaworld/eval_client.py) uses seeds 1000+k, disjoint from the
 
 Runs headless and offline (no rendering). Usage:
     python tools/metaworld/generate_demos.py [--out data/metaworld_mt10.safetensors]
+    python tools/metaworld/generate_demos.py --suite mt50      # -> data/metaworld_mt50.safetensors
 """
 import argparse
 import json
@@ -51,25 +52,30 @@ def rollout(task, seed, extra_steps, max_steps=None):
 def main():
     here = os.path.dirname(os.path.abspath(__file__))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default=os.path.join(here, "..", "..", "data", "metaworld_mt10.safetensors"))
+    ap.add_argument("--suite", choices=sorted(mw_common.SUITES), default="mt10")
+    ap.add_argument("--out", default=None, help="default data/metaworld_<suite>.safetensors")
     ap.add_argument("--episodes", type=int, default=20, help="training seeds 0..episodes-1 per task")
     ap.add_argument("--held-out", type=int, default=2, help="the last N seeds of each task get split 1")
     ap.add_argument("--extra-steps", type=int, default=10, help="steps kept after the first success")
     ap.add_argument("--keep-failures", action="store_true", help="also store failed episodes (500 steps)")
-    ap.add_argument("--tasks", default=",".join(mw_common.MT10_TASKS))
+    ap.add_argument("--tasks", default=None, help="comma-separated task names (default: the whole suite)")
     args = ap.parse_args()
+    suite = mw_common.suite_tasks(args.suite)
+    if args.out is None:
+        args.out = os.path.join(here, "..", "..", "data", f"metaworld_{args.suite}.safetensors")
 
     mw_common.quiet_warnings()
     from safetensors.numpy import save_file
 
-    task_names = [mw_common.MT10_TASKS[i] for i in mw_common.mt10_task_ids(args.tasks.split(","))]
+    names = suite if args.tasks is None else args.tasks.split(",")
+    task_names = [suite[i] for i in mw_common.task_ids(names, args.suite)]
     t_start = time.time()
     states, actions, offsets = [], [], [0]
     ep_task, ep_split, ep_seed, ep_success_step = [], [], [], []
     per_task = {}
     failed = []
     for name in task_names:
-        task_id = mw_common.MT10_TASKS.index(name)
+        task_id = suite.index(name)
         t0 = time.time()
         succ, lengths, first = 0, [], []
         for seed in range(args.episodes):
@@ -101,7 +107,7 @@ def main():
             "mean_stored_length": float(np.mean(lengths)) if lengths else None,
             "seconds": round(time.time() - t0, 2),
         }
-        print(f"{name:24s} success {succ:2d}/{args.episodes} stored {len(lengths):2d} "
+        print(f"{name:28s} success {succ:2d}/{args.episodes} stored {len(lengths):2d} "
               f"mean len {per_task[name]['mean_stored_length'] or 0:6.1f} ({per_task[name]['seconds']:.1f}s)",
               flush=True)
     gen_seconds = time.time() - t_start
@@ -117,7 +123,7 @@ def main():
     env.close()
     vers = mw_common.versions()
     meta = {
-        "name": "metaworld_mt10",
+        "name": f"metaworld_{args.suite}",
         "source": (
             f"MetaWorld {vers['metaworld']} (Farama Foundation, https://github.com/Farama-Foundation/Metaworld), "
             f"MuJoCo {vers['mujoco']}, gymnasium {vers['gymnasium']}: scripted expert policies "
@@ -128,7 +134,7 @@ def main():
             "T. Yu et al., Meta-World: A Benchmark and Evaluation for Multi-Task and Meta Reinforcement "
             "Learning, CoRL 2019; R. McLean et al., Meta-World+, 2025"
         ),
-        "tasks": [mw_common.MT10_TASKS[i] for i in range(len(mw_common.MT10_TASKS))],
+        "tasks": list(suite),
         "multimodal_tasks": [],
         "state_dim": 39,
         "action_dim": 4,

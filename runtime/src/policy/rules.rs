@@ -147,6 +147,29 @@ impl Rules {
         self.shape.flat_dim()
     }
 
+    /// The base noise a request of `n_obs` observations x `n_samples` samples with `Noise::Seed(seed)`
+    /// draws in `prepare`, for a caller that merges seeded requests into one call with given noise
+    /// (a batching server): the same limits, memory and temperature checks first, then the same draw.
+    pub fn seeded_noise(
+        &self,
+        seed: u64,
+        n_obs: usize,
+        n_samples: usize,
+        temperature: f32,
+        n: &InputNames,
+    ) -> Result<Vec<f32>> {
+        let f = self.flat_dim();
+        let rows = self.limits.check(n_obs, n_samples, f, n.batch, n.samples)?;
+        super::limits::check_memory(rows, f, n.samples)?;
+        use rand::SeedableRng;
+        noise::draw(
+            &mut ChaCha8Rng::seed_from_u64(seed),
+            rows * f,
+            temperature,
+            n.temperature,
+        )
+    }
+
     /// Validates `req` and prepares its inputs. Nothing proportional to the request's declared
     /// sizes is allocated before they pass the limits and match the arrays actually given; the noise
     /// is drawn last, from `stream` for `Noise::Stream` (which is left untouched by a refusal).
