@@ -40,6 +40,8 @@ def served():
 
     from nina.ray_serve import NinaDeployment
 
+    # On a busy 2-core machine the HTTP proxy takes longer than Serve's default 5 s to import and start.
+    os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "60")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"NINA_CPU_THREADS": "1"}})
     port = free_port()

@@ -196,7 +196,7 @@ def run_episode(client, task, task_id, seed, T, exec_steps, max_steps, temperatu
             "latency_ms": latencies, "server_ms": server_ms}
 
 
-def check_model(meta):
+def check_model(meta, suite=None):
     """The served model's chunk length T and its action map ([-1, 1] -> env units); raises SystemExit
     when the model cannot drive MetaWorld (no encoder, or an encoder for another observation size)."""
     cfg = meta.get("config") or {}
@@ -209,6 +209,9 @@ def check_model(meta):
         raise SystemExit("the served model has no observation encoder; MetaWorld evaluation sends raw 39-d obs")
     if int(enc.get("state_dim", 39)) != 39:
         raise SystemExit(f"the model's encoder expects state_dim {enc.get('state_dim')}, MetaWorld obs are 39-d")
+    if suite is not None and int(enc.get("num_tasks", 0)) != len(mw_common.SUITES[suite]):
+        raise SystemExit(f"the model knows {enc.get('num_tasks')} tasks and {suite.upper()} has "
+                         f"{len(mw_common.SUITES[suite])}: give the suite it was trained on (--suite)")
     stats = meta.get("action_stats")
     if stats:
         low, high = np.asarray(stats["low"], np.float64), np.asarray(stats["high"], np.float64)
@@ -231,7 +234,7 @@ def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exe
     plan = [(tid, seed_base + k) for tid in task_ids for k in range(episodes)]
     if ray_workers is None:
         meta = client.metadata()
-        T, action_map = check_model(meta)
+        T, action_map = check_model(meta, suite)
         exec_steps = T if exec_steps is None else max(1, min(exec_steps, T))
         runner = {"kind": "single process"}
 
@@ -241,7 +244,7 @@ def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exe
     else:
         meta, done, runner = run_on_ray(client, ray_workers, tasks, plan, exec_steps, max_steps, temperature,
                                         num_samples, select)
-        T, _ = check_model(meta)
+        T, _ = check_model(meta, suite)
         exec_steps = T if exec_steps is None else max(1, min(exec_steps, T))
 
         def episodes_of(tid):
