@@ -324,7 +324,10 @@ class _EpisodeWorker:
 
     def metadata(self):
         import socket
-        return dict(self.meta, url=getattr(self.client, "url", None), node=socket.gethostname(), pid=os.getpid())
+
+        import ray
+        return dict(self.meta, url=getattr(self.client, "url", None), host=socket.gethostname(), pid=os.getpid(),
+                    node=ray.get_runtime_context().get_node_id())
 
     def episode(self, task, tid, seed, exec_steps, max_steps, temperature, num_samples, select):
         steps = self.T if exec_steps is None else max(1, min(exec_steps, self.T))
@@ -352,7 +355,7 @@ def run_on_ray(make_client, workers, tasks, plan, exec_steps, max_steps, tempera
         lambda a, unit: a.episode.remote(tasks[unit[0]], unit[0], unit[1], exec_steps, max_steps, temperature,
                                          num_samples, select), plan))
     runner = {"kind": "ray", "ray": ray.__version__, "workers": n,
-              "nodes": sorted({m["node"] for m in metas}),
+              "nodes": sorted({m["node"] for m in metas}), "hosts": sorted({m["host"] for m in metas}),
               "address": ray.get_runtime_context().gcs_address}
     for a in actors:
         ray.kill(a)
