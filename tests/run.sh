@@ -83,6 +83,13 @@ if "$PY" -c 'import metaworld, msgpack, websockets, packaging' 2> /dev/null; the
   step "MetaWorld smoke test: nina serve (shipped mt10-mlp) + tools/metaworld/eval_client.py, 2 episodes of reach-v3, + protocol.py"
   # In CI openpi-client must be there (.ci/run installs it): its run of the same episodes is not skipped.
   "$PY" tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors --openpi "$([ -n "${CI:-}" ] && echo yes || echo auto)"
+  if "$PY" -c 'import ray' 2> /dev/null; then
+    step "MetaWorld on Ray: 3 short episodes of two MT50 tasks in one process and on a local Ray with 2 workers, the same outcome"
+    "$PY" tools/metaworld/ray_smoke_test.py --model models/mt50-mlp.safetensors
+  else
+    echo; echo "== Ray smoke test skipped: ray is not installed (run .ci/run)"
+    [ -z "${CI:-}" ] || exit 1
+  fi
   step "server load test (small): 8 clients x 20 requests bit for bit, a slow reader, a connect-and-drop storm, 300 idle sockets, 20 half-sent 8 MiB frames"
   "$PY" tools/loadtest.py --nina "$NINA" --clients 8 --requests 20 --slow-reader --storm 50 \
     --idle-sockets 300 --half-frames 20 --settle 3 --server-args "--handshake-timeout 2" --rss-bound-mb 400

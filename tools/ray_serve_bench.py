@@ -139,6 +139,7 @@ def main():
         stop_server(server)
 
     os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "60")  # a slow proxy start is not a failure
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(include_dashboard=False, log_to_driver=False)
     s = socket.socket()
     s.bind(("127.0.0.1", 0))

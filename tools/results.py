@@ -377,6 +377,92 @@ def lasa_shapes():
     return table(["shape", "multimodal"] + [f"{n} DTW mm (T=1)" for n, _ in cards], out)
 
 
+# ---- MT50 (docs/metaworld.md) -------------------------------------------------------------------
+
+MT50_ROWS = [
+    ("`mt50-mlp`: NinA-MLP (small), 12000 steps", "mt50-mlp-eval.json"),
+    ("`mt50-transformer`: NinA-Transformer (small), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json"),
+    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json"),
+    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json"),
+]
+
+
+def where_of(r):
+    """How the policy ran: in-process through the Python package, or behind nina serve, and on what path."""
+    path = (r.get("backend") or "?").split(" ")[0]
+    how = "in-process" if (r.get("url") or "").startswith("in-process:") else "nina serve"
+    return f"{how}, {path}"
+
+
+def p99_ms(r):
+    """The median over tasks of each task's p99 of the policy's own time per chunk."""
+    v = sorted(t["server_latency"]["p99_ms"] for t in r["tasks"].values() if t["server_latency"]["p99_ms"] is not None)
+    return v[len(v) // 2] if v else float("nan")
+
+
+def runner_of(r):
+    run = r.get("runner") or {}
+    if run.get("kind") == "ray":
+        return f"Ray {run['ray']}, {run['workers']} workers, {r['wall_seconds']:.0f} s"
+    return f"one process, {r['wall_seconds']:.0f} s"
+
+
+def shipped_mt50():
+    head = ["policy (`models/NAME.safetensors`)", "T", "**mean** [95% CI]", "episodes (seeds)",
+            "ms/chunk (p50 / p99)", "where", "run", "params", "report"]
+    out = []
+    for label, f in MT50_ROWS:
+        r = load(f)
+        k, n = counts(r)
+        p50, _ = server_ms(r)
+        out.append([label, t_of(r), f"**{pct(k, n)}** {ci(k, n)}", episodes_cell(r), f"{p50:.3f} / {p99_ms(r):.3f}",
+                    where_of(r), runner_of(r), f"{r['model']['params']:,}", link(f, "results/")])
+    return table(head, out) + ["", MEAN_METHOD + " ms/chunk: the policy's own time per chunk request (the "
+                               "in-process call, or the server's time), the median over tasks of each task's p50 "
+                               "(and p99), measured inside the evaluation run named in `run`."]
+
+
+def paired(a, b):
+    """Per-episode success differences a - b, paired by (task, seed): (mean, low, high) in points with a
+    normal 95% interval on the paired differences, and (a only, b only, both, neither)."""
+    d, tally = [], [0, 0, 0, 0]
+    for t, ra in a["tasks"].items():
+        eb = {e["seed"]: e["success"] for e in b["tasks"][t]["per_episode"]}
+        for e in ra["per_episode"]:
+            x, y = bool(e["success"]), bool(eb[e["seed"]])
+            d.append(int(x) - int(y))
+            tally[0 if x and not y else 1 if y and not x else 2 if x else 3] += 1
+    n = len(d)
+    m = sum(d) / n
+    sd = statistics.stdev(d) if n > 1 else 0.0
+    h = 1.96 * sd / math.sqrt(n)
+    return 100 * m, 100 * (m - h), 100 * (m + h), tally, n
+
+
+def mt50_diff():
+    flower = load("mt50-flower-eval.json")
+    head = ["difference (paired by task and episode seed)", "points [95% CI]", "episodes", "only the first succeeded",
+            "only FLOWER", "both", "neither"]
+    out = []
+    for label, f in [("NinA-MLP minus FLOWER", "mt50-mlp-eval.json"),
+                     ("NinA-Transformer minus FLOWER", "mt50-transformer-eval.json"),
+                     ("MSE head minus FLOWER", "mt50-mse-eval.json")]:
+        m, lo, hi, tally, n = paired(load(f), flower)
+        out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
+    return table(head, out) + ["", "Each episode (task, seed) was run by every policy; the difference of their "
+                               "successes (+1, 0 or -1) is averaged over the episodes, with a normal 95% interval "
+                               "on those paired differences (1.96 standard errors)."]
+
+
+def mt50_tasks():
+    reports = [load(f) for _, f in MT50_ROWS]
+    tasks = list(reports[0]["tasks"])
+    names = ["NinA-MLP", "NinA-Transformer", "FLOWER", "MSE"]
+    out = [[t] + [rate(r, t) for r in reports] for t in tasks]
+    out.append(["**mean**"] + [f"**{pct(*counts(r))}**" for r in reports])
+    return table(["task"] + names, out)
+
+
 # ---- docs/results/README.md --------------------------------------------------------------------
 
 POLICY = {"mlp": "NinA-MLP", "trans": "NinA-Transformer", "flower": "FLOWER", "mse": "MSE head"}
@@ -715,6 +801,9 @@ def ab_lasa_dropout():
 
 
 TABLES = {
+    "mt50": shipped_mt50,
+    "mt50-diff": mt50_diff,
+    "mt50-tasks": mt50_tasks,
     "mt10": shipped_mt10,
     "mt10-fresh": fresh_seeds,
     "mt10-latency": lambda: latency_table([
@@ -757,7 +846,7 @@ TABLES = {
 
 # Which doc holds which tables (--check also fails when one of these is missing from its doc).
 DOCS = {
-    "docs/metaworld.md": ["mt10", "mt10-fresh", "mt10-latency"],
+    "docs/metaworld.md": ["mt50", "mt50-diff", "mt50-tasks", "mt10", "mt10-fresh", "mt10-latency"],
     "docs/training.md": ["lasa", "lasa-shapes"],
     "docs/ablations.md": ["ablation-steps", "ablation-cooldown", "ablation-cooldown-protocol",
                           "ablation-lasa-dropout", "ablation-sigma", "ablation-sigma-protocol", "ablation-clamp",

@@ -42,6 +42,7 @@ def served():
 
     # On a busy 2-core machine the HTTP proxy takes longer than Serve's default 5 s to import and start.
     os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "60")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage report from a test (CI has no network)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"NINA_CPU_THREADS": "1"}})
     port = free_port()

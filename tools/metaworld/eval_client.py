@@ -441,6 +441,7 @@ def main():
     task_ids = mw_common.task_ids(names, suite)
     if args.ray:
         import ray
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # Ray's usage report: off unless the user asks
         ray.init(address=args.address, runtime_env=ray_env(), log_to_driver=False)
     report = evaluate(make_client if args.ray else client, task_ids, args.episodes, args.seed_base,
                       args.exec_steps, args.max_steps, args.temperature, args.num_samples, args.select,
