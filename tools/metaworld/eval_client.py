@@ -351,9 +351,17 @@ def run_on_ray(make_client, workers, tasks, plan, exec_steps, max_steps, tempera
             raise SystemExit(f"Ray workers disagree on the policy: {m.get('url')} on {m['node']} gives "
                              f"{m.get('config')} on {m.get('backend')}, {first.get('url')} gives {first.get('config')} on {first.get('backend')}")
     pool = ActorPool(actors)
-    done = dict(pool.map_unordered(
-        lambda a, unit: a.episode.remote(tasks[unit[0]], unit[0], unit[1], exec_steps, max_steps, temperature,
-                                         num_samples, select), plan))
+    done, left = {}, {}
+    for tid, _ in plan:
+        left[tid] = left.get(tid, 0) + 1
+    t0 = time.time()
+    for key, ep in pool.map_unordered(
+            lambda a, unit: a.episode.remote(tasks[unit[0]], unit[0], unit[1], exec_steps, max_steps, temperature,
+                                             num_samples, select), plan):
+        done[key] = ep
+        left[key[0]] -= 1
+        if left[key[0]] == 0:  # progress: a task is complete (the table comes at the end, in plan order)
+            print(f"  {tasks[key[0]]} done ({len(done)}/{len(plan)} episodes, {time.time() - t0:.0f} s)", flush=True)
     runner = {"kind": "ray", "ray": ray.__version__, "workers": n,
               "nodes": sorted({m["node"] for m in metas}), "hosts": sorted({m["host"] for m in metas}),
               "address": ray.get_runtime_context().gcs_address}
@@ -442,7 +450,8 @@ def main():
     if args.ray:
         import ray
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # Ray's usage report: off unless the user asks
-        ray.init(address=args.address, runtime_env=ray_env(), log_to_driver=False)
+        local = {"include_dashboard": False} if args.address is None else {}  # a local Ray: no dashboard
+        ray.init(address=args.address, runtime_env=ray_env(), log_to_driver=False, **local)
     report = evaluate(make_client if args.ray else client, task_ids, args.episodes, args.seed_base,
                       args.exec_steps, args.max_steps, args.temperature, args.num_samples, args.select,
                       suite=suite, ray_workers=(args.workers or 0) if args.ray else None)
