@@ -380,46 +380,47 @@ def lasa_shapes():
 # ---- MT50 (docs/metaworld.md) -------------------------------------------------------------------
 
 MT50_ROWS = [
-    ("`mt50-mlp`: NinA-MLP (small), 12000 steps", "mt50-mlp-eval.json"),
-    ("`mt50-transformer`: NinA-Transformer (small), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json"),
-    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json"),
-    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json"),
+    ("`mt50-mlp`: NinA-MLP (small), 12000 steps", "mt50-mlp-eval.json", "mt50-mlp-cpu-latency.json"),
+    ("`mt50-transformer`: NinA-Transformer (small), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json",
+     "mt50-transformer-cpu-latency.json"),
+    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json",
+     "mt50-flower-burn-ndarray-latency.json"),
+    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json", "mt50-mse-cpu-latency.json"),
 ]
 
 
 def where_of(r):
-    """How the policy ran: in-process through the Python package, or behind nina serve, and on what path."""
+    """How the policy ran in the evaluation: in-process through the Python package, or behind nina serve."""
     path = (r.get("backend") or "?").split(" ")[0]
-    how = "in-process" if (r.get("url") or "").startswith("in-process:") else "nina serve"
+    how = "in-process" if (r.get("url") or "").startswith("in-process:") else "`nina serve`"
     return f"{how}, {path}"
-
-
-def p99_ms(r):
-    """The median over tasks of each task's p99 of the policy's own time per chunk."""
-    v = sorted(t["server_latency"]["p99_ms"] for t in r["tasks"].values() if t["server_latency"]["p99_ms"] is not None)
-    return v[len(v) // 2] if v else float("nan")
 
 
 def runner_of(r):
     run = r.get("runner") or {}
     if run.get("kind") == "ray":
-        return f"Ray {run['ray']}, {run['workers']} workers, {r['wall_seconds']:.0f} s"
-    return f"one process, {r['wall_seconds']:.0f} s"
+        return f"Ray {run['ray']}, {run['workers']} workers"
+    return "one process"
 
 
 def shipped_mt50():
     head = ["policy (`models/NAME.safetensors`)", "T", "**mean** [95% CI]", "episodes (seeds)",
-            "ms/chunk (p50 / p99)", "where", "run", "params", "report"]
+            "server ms/chunk (p50 / p90)", "evaluated", "params", "report"]
     out = []
-    for label, f in MT50_ROWS:
+    for label, f, lat in MT50_ROWS:
         r = load(f)
         k, n = counts(r)
-        p50, _ = server_ms(r)
-        out.append([label, t_of(r), f"**{pct(k, n)}** {ci(k, n)}", episodes_cell(r), f"{p50:.3f} / {p99_ms(r):.3f}",
-                    where_of(r), runner_of(r), f"{r['model']['params']:,}", link(f, "results/")])
-    return table(head, out) + ["", MEAN_METHOD + " ms/chunk: the policy's own time per chunk request (the "
-                               "in-process call, or the server's time), the median over tasks of each task's p50 "
-                               "(and p99), measured inside the evaluation run named in `run`."]
+        p50, p90 = server_ms(load(lat))
+        out.append([label, t_of(r), f"**{pct(k, n)}** {ci(k, n)}", episodes_cell(r), f"{p50:.3f} / {p90:.3f}",
+                    f"{where_of(r)}; {runner_of(r)}", f"{r['model']['params']:,}", link(f, "results/")])
+    day = load(MT50_ROWS[0][2])["time"][:10]
+    return table(head, out) + [
+        "", MEAN_METHOD + " T: sampling temperature (NinA only; the baselines do not take one).", "",
+        f"Server ms/chunk: `nina serve`'s own time per `infer` request, the median over tasks of each task's "
+        f"p50 (and p90), from a separate short run on a quiet machine ({day}; 3 episodes of reach, "
+        "drawer-close and window-open, `SUITE=mt50 tools/metaworld/latency.sh`): "
+        + ", ".join(link(x[2], "results/") for x in MT50_ROWS)
+        + ". NinA and the MSE head on the hand-written CPU path, FLOWER on burn-ndarray."]
 
 
 def paired(a, b):
@@ -455,7 +456,7 @@ def mt50_diff():
 
 
 def mt50_tasks():
-    reports = [load(f) for _, f in MT50_ROWS]
+    reports = [load(x[1]) for x in MT50_ROWS]
     tasks = list(reports[0]["tasks"])
     names = ["NinA-MLP", "NinA-Transformer", "FLOWER", "MSE"]
     out = [[t] + [rate(r, t) for r in reports] for t in tasks]

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Same-host MT10 server latency (docs/metaworld.md, "Server latency"): serves each policy in turn on
+# Same-host MT10 (or MT50: SUITE=mt50) server latency (docs/metaworld.md): serves each policy in turn on
 # 127.0.0.1 and runs 3 episodes each of reach, drawer-close and window-open through the evaluation
 # client, then prints each report's server-side median per task. Run it on a quiet machine (stop
 # trainings first: `pkill -STOP -x nina-train`, then `-CONT`).
@@ -11,12 +11,17 @@
 # models/mt10-flower.safetensors" "transformer cpu models/mt10-transformer.safetensors" "transformer-f12
 # cpu runs/mt10-transformer-f12-d0-12k/model.safetensors".
 #
-# Needs target/release/nina (cargo build --release -p nina-cli) and the client's Python packages.
+# MT50: SUITE=mt50 bash tools/metaworld/latency.sh runs/latency-mt50 2026-12-22 "mlp cpu models/mt50-mlp.safetensors" ...
+#
+# Needs target/release/nina (cargo build --release -p nina-cli; --features burn for FLOWER and the MSE
+# head) and the client's Python packages (.venv's interpreter when there is one).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 out=${1:-runs/latency}
 tag=${2:-$(date +%Y-%m-%d)}
 nina=target/release/nina
+suite=${SUITE:-mt10}
+PY=python3; [ -x .venv/bin/python ] && PY=.venv/bin/python
 [ -x "$nina" ] || { echo "missing $nina: cargo build --release -p nina-cli" >&2; exit 1; }
 shift $(( $# < 2 ? $# : 2 ))
 mkdir -p "$out"
@@ -36,11 +41,11 @@ for spec in "${specs[@]}"; do
   pid=$!
   for _ in $(seq 100); do grep -q "listening on" "$log" && break; sleep 0.1; done
   grep -q "listening on" "$log" || { kill "$pid"; echo "nina serve did not start: $log" >&2; exit 1; }
-  report="$out/mt10-$name-$backend-latency-$tag.json"
-  python3 tools/metaworld/eval_client.py --url "ws://127.0.0.1:$port/ws" --episodes 3 \
+  report="$out/$suite-$name-$backend-latency-$tag.json"
+  "$PY" tools/metaworld/eval_client.py --url "ws://127.0.0.1:$port/ws" --episodes 3 --suite "$suite" \
     --tasks reach-v3,drawer-close-v3,window-open-v3 --out "$report" > "$out/eval-$name-$backend.log"
   kill "$pid"; wait "$pid" 2> /dev/null || true
-  python3 -c '
+  "$PY" -c '
 import json, sys
 d = json.load(open(sys.argv[1]))
 med = ", ".join("%s %.3f" % (t, v["server_latency"]["median_ms"]) for t, v in d["tasks"].items())
