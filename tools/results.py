@@ -455,6 +455,39 @@ def mt50_diff():
                                "on those paired differences (1.96 standard errors)."]
 
 
+def mt50_runners():
+    """The same evaluation run four ways: its outcome (eval_client.outcome) compared with the one-process run's."""
+    from outcome import outcome  # tools/metaworld/outcome.py (on the path above)
+    rows = [("one process (no Ray)", "mt50-mlp-e10-oneprocess.json"),
+            ("local Ray, 1 worker", "mt50-mlp-e10-ray1.json"),
+            ("local Ray, 2 workers", "mt50-mlp-e10-ray2.json"),
+            ("`--address` of a cluster of two Ray nodes (a head and a worker, 1 CPU each), 2 workers",
+             "mt50-mlp-e10-ray2-twonodes.json")]
+    base = load(rows[0][1])
+    out = []
+    for label, f in rows:
+        r = load(f)
+        k, n = counts(r)
+        nodes = len((r.get("runner") or {}).get("nodes") or [None])
+        out.append([label, nodes, f"{r['wall_seconds']:.1f}", f"{pct(k, n)}", episodes_cell(r),
+                    "yes" if outcome(r) == outcome(base) else "**no**", link(f, "results/")])
+    return table(["run", "Ray nodes", "wall s", "mean success", "episodes (seeds)",
+                  "outcome = one process's", "report"], out) + [
+        "", "`mt50-mlp`, T=1, 10 episodes of every MT50 task, in-process on the CPU path, quiet machine "
+        f"({base['time'][:10]}). wall s: the report's own wall time (the actors' start and policy loads "
+        "included; Ray's own start before it is not). outcome: every episode's seed, success, length and "
+        "requests, and every rate (`eval_client.outcome`). The same 500 episodes inside the 50-episode "
+        "evaluation of the MT50 table (2 workers, run while two trainings shared the cores): "
+        + ("the same, episode by episode." if first_ten_equal(load("mt50-mlp-eval.json"), base)
+           else "**different**.")]
+
+
+def first_ten_equal(full, part):
+    """Every task's first episodes of `full` are `part`'s episodes (seed, success, length, requests)."""
+    return all(full["tasks"][t]["per_episode"][:len(r["per_episode"])] == r["per_episode"]
+               for t, r in part["tasks"].items())
+
+
 def mt50_tasks():
     reports = [load(x[1]) for x in MT50_ROWS]
     tasks = list(reports[0]["tasks"])
@@ -805,6 +838,7 @@ TABLES = {
     "mt50": shipped_mt50,
     "mt50-diff": mt50_diff,
     "mt50-tasks": mt50_tasks,
+    "mt50-runners": mt50_runners,
     "mt10": shipped_mt10,
     "mt10-fresh": fresh_seeds,
     "mt10-latency": lambda: latency_table([
@@ -847,7 +881,7 @@ TABLES = {
 
 # Which doc holds which tables (--check also fails when one of these is missing from its doc).
 DOCS = {
-    "docs/metaworld.md": ["mt50", "mt50-diff", "mt50-tasks", "mt10", "mt10-fresh", "mt10-latency"],
+    "docs/metaworld.md": ["mt50", "mt50-diff", "mt50-tasks", "mt50-runners", "mt10", "mt10-fresh", "mt10-latency"],
     "docs/training.md": ["lasa", "lasa-shapes"],
     "docs/ablations.md": ["ablation-steps", "ablation-cooldown", "ablation-cooldown-protocol",
                           "ablation-lasa-dropout", "ablation-sigma", "ablation-sigma-protocol", "ablation-clamp",

@@ -101,6 +101,29 @@ def test_seed_stream_and_reset(small):
     assert np.array_equal(p.sample(h, n=2)[0], s1)
 
 
+def test_noise_is_the_draw_a_seeded_sample_makes(small):
+    p, v = small
+    h = v["h"][:3]
+    for t in (1.0, 0.5):
+        z = p.noise(7, n=2, rows=3, temperature=t)
+        assert z.shape == (3, 2, 10, 7) and z.dtype == np.float32
+        a, lp = p.sample(h, n=2, seed=7, temperature=t)
+        b, lp2 = p.sample_with_noise(h, z, return_log_prob=True)
+        assert np.array_equal(a, b) and np.array_equal(lp, lp2)     # the same bytes, log p included
+    assert p.noise(7, n=2).shape == (2, 10, 7)                       # rows=None: one 1-D observation
+    assert np.array_equal(p.noise(7, n=2), p.noise(7, n=2, rows=1)[0])
+    # Three seeded requests merged into one call on their own noise: each gets its chunks alone.
+    merged = p.sample_with_noise(h, np.stack([p.noise(s, n=2) for s in (1, 2, 3)]))
+    for i, s in enumerate((1, 2, 3)):
+        np.testing.assert_allclose(merged[i], p.sample(h[i], n=2, seed=s)[0], rtol=0, atol=1e-6)
+    with pytest.raises(nina.InputError, match="temperature"):
+        p.noise(7, temperature=-1.0)
+    with pytest.raises(nina.InputError, match="at least 1"):
+        p.noise(7, n=0)
+    with pytest.raises(nina.InputError, match="limit"):
+        p.noise(7, n=4096, rows=4096)                                 # past the rows limit, before allocating
+
+
 def test_temperature_and_clamp(small):
     p, v = small
     h, z = v["h"], v["z"]

@@ -61,6 +61,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.append(os.path.dirname(HERE))  # tools/ (for nina_client); appended so it never shadows packages
 import mw_common  # noqa: E402
+from outcome import outcome  # noqa: E402,F401  (what two runs must agree on; ray_smoke_test uses it from here)
 
 
 class InProcessClient:
@@ -298,19 +299,6 @@ def evaluate(client, task_ids, episodes, seed_base=mw_common.EVAL_SEED_BASE, exe
         "wall_seconds": round(time.time() - t_start, 1),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-
-
-# What a run measures rather than decides: left out when two reports are compared for their outcome.
-MEASURED = ("url", "latency", "runner", "wall_seconds", "time")
-MEASURED_PER_TASK = ("latency", "server_latency")
-
-
-def outcome(report):
-    """The report without its measurements (latencies, wall time, the runner and where it ran): two runs
-    of the same model, backend, episodes and seeds give equal outcomes, on Ray or not, with any workers."""
-    out = {k: v for k, v in report.items() if k not in MEASURED}
-    out["tasks"] = {t: {k: v for k, v in r.items() if k not in MEASURED_PER_TASK} for t, r in report["tasks"].items()}
-    return out
 
 
 class _EpisodeWorker:
