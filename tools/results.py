@@ -381,8 +381,11 @@ def lasa_shapes():
 
 MT50_ROWS = [
     ("`mt50-mlp`: NinA-MLP (small), 12000 steps", "mt50-mlp-eval.json", "mt50-mlp-cpu-latency.json"),
+    ("`mt50-mlp`", "mt50-mlp-T0.0-eval.json", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
     ("`mt50-transformer`: NinA-Transformer (small), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json",
      "mt50-transformer-cpu-latency.json"),
+    ("`mt50-transformer`", "mt50-transformer-T0.5-eval.json", "mt50-transformer-cpu-latency.json",
+     " (picked on training seeds)"),
     ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json",
      "mt50-flower-burn-ndarray-latency.json"),
     ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json", "mt50-mse-cpu-latency.json"),
@@ -407,11 +410,11 @@ def shipped_mt50():
     head = ["policy (`models/NAME.safetensors`)", "T", "**mean** [95% CI]", "episodes (seeds)",
             "server ms/chunk (p50 / p90)", "evaluated", "params", "report"]
     out = []
-    for label, f, lat in MT50_ROWS:
+    for label, f, lat, *note in MT50_ROWS:
         r = load(f)
         k, n = counts(r)
         p50, p90 = server_ms(load(lat))
-        out.append([label, t_of(r), f"**{pct(k, n)}** {ci(k, n)}", episodes_cell(r), f"{p50:.3f} / {p90:.3f}",
+        out.append([label, t_of(r) + "".join(note), f"**{pct(k, n)}** {ci(k, n)}", episodes_cell(r), f"{p50:.3f} / {p90:.3f}",
                     f"{where_of(r)}; {runner_of(r)}", f"{r['model']['params']:,}", link(f, "results/")])
     day = load(MT50_ROWS[0][2])["time"][:10]
     return table(head, out) + [
@@ -445,14 +448,24 @@ def mt50_diff():
     head = ["difference (paired by task and episode seed)", "points [95% CI]", "episodes", "only the first succeeded",
             "only FLOWER", "both", "neither"]
     out = []
-    for label, f in [("NinA-MLP minus FLOWER", "mt50-mlp-eval.json"),
-                     ("NinA-Transformer minus FLOWER", "mt50-transformer-eval.json"),
+    for label, f in [("NinA-MLP (T=1) minus FLOWER", "mt50-mlp-eval.json"),
+                     ("NinA-MLP (T=0, picked on training seeds) minus FLOWER", "mt50-mlp-T0.0-eval.json"),
+                     ("NinA-Transformer (T=1) minus FLOWER", "mt50-transformer-eval.json"),
+                     ("NinA-Transformer (T=0.5, picked on training seeds) minus FLOWER", "mt50-transformer-T0.5-eval.json"),
                      ("MSE head minus FLOWER", "mt50-mse-eval.json")]:
         m, lo, hi, tally, n = paired(load(f), flower)
         out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
     return table(head, out) + ["", "Each episode (task, seed) was run by every policy; the difference of their "
                                "successes (+1, 0 or -1) is averaged over the episodes, with a normal 95% interval "
                                "on those paired differences (1.96 standard errors)."]
+
+
+def mt50_sweep():
+    return sweep_table([(f"{name} (`mt50-{m}`)", {t: f"mt50-{m}-trainseeds5-T{t}.json" for t in (1.0, 0.5, 0.0)})
+                        for name, m in (("NinA-MLP", "mlp"), ("NinA-Transformer", "transformer"))]) + [
+        "", "Success in percent on the training seeds 0..4 (5 episodes of every task; the demonstrations were "
+        "recorded from seeds 0..19), at each temperature; the pick is the highest mean, ties to the higher "
+        "temperature, and only then are the held-out seeds run at it."]
 
 
 def mt50_runners():
@@ -491,7 +504,9 @@ def first_ten_equal(full, part):
 def mt50_tasks():
     reports = [load(x[1]) for x in MT50_ROWS]
     tasks = list(reports[0]["tasks"])
-    names = ["NinA-MLP", "NinA-Transformer", "FLOWER", "MSE"]
+    names = [("NinA-MLP" if "mlp" in x[1] else "NinA-Transformer" if "transformer" in x[1] else
+              "FLOWER" if "flower" in x[1] else "MSE") + (f", T={t_of(r)}" if is_nina(r) else "")
+             for x, r in zip(MT50_ROWS, reports)]
     out = [[t] + [rate(r, t) for r in reports] for t in tasks]
     out.append(["**mean**"] + [f"**{pct(*counts(r))}**" for r in reports])
     return table(["task"] + names, out)
@@ -839,6 +854,7 @@ TABLES = {
     "mt50-diff": mt50_diff,
     "mt50-tasks": mt50_tasks,
     "mt50-runners": mt50_runners,
+    "mt50-sweep": mt50_sweep,
     "mt10": shipped_mt10,
     "mt10-fresh": fresh_seeds,
     "mt10-latency": lambda: latency_table([
@@ -881,7 +897,7 @@ TABLES = {
 
 # Which doc holds which tables (--check also fails when one of these is missing from its doc).
 DOCS = {
-    "docs/metaworld.md": ["mt50", "mt50-diff", "mt50-tasks", "mt50-runners", "mt10", "mt10-fresh", "mt10-latency"],
+    "docs/metaworld.md": ["mt50", "mt50-diff", "mt50-tasks", "mt50-runners", "mt50-sweep", "mt10", "mt10-fresh", "mt10-latency"],
     "docs/training.md": ["lasa", "lasa-shapes"],
     "docs/ablations.md": ["ablation-steps", "ablation-cooldown", "ablation-cooldown-protocol",
                           "ablation-lasa-dropout", "ablation-sigma", "ablation-sigma-protocol", "ablation-clamp",
