@@ -109,7 +109,11 @@ class NinaDeployment:
             raise RequestError(f"`{kind}` must be a list of {want} numbers, got {got}")
         if not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in v):
             raise RequestError(f"`{kind}` must hold numbers only")
-        x = np.asarray(v, np.float32)
+        try:
+            with np.errstate(over="ignore"):
+                x = np.asarray(v, np.float32)
+        except OverflowError:  # an integer past any float
+            raise RequestError(f"`{kind}` holds a number too large for float32") from None
         if not np.all(np.isfinite(x)):
             i = int(np.argmin(np.isfinite(x)))
             raise RequestError(f"`{kind}`[{i}] is {v[i]!r}: NaN and infinity are refused (values must be finite "

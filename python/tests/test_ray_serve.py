@@ -93,7 +93,8 @@ def test_clients_at_once_get_the_chunks_nina_sample_gives_on_their_seeds(served)
     assert status == 200 and meta["config"]["act_window_size"] == 10 and meta["backend"].startswith("cpu"), meta
     bodies = [b for c in range(4) for b in requests_for(6, 10 + c)]
     bad = [{"obs": [float("nan")] * 39, "task": 0}, {"obs": [0.0] * 38, "task": 0}, {"obs": [0.0] * 39, "task": 10},
-           {"obs": [0.0] * 39, "task": 1, "n": 9}, {"h": [0.0] * 64, "obs": [0.0] * 39}, "not an object"]
+           {"obs": [0.0] * 39, "task": 1, "n": 9}, {"h": [0.0] * 64, "obs": [0.0] * 39}, "not an object",
+           {"obs": [10**400] + [0.0] * 38, "task": 0}]
     with cf.ThreadPoolExecutor(max_workers=4 + len(bad)) as ex:
         good = [ex.submit(post, url, b) for b in bodies]
         refused = [ex.submit(post, url, b) for b in bad]
@@ -103,7 +104,8 @@ def test_clients_at_once_get_the_chunks_nina_sample_gives_on_their_seeds(served)
         assert status == 200, ans
         assert ans["seed"] == body["seed"] and ans["backend"] == meta["backend"]
         check_against(p, body, ans)
-    want = ["NaN", "39 numbers, got 38", "`task` must be in 0..9", "`n` must be in 1..8", "exactly one of", "JSON object"]
+    want = ["NaN", "39 numbers, got 38", "`task` must be in 0..9", "`n` must be in 1..8", "exactly one of", "JSON object",
+            "too large for float32"]
     for (status, ans), w in zip(errors, want):
         assert status == 400 and w in ans["error"], ans
 
