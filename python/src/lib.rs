@@ -342,9 +342,9 @@ impl PyPolicy {
         rows: Option<usize>,
         temperature: f32,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let rules = self.lock().rules().clone();
-        let z = rules
-            .seeded_noise(seed, rows.unwrap_or(1), n, temperature, &NAMES)
+        let z = self
+            .lock()
+            .base_noise(seed, rows.unwrap_or(1), n, temperature, &NAMES)
             .map_err(|e| errors::to_py(py, e))?;
         let mut shape: Vec<usize> = rows.into_iter().collect();
         shape.extend([n, self.t, self.d]);

@@ -159,6 +159,20 @@ impl Policy {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
     }
 
+    /// The base noise a request of `n_obs` x `n_samples` with `Noise::Seed(seed)` draws, for a front end
+    /// that merges seeded requests into one call with given noise (`Rules::base_noise`).
+    pub fn base_noise(
+        &self,
+        seed: u64,
+        n_obs: usize,
+        n_samples: usize,
+        temperature: f32,
+        names: &InputNames,
+    ) -> Result<Vec<f32>> {
+        self.rules
+            .base_noise(seed, n_obs, n_samples, temperature, names)
+    }
+
     /// Validates and prepares a request with this policy's noise stream.
     pub fn prepare<'a>(&mut self, req: Request<'a>) -> Result<Prepared<'a>> {
         self.rules.prepare(req, &mut self.rng)

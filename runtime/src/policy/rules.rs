@@ -150,7 +150,7 @@ impl Rules {
     /// The base noise a request of `n_obs` observations x `n_samples` samples with `Noise::Seed(seed)`
     /// draws in `prepare`, for a caller that merges seeded requests into one call with given noise
     /// (a batching server): the same limits, memory and temperature checks first, then the same draw.
-    pub fn seeded_noise(
+    pub fn base_noise(
         &self,
         seed: u64,
         n_obs: usize,
