@@ -10,7 +10,6 @@ short say nothing about a policy.
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -18,14 +17,11 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import eval_client  # noqa: E402
+import smoke_test  # noqa: E402  (its run(): a client whose output shows only when it fails)
 
 
 def run(args):
-    p = subprocess.run([sys.executable, os.path.join(HERE, "eval_client.py"), *args], capture_output=True, text=True)
-    if p.returncode != 0:
-        sys.stdout.write(p.stdout)
-        sys.stderr.write(p.stderr)
-        raise SystemExit(f"eval_client.py {' '.join(args)} failed with exit code {p.returncode}")
+    smoke_test.run([sys.executable, os.path.join(HERE, "eval_client.py"), *args])
 
 
 def main():
