@@ -20,7 +20,7 @@ fuzz_target!(|data: &[u8]| {
     let _ = m.param_counts();
     let _ = m.tensors();
     let width = m.encoder.as_ref().map_or(m.config.vlm_dim, |e| e.config.state_dim);
-    let Ok(mut p) = Policy::open(m, "cpu".parse().unwrap(), None) else {
+    let Ok(mut p) = Policy::on(m, "cpu".parse::<nina_runtime::policy::BackendChoice>().unwrap()) else {
         return;
     };
     let req = Request::sample(Vec::new(), 1, 2)

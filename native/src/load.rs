@@ -2,9 +2,7 @@
 //! one backend-name parser, one set of limits for every front end).
 
 use anyhow::{Context, Result};
-use nina_runtime::policy::load::{load_model_spec, Loaded};
-use nina_runtime::policy::BackendChoice;
-use nina_runtime::policy::{LoadOptions, Policy};
+use nina_runtime::policy::{BackendChoice, Loaded, Policy, Target};
 use nina_runtime::NinaModel;
 use std::path::{Path, PathBuf};
 
@@ -68,7 +66,7 @@ pub fn backend(name: &str) -> Result<BackendChoice> {
 /// `--model` as a file or a preset (`nina-mlp`, `nina-transformer`: seeded random weights), before a
 /// backend is chosen.
 pub fn loaded(spec: &str, config: Option<&Path>, seed: u64) -> Result<Loaded> {
-    load_model_spec(spec, config, seed)
+    Loaded::open(spec, config, seed)
         .with_context(|| format!("loading model {spec}"))
         .map_err(hint)
 }
@@ -87,18 +85,16 @@ pub fn policy(
     backend: BackendChoice,
     adapter: Option<&str>,
 ) -> Result<Policy> {
-    let opts = LoadOptions {
-        config: config.map(Path::to_path_buf),
-        backend,
-        adapter: adapter.map(str::to_string),
-        ..LoadOptions::default()
-    };
-    start(loaded(spec, config, opts.seed)?, backend, adapter)
+    start(loaded(spec, config, 0)?, backend, adapter)
 }
 
 /// A loaded model on `--backend`.
 pub fn start(l: Loaded, backend: BackendChoice, adapter: Option<&str>) -> Result<Policy> {
-    Policy::from_loaded(l, backend, adapter)
+    let target = Target::Backend {
+        backend,
+        adapter: adapter.map(str::to_string),
+    };
+    Policy::on(l, target)
         .with_context(|| format!("starting backend {backend}"))
         .map_err(hint)
 }

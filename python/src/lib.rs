@@ -13,7 +13,7 @@ use nina_runtime::model::ActionStats;
 use nina_runtime::policy::BackendChoice;
 use nina_runtime::policy::PathKind;
 use nina_runtime::policy::{
-    InputNames, Limits, LoadOptions, Noise, Observation, Output, Policy, Request, Work,
+    InputNames, Limits, Loaded, Noise, Observation, Output, Policy, Request, Target, Work,
 };
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -100,8 +100,7 @@ impl PyPolicy {
         let b = policy.backend();
         let backend = b.to_string();
         let adapter = b.adapter.as_ref().map(|a| a.to_string());
-        let info = policy.info();
-        let mut desc = info.describe(&cfg, policy.encoder().map(|e| &e.config));
+        let mut desc = policy.describe();
         desc["path"] = b.path.as_str().into();
         desc["adapter"] = adapter.clone().into();
         let info_json = desc.to_string();
@@ -118,7 +117,7 @@ impl PyPolicy {
             state_dim: enc.map(|e| e.state_dim),
             config_json: serde_json::to_string(&cfg).map_err(ser)?,
             encoder_json: enc.map(serde_json::to_string).transpose().map_err(ser)?,
-            card_json: info.model_card.as_ref().map(|c| c.to_string()),
+            card_json: policy.info().model_card.as_ref().map(|c| c.to_string()),
             info_json,
             stats: policy.action_stats().map_err(|e| e.to_string()),
             backend,
@@ -643,16 +642,15 @@ fn load(
         // What `nina` does before it starts: quiet Mesa's device-select layer on headless machines.
         nina_runtime::exec::wgsl::gpu::quiet_headless_vulkan();
     }
-    let opts = LoadOptions {
-        config,
+    let limits = parse_limits(py, limits)?;
+    let target = Target::Backend {
         backend: choice,
         adapter,
-        limits: parse_limits(py, limits)?,
-        seed,
     };
-    let policy = py
-        .detach(|| Policy::load(&spec, &opts))
+    let mut policy = py
+        .detach(|| Policy::on(Loaded::open(&spec, config.as_deref(), seed)?, target))
         .map_err(|e| errors::to_py(py, e))?;
+    policy.set_limits(limits);
     PyPolicy::wrap(policy, spec)
 }
 

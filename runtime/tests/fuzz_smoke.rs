@@ -33,7 +33,13 @@ fn exercise(bytes: Vec<u8>) {
             let _ = m.tensors();
             let enc = m.encoder.as_ref().map(|e| e.config.state_dim);
             let v = m.config.vlm_dim;
-            let mut p = Policy::open(m, "cpu".parse().unwrap(), None).expect("the CPU path opens");
+            let mut p = Policy::on(
+                m,
+                "cpu"
+                    .parse::<nina_runtime::policy::BackendChoice>()
+                    .unwrap(),
+            )
+            .expect("the CPU path opens");
             let values = vec![0.25f32; enc.unwrap_or(v)];
             let req = Request::sample(Vec::new(), 1, 2)
                 .with_obs(Observation::Either {

@@ -3,7 +3,7 @@
 //! allocation it would cost, and never a NaN returned as a success.
 
 use nina_runtime::io::{self, TensorFile};
-use nina_runtime::policy::{InputNames, LoadOptions, Noise, Observation, Request, Work};
+use nina_runtime::policy::{BackendChoice, InputNames, Loaded, Noise, Observation, Request, Work};
 use nina_runtime::{NinaError, NinaModel, Policy};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -65,11 +65,8 @@ fn shipped(name: &str) -> PathBuf {
 }
 
 fn cpu(name: &str) -> Policy {
-    let opts = LoadOptions {
-        backend: "cpu".parse().unwrap(),
-        ..LoadOptions::default()
-    };
-    Policy::load(shipped(name).to_str().unwrap(), &opts).unwrap()
+    let loaded = Loaded::open(shipped(name).to_str().unwrap(), None, 0).unwrap();
+    Policy::on(loaded, "cpu".parse::<BackendChoice>().unwrap()).unwrap()
 }
 
 fn msg(e: NinaError) -> String {
@@ -301,7 +298,7 @@ fn a_non_finite_result_is_an_error_naming_where_it_appeared() {
     // Extreme (finite) weights: the conditioning overflows.
     let mut m = nina_runtime::NinaModel::open(&shipped("lasa-mlp.safetensors"), None).unwrap();
     m.cond_proj.weight.iter_mut().for_each(|w| *w *= 1e38);
-    let mut p = Policy::open(m, "cpu".parse().unwrap(), None).unwrap();
+    let mut p = Policy::on(m, "cpu".parse::<BackendChoice>().unwrap()).unwrap();
     let req = Request::sample(Vec::new(), 1, 3).with_obs(Observation::State {
         states: vec![0.5, -0.3].into(),
         tasks: vec![13].into(),

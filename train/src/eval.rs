@@ -28,7 +28,7 @@ pub struct NinaSampler {
 impl NinaSampler {
     pub fn new(model: NinaModel) -> Self {
         NinaSampler {
-            policy: nina_runtime::Policy::on_cpu(model, 1, None),
+            policy: on_cpu(model, 1).expect("a NinA model runs on the CPU path"),
             temperature: 1.0,
         }
     }
@@ -148,16 +148,21 @@ pub struct Report {
     pub temperature: f32,
 }
 
+/// The runtime's two loading steps: the model as loaded, on the CPU path with `threads` threads.
+fn on_cpu(model: NinaModel, threads: usize) -> nina_runtime::Result<nina_runtime::Policy> {
+    let target = nina_runtime::policy::Target::Cpu {
+        threads,
+        fallback_reason: None,
+    };
+    nina_runtime::Policy::on(model, target)
+}
+
 /// NLL per dimension of a NinA model on a split's chunks (runtime forward pass, no training noise).
 pub fn nll_per_dim(model: &NinaModel, data: &Dataset, horizon: usize, split: Split) -> Result<f64> {
     anyhow::ensure!(model.encoder.is_some(), "model has no encoder");
     let samples: Vec<Sample> = data.samples(split.held_out());
     anyhow::ensure!(!samples.is_empty(), "no {split:?} episodes in the dataset");
-    let mut policy = nina_runtime::Policy::on_cpu(
-        model.clone(),
-        nina_runtime::exec::cpu::default_threads(),
-        None,
-    );
+    let mut policy = on_cpu(model.clone(), nina_runtime::exec::cpu::default_threads())?;
     let mut total = 0.0;
     for chunk in samples.chunks(256) {
         let mut states = Vec::new();

@@ -173,6 +173,12 @@ async function close(L) {
   fs.rmSync(L.dir, { recursive: true, force: true });
 }
 
+// Logs the errors each watched page collected, then closes the browser (the end of a launch).
+async function closeReporting(L) {
+  for (const W of L.watched) if (W.errors.length) log(`      ${W.name} errors:\n        ${W.errors.join('\n        ')}`);
+  await close(L);
+}
+
 function pageUrl(extra = {}) {
   const q = new URLSearchParams(MODEL ? { model: MODEL } : {});
   for (const [k, v] of Object.entries(extra)) q.set(k, v);
@@ -199,6 +205,13 @@ async function openPage(L, W, label, extra) {
   const st = await waitReady(W.page);
   timings.push(`${label}: launch ${L.launchMs.toFixed(0)} ms, ready ${(performance.now() - t0).toFixed(0)} ms after navigation, backend ${st.backend}`);
   return st;
+}
+
+// Clicks the page's backend radio for choice ('webgpu' or 'cpu') and waits until the page is ready on it.
+async function switchBackend(page, choice) {
+  await page.click(`#backend-${choice}`);
+  await page.waitForFunction((c) => document.body.dataset.state === 'ready' && document.body.dataset.backendChoice === c, choice, { timeout: STEP_MS });
+  return waitReady(page);
 }
 
 // What the page shows about the rollout on screen, once it is drawn to the end.
@@ -306,232 +319,267 @@ async function launchWebGPU(P) {
   log(`\n== launch (a): ${L.args.join(' ')}`);
   const M = await watchedPage(L, 'demo');
   const page = M.page;
-  let adapter = null, rWgsl = null, rCpu = null, ready = false;
   try {
-    ready = await test('(a) the page loads and binds a backend', async () => {
-      const st = await openPage(L, M, '(a) --enable-unsafe-webgpu');
-      assert(['wgsl', 'cpu'].includes(st.backend), `body[data-backend] = ${st.backend}`);
-      assert(st.desc.length > 10, `empty backend line: "${st.desc}"`);
-      return `${st.backend}: ${st.desc}`;
-    });
+    const { ready, adapter } = await openDemoAuto(L, M);
     if (!ready) return;
-    adapter = await adapterOf(page);
-    log(`      adapter offered: ${adapter ? JSON.stringify(adapter) : 'none'}`);
-    await test('(a) auto does not choose a software adapter: the wasm CPU path, and the backend line says why', async () => {
-      if (!adapter) {
-        if (ALLOW_NO_WEBGPU) throw new Skip('no adapter offered even with --enable-unsafe-webgpu');
-        throw new Error('no WebGPU adapter even with --enable-unsafe-webgpu (set NINA_E2E_ALLOW_NO_WEBGPU=1 on hosts without Vulkan/SwiftShader)');
-      }
-      const st = await page.evaluate(() => ({ backend: document.body.dataset.backend, choice: document.body.dataset.backendChoice,
-        desc: document.getElementById('backend-desc').textContent, fallback: document.getElementById('fallback').hidden ? null : document.getElementById('fallback').textContent,
-        auto: document.getElementById('backend-auto').checked }));
-      assert(st.choice === 'auto' && st.auto, `the page did not start on auto: choice ${st.choice}, radio ${st.auto}`);
-      if (!isSoftware(adapter)) {
-        assert(/auto timed/.test(st.desc + (st.fallback || '')), `hardware adapter: auto should say what it timed: "${st.desc}"`);
-        throw new Skip(`hardware adapter (${JSON.stringify(adapter)}): auto kept ${st.backend}: ${st.desc}`);
-      }
-      assert(st.backend === 'cpu', `auto bound ${st.backend} on a software adapter: ${st.desc}`);
-      assert(/not chosen automatically/.test(st.desc), `the backend line does not say why: "${st.desc}"`);
-      if (/swiftshader/i.test(JSON.stringify(adapter))) assert(/swiftshader/i.test(st.desc), `the backend line does not name SwiftShader: "${st.desc}"`);
-      assert(st.fallback === null, `the reason is shown twice (backend line and #fallback): ${st.fallback}`);
-      return st.desc;
-    });
-    await test('(a) the default view: the README\'s example (shape 13 from (0.5, -0.3)), K = 8, drawn to the end', async () => {
-      const r = await drawnRollout(page);
-      if (!MODEL) {
-        assert(r.caption.task === '13' && r.caption.start === '0.5,-0.3', `default rollout: task ${r.caption.task} from ${r.caption.start}`);
-      }
-      assert(r.caption.k === String(PAGE_K), `default K ${r.caption.k}`);
-      assert(/K = 8 samples/.test(r.latency) && /per sample\b/.test(r.latency) && /1 sample/.test(r.latency),
-        `latency line does not say per call and per sample with K: "${r.latency}"`);
-      return `${checkRows(r, PAGE_K)}; latency "${r.latency}"`;
-    });
-    await test('(a) the samples table follows the drawing (no final figure before the last step is drawn)', async () => {
-      const obs = await page.evaluate(() => new Promise((resolve) => {
-        const snaps = [];
-        const table = () => [...document.querySelectorAll('#samples tbody tr')].map((r) => r.innerText).join('\n');
-        let t0 = null;
-        const tick = (now) => {
-          if (t0 == null) t0 = now;
-          snaps.push({ t: now - t0, table: table(), done: document.body.dataset.rolloutDone === '1' });
-          if (snaps[snaps.length - 1].done || now - t0 > 60000) resolve(snaps);
-          else requestAnimationFrame(tick);
-        };
-        document.getElementById('resample').click();
-        requestAnimationFrame(tick);
-      }));
-      const last = obs[obs.length - 1];
-      assert(last.done, 'the rollout was not drawn to the end within 60 s');
-      const firstFinal = obs.findIndex((s) => s.table === last.table);
-      const lead = last.t - obs[firstFinal].t;
-      const distinct = new Set(obs.map((s) => s.table)).size;
-      assert(lead <= 250, `the table showed its final figures ${lead.toFixed(0)} ms before the drawing ended`);
-      assert(distinct >= 4, `the table changed only ${distinct} times while the paths were drawn`);
-      return `${obs.length} frames over ${(last.t / 1000).toFixed(2)} s, ${distinct} distinct tables, final table ${lead.toFixed(0)} ms before the end`;
-    });
-    await screenshot(page, 'desktop.png');
-
-    const haveGpu = adapter != null;
-    if (haveGpu) {
-      await test('(a) the page\'s WebGPU switch binds the fused kernels and names the adapter', async () => {
-        await page.click('#backend-webgpu');
-        await page.waitForFunction(() => document.body.dataset.state === 'ready' && document.body.dataset.backendChoice === 'webgpu', null, { timeout: STEP_MS });
-        const st = await waitReady(page);
-        assert(st.backend === 'wgsl', `after the switch: ${st.backend} (${st.desc} ${st.error})`);
-        assert(await page.isChecked('#backend-webgpu'), 'WebGPU radio not checked');
-        assert(await page.isHidden('#fallback'), 'a fallback reason is shown on the chosen WebGPU path');
-        const names = [adapter.description, adapter.device, adapter.architecture, adapter.vendor].filter(Boolean);
-        assert(!/not exposed/.test(st.desc), `backend line: "${st.desc}"`);
-        if (names.length) assert(names.some((n) => st.desc.includes(n)), `the backend line does not name the adapter (${names.join(' / ')}): "${st.desc}"`);
-        rWgsl = await drawnRollout(page);
-        assert(rWgsl.caption.backend === 'wgsl', `rollout ran on ${rWgsl.caption.backend}`);
-        return `${st.desc}; ${checkRows(rWgsl, PAGE_K)}`;
-      });
-      await screenshot(page, 'webgpu.png');
-      await test('(a) parity with the native CLI on WebGPU (clamp=false)', () => parityOn(page, P, 'webgpu', 'wgsl'));
-    } else {
-      for (const n of ['(a) the page\'s WebGPU switch binds the fused kernels and names the adapter', '(a) parity with the native CLI on WebGPU (clamp=false)']) {
-        record(ALLOW_NO_WEBGPU ? 'skip' : 'fail', n, 'no WebGPU adapter');
-      }
-    }
-    await test('(a) the page\'s CPU switch binds the CPU path', async () => {
-      await page.click('#backend-cpu');
-      await page.waitForFunction(() => document.body.dataset.state === 'ready' && document.body.dataset.backendChoice === 'cpu', null, { timeout: STEP_MS });
-      const st = await waitReady(page);
-      assert(st.backend === 'cpu', `after the switch: ${st.backend}`);
-      assert(await page.isChecked('#backend-cpu'), 'CPU radio not checked');
-      assert(await page.isHidden('#fallback'), 'a fallback reason is shown for an explicit CPU choice');
-      assert(/CPU path in wasm \(chosen\)/.test(st.desc), `backend line: "${st.desc}"`);
-      rCpu = await drawnRollout(page);
-      assert(rCpu.caption.backend === 'cpu', `rollout ran on ${rCpu.caption.backend}`);
-      return `${st.desc}; ${checkRows(rCpu, PAGE_K)}`;
-    });
-    if (rWgsl && rCpu) {
-      await test('(a) the page\'s WebGPU and CPU rollouts agree (same start and seed: first-chunk log p)', async () => {
-        for (const k of ['task', 'start', 'seed', 'k', 'temperature']) assert(rWgsl.caption[k] === rCpu.caption[k], `${k}: ${rWgsl.caption[k]} vs ${rCpu.caption[k]}`);
-        return compare(rWgsl.rows.map((r) => r.logpFirst), rCpu.rows.map((r) => r.logpFirst), 1e-3, 'first-chunk log p, wgsl vs cpu');
-      });
-      await test('(a) the package on WebGPU and on CPU agrees (sample(), same seed, 8 samples)', async () => {
-        const r = await withPackage(page, async (nina, a) => {
-          const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
-          const out = {};
-          for (const b of ['webgpu', 'cpu']) {
-            const p = await nina.NinaPolicy.load(bytes, b);
-            try {
-              const o = await p.sample(Float32Array.from([0.5, -0.3]), 13, 8, 1.0, 7);
-              out[b] = { actions: Array.from(o.actions), logProb: Array.from(o.logProb), path: p.backendInfo().path };
-            } finally { p.free(); }
-          }
-          return out;
-        }, { model: MODEL || SHIPPED[0] });
-        assert(r.webgpu.path === 'wgsl' && r.cpu.path === 'cpu', `paths ${r.webgpu.path} / ${r.cpu.path}`);
-        return `actions ${compare(r.webgpu.actions, r.cpu.actions, 1e-4, 'actions')}; logProb ${compare(r.webgpu.logProb, r.cpu.logProb, 1e-3, 'logProb')}`;
-      });
-    }
-    await test('(a) parity with the native CLI on CPU (clamp=false)', () => parityOn(page, P, 'cpu', 'cpu'));
-    await test('(a) the binding\'s rules: seeds, one call at a time, presets, withBackend', async () => {
-      const r = await withPackage(page, async (nina, a) => {
-        const out = {};
-        const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
-        const cpu = await nina.NinaPolicy.load(bytes, 'cpu');
-        const obs = Float32Array.from([0.5, -0.3]);
-        const msg = async (f) => { try { await f(); return null; } catch (e) { return String(e.message || e); } };
-        out.maxSeed = await msg(() => cpu.sample(obs, 13, 1, 1, 2 ** 53 - 1));
-        out.badSeeds = [];
-        for (const s of [-1, 0.5, 2 ** 53, NaN]) out.badSeeds.push([String(s), await msg(() => cpu.sample(obs, 13, 1, 1, s))]);
-        out.badBackend = await msg(() => nina.NinaPolicy.load(bytes, 'burn-wgpu'));
-        const again = await cpu.withBackend(a.gpu ? 'webgpu' : 'cpu');
-        const x = await cpu.sample(obs, 13, 2, 1, 3), y = await again.sample(obs, 13, 2, 1, 3);
-        out.withBackend = { path: again.backendInfo().path, diff: Math.max(...Array.from(x.actions, (v, i) => Math.abs(v - y.actions[i]))) };
-        if (a.gpu) {
-          const [p1, p2] = await Promise.allSettled([again.sample(obs, 13, 4, 1, 1), again.sample(obs, 13, 4, 1, 2)]);
-          out.concurrent = [p1.status, p2.status, p2.reason ? String(p2.reason.message) : null];
-        }
-        again.free(); cpu.free();
-        const pre = await nina.NinaPolicy.preset('nina-mlp', 0, 'cpu');
-        const cfg = pre.config();
-        const h = new Float32Array(cfg.vlm_dim).fill(0.1);
-        const s = await pre.sample(h, 0, 2, 1, 0);
-        out.preset = { n_layers: cfg.n_layers, vlm_dim: cfg.vlm_dim, T: cfg.act_window_size, D: cfg.action_dim, values: s.actions.length,
-          info: pre.modelInfo(), encoder: pre.encoder() };
-        pre.free();
-        out.badPreset = await msg(() => nina.NinaPolicy.preset('nina-huge', 0, 'cpu'));
-        return out;
-      }, { model: MODEL || SHIPPED[0], gpu: adapter != null });
-      assert(r.maxSeed === null, `seed 2^53 - 1 refused: ${r.maxSeed}`);
-      for (const [s, m] of r.badSeeds) assert(m && /seed/.test(m), `seed ${s}: ${m === null ? 'accepted' : m}`);
-      assert(r.badBackend && /not in the browser build/.test(r.badBackend), `backend burn-wgpu: ${r.badBackend}`);
-      assert(r.withBackend.diff <= 1e-4, `withBackend(${r.withBackend.path}) differs by ${r.withBackend.diff}`);
-      if (r.concurrent) {
-        assert(r.concurrent[0] === 'fulfilled' && r.concurrent[1] === 'rejected' && /busy/.test(r.concurrent[2]),
-          `two calls at once on one WebGPU policy: ${JSON.stringify(r.concurrent)}`);
-      }
-      const p = r.preset;
-      assert(p.n_layers === 28 && p.vlm_dim === 1024 && p.T === 10 && p.D === 7 && p.values === 2 * 70 && p.encoder === null,
-        `preset nina-mlp: ${JSON.stringify(p)}`);
-      assert(p.info.params > 2e6 && /seeded random weights \(seed 0\)/.test(p.info.source), `preset info ${JSON.stringify(p.info)}`);
-      assert(r.badPreset && /unknown preset/.test(r.badPreset), `preset nina-huge: ${r.badPreset}`);
-      return `bad seeds refused (${r.badSeeds.map((b) => b[0]).join(', ')}); ${r.concurrent ? 'a second call in flight refused as busy; ' : ''}` +
-        `withBackend(${r.withBackend.path}) max diff ${r.withBackend.diff.toExponential(1)}; preset nina-mlp ${p.info.params} parameters`;
-    });
-    await test('(a) the model card link is the card beside the model', async () => {
-      const href = await page.getAttribute('#card-link', 'href');
-      const want = (MODEL || SHIPPED[0]).replace(/\.safetensors$/, '.md');
-      assert(href === want, `card link ${href}, expected ${want}`);
-      if (!fs.existsSync(path.join(REPO, want))) throw new Skip(`${want} is not in the repository yet; the link is ${href}`);
-      const status = await page.evaluate(async (u) => (await fetch(u, { method: 'HEAD' })).status, href);
-      assert(status === 200, `GET ${href}: HTTP ${status}`);
-      return `${href}: HTTP 200`;
-    });
-    await test('(a) at 390 x 844 (a phone) the page fits: no horizontal scroll', async () => {
-      await page.setViewportSize({ width: 390, height: 844 });
-      await page.reload({ waitUntil: 'load' });
-      await waitReady(page);
-      await drawnRollout(page);
-      const m = await page.evaluate(() => {
-        const right = (sel) => Math.round(document.querySelector(sel).getBoundingClientRect().right);
-        return { scroll: document.documentElement.scrollWidth, canvas: right('#canvas'), controls: right('#controls'),
-          table: right('.table-wrap'), legend: right('.legend'), presets: right('#presets') };
-      });
-      await screenshot(page, 'phone.png');
-      assert(m.scroll <= 390, `document.documentElement.scrollWidth = ${m.scroll} > 390`);
-      for (const [k, v] of Object.entries(m)) assert(v <= 390, `${k} reaches x = ${v} > 390`);
-      await page.setViewportSize({ width: 1280, height: 900 });
-      return `scrollWidth ${m.scroll}; right edges ${JSON.stringify(m)}`;
-    });
+    await defaultViewAndDrawing(page);
+    const rWgsl = await webgpuSwitch(page, P, adapter);
+    await cpuSwitch(page, P, rWgsl);
+    await bindingRules(page, adapter);
+    await cardLink(page);
+    await phoneLayout(page);
     await test('(a) no page errors or console errors on the demo', () => noErrors(M));
-
-    // A bad ?model=: the shipped models are listed and no control is left that looks alive.
-    const B = await watchedPage(L, 'bad-model');
-    await test('(a) a bad ?model= lists the shipped models and leaves no live-looking controls', async () => {
-      const out = [];
-      for (const [bad, why] of [['models/nope.safetensors', /404/], ['models/mt10-mlp.safetensors', /not a LASA policy/]]) {
-        await B.page.goto(BASE + `index.html?model=${encodeURIComponent(bad)}`, { waitUntil: 'load' });
-        await B.page.waitForFunction(() => ['ready', 'failed'].includes(document.body.dataset.state), null, { timeout: STEP_MS });
-        const st = await B.page.evaluate(() => ({
-          state: document.body.dataset.state, text: document.getElementById('model-error').innerText,
-          message: document.getElementById('model-error-text').textContent,
-          links: [...document.querySelectorAll('#model-choices a')].map((a) => a.getAttribute('href')),
-          visible: ['#shape', '#canvas', '#backend-cpu', '#resample', '#samples'].filter((s) => {
-            const e = document.querySelector(s); return e && e.getClientRects().length > 0;
-          }),
-        }));
-        assert(st.state === 'failed', `${bad}: state ${st.state}`);
-        assert(why.test(st.text), `${bad}: the message does not say why (${why}): "${st.text}"`);
-        for (const m of SHIPPED) assert(st.links.some((l) => l.includes(`model=${encodeURIComponent(m)}`)), `${bad}: no link to ${m}: ${st.links}`);
-        assert(st.visible.length === 0, `${bad}: controls still shown: ${st.visible.join(', ')}`);
-        out.push(`${bad}: "${st.message}"`);
-      }
-      return out.join('; ');
-    });
-    await test('(a) no page errors on the bad-model pages (the 404 is the only console error)', () => noErrors(B, [/404|Failed to load resource/]));
-
+    await badModel(L);
     await benchTest(L, adapter);
     await test('(a) no requests outside the local server', () => noOffsite(L));
   } finally {
-    for (const W of L.watched) if (W.errors.length) log(`      ${W.name} errors:\n        ${W.errors.join('\n        ')}`);
-    await close(L);
+    await closeReporting(L);
   }
+}
+
+// The demo loads and binds a backend; auto does not bind a software adapter and says why. Returns { ready, adapter }.
+async function openDemoAuto(L, M) {
+  const page = M.page;
+  const ready = await test('(a) the page loads and binds a backend', async () => {
+    const st = await openPage(L, M, '(a) --enable-unsafe-webgpu');
+    assert(['wgsl', 'cpu'].includes(st.backend), `body[data-backend] = ${st.backend}`);
+    assert(st.desc.length > 10, `empty backend line: "${st.desc}"`);
+    return `${st.backend}: ${st.desc}`;
+  });
+  if (!ready) return { ready, adapter: null };
+  const adapter = await adapterOf(page);
+  log(`      adapter offered: ${adapter ? JSON.stringify(adapter) : 'none'}`);
+  await test('(a) auto does not choose a software adapter: the wasm CPU path, and the backend line says why', async () => {
+    if (!adapter) {
+      if (ALLOW_NO_WEBGPU) throw new Skip('no adapter offered even with --enable-unsafe-webgpu');
+      throw new Error('no WebGPU adapter even with --enable-unsafe-webgpu (set NINA_E2E_ALLOW_NO_WEBGPU=1 on hosts without Vulkan/SwiftShader)');
+    }
+    const st = await page.evaluate(() => ({ backend: document.body.dataset.backend, choice: document.body.dataset.backendChoice,
+      desc: document.getElementById('backend-desc').textContent, fallback: document.getElementById('fallback').hidden ? null : document.getElementById('fallback').textContent,
+      auto: document.getElementById('backend-auto').checked }));
+    assert(st.choice === 'auto' && st.auto, `the page did not start on auto: choice ${st.choice}, radio ${st.auto}`);
+    if (!isSoftware(adapter)) {
+      assert(/auto timed/.test(st.desc + (st.fallback || '')), `hardware adapter: auto should say what it timed: "${st.desc}"`);
+      throw new Skip(`hardware adapter (${JSON.stringify(adapter)}): auto kept ${st.backend}: ${st.desc}`);
+    }
+    assert(st.backend === 'cpu', `auto bound ${st.backend} on a software adapter: ${st.desc}`);
+    assert(/not chosen automatically/.test(st.desc), `the backend line does not say why: "${st.desc}"`);
+    if (/swiftshader/i.test(JSON.stringify(adapter))) assert(/swiftshader/i.test(st.desc), `the backend line does not name SwiftShader: "${st.desc}"`);
+    assert(st.fallback === null, `the reason is shown twice (backend line and #fallback): ${st.fallback}`);
+    return st.desc;
+  });
+  return { ready, adapter };
+}
+
+// The default view (the README's example, K = 8) and the samples table keeping step with the drawing.
+async function defaultViewAndDrawing(page) {
+  await test('(a) the default view: the README\'s example (shape 13 from (0.5, -0.3)), K = 8, drawn to the end', async () => {
+    const r = await drawnRollout(page);
+    if (!MODEL) {
+      assert(r.caption.task === '13' && r.caption.start === '0.5,-0.3', `default rollout: task ${r.caption.task} from ${r.caption.start}`);
+    }
+    assert(r.caption.k === String(PAGE_K), `default K ${r.caption.k}`);
+    assert(/K = 8 samples/.test(r.latency) && /per sample\b/.test(r.latency) && /1 sample/.test(r.latency),
+      `latency line does not say per call and per sample with K: "${r.latency}"`);
+    return `${checkRows(r, PAGE_K)}; latency "${r.latency}"`;
+  });
+  await test('(a) the samples table follows the drawing (no final figure before the last step is drawn)', async () => {
+    const obs = await page.evaluate(() => new Promise((resolve) => {
+      const snaps = [];
+      const table = () => [...document.querySelectorAll('#samples tbody tr')].map((r) => r.innerText).join('\n');
+      let t0 = null;
+      const tick = (now) => {
+        if (t0 == null) t0 = now;
+        snaps.push({ t: now - t0, table: table(), done: document.body.dataset.rolloutDone === '1' });
+        if (snaps[snaps.length - 1].done || now - t0 > 60000) resolve(snaps);
+        else requestAnimationFrame(tick);
+      };
+      document.getElementById('resample').click();
+      requestAnimationFrame(tick);
+    }));
+    const last = obs[obs.length - 1];
+    assert(last.done, 'the rollout was not drawn to the end within 60 s');
+    const firstFinal = obs.findIndex((s) => s.table === last.table);
+    const lead = last.t - obs[firstFinal].t;
+    const distinct = new Set(obs.map((s) => s.table)).size;
+    assert(lead <= 250, `the table showed its final figures ${lead.toFixed(0)} ms before the drawing ended`);
+    assert(distinct >= 4, `the table changed only ${distinct} times while the paths were drawn`);
+    return `${obs.length} frames over ${(last.t / 1000).toFixed(2)} s, ${distinct} distinct tables, final table ${lead.toFixed(0)} ms before the end`;
+  });
+  await screenshot(page, 'desktop.png');
+}
+
+// The WebGPU switch binds the fused kernels and names the adapter, and parity on WebGPU; returns the rollout it drew.
+async function webgpuSwitch(page, P, adapter) {
+  let rWgsl = null;
+  if (adapter != null) {
+    await test('(a) the page\'s WebGPU switch binds the fused kernels and names the adapter', async () => {
+      const st = await switchBackend(page, 'webgpu');
+      assert(st.backend === 'wgsl', `after the switch: ${st.backend} (${st.desc} ${st.error})`);
+      assert(await page.isChecked('#backend-webgpu'), 'WebGPU radio not checked');
+      assert(await page.isHidden('#fallback'), 'a fallback reason is shown on the chosen WebGPU path');
+      const names = [adapter.description, adapter.device, adapter.architecture, adapter.vendor].filter(Boolean);
+      assert(!/not exposed/.test(st.desc), `backend line: "${st.desc}"`);
+      if (names.length) assert(names.some((n) => st.desc.includes(n)), `the backend line does not name the adapter (${names.join(' / ')}): "${st.desc}"`);
+      rWgsl = await drawnRollout(page);
+      assert(rWgsl.caption.backend === 'wgsl', `rollout ran on ${rWgsl.caption.backend}`);
+      return `${st.desc}; ${checkRows(rWgsl, PAGE_K)}`;
+    });
+    await screenshot(page, 'webgpu.png');
+    await test('(a) parity with the native CLI on WebGPU (clamp=false)', () => parityOn(page, P, 'webgpu', 'wgsl'));
+  } else {
+    for (const n of ['(a) the page\'s WebGPU switch binds the fused kernels and names the adapter', '(a) parity with the native CLI on WebGPU (clamp=false)']) {
+      record(ALLOW_NO_WEBGPU ? 'skip' : 'fail', n, 'no WebGPU adapter');
+    }
+  }
+  return rWgsl;
+}
+
+// The CPU switch binds the CPU path; its rollout and the package agree with WebGPU's; parity on CPU.
+async function cpuSwitch(page, P, rWgsl) {
+  let rCpu = null;
+  await test('(a) the page\'s CPU switch binds the CPU path', async () => {
+    const st = await switchBackend(page, 'cpu');
+    assert(st.backend === 'cpu', `after the switch: ${st.backend}`);
+    assert(await page.isChecked('#backend-cpu'), 'CPU radio not checked');
+    assert(await page.isHidden('#fallback'), 'a fallback reason is shown for an explicit CPU choice');
+    assert(/CPU path in wasm \(chosen\)/.test(st.desc), `backend line: "${st.desc}"`);
+    rCpu = await drawnRollout(page);
+    assert(rCpu.caption.backend === 'cpu', `rollout ran on ${rCpu.caption.backend}`);
+    return `${st.desc}; ${checkRows(rCpu, PAGE_K)}`;
+  });
+  if (rWgsl && rCpu) {
+    await test('(a) the page\'s WebGPU and CPU rollouts agree (same start and seed: first-chunk log p)', async () => {
+      for (const k of ['task', 'start', 'seed', 'k', 'temperature']) assert(rWgsl.caption[k] === rCpu.caption[k], `${k}: ${rWgsl.caption[k]} vs ${rCpu.caption[k]}`);
+      return compare(rWgsl.rows.map((r) => r.logpFirst), rCpu.rows.map((r) => r.logpFirst), 1e-3, 'first-chunk log p, wgsl vs cpu');
+    });
+    await test('(a) the package on WebGPU and on CPU agrees (sample(), same seed, 8 samples)', async () => {
+      const r = await withPackage(page, async (nina, a) => {
+        const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
+        const out = {};
+        for (const b of ['webgpu', 'cpu']) {
+          const p = await nina.NinaPolicy.load(bytes, b);
+          try {
+            const o = await p.sample(Float32Array.from([0.5, -0.3]), 13, 8, 1.0, 7);
+            out[b] = { actions: Array.from(o.actions), logProb: Array.from(o.logProb), path: p.backendInfo().path };
+          } finally { p.free(); }
+        }
+        return out;
+      }, { model: MODEL || SHIPPED[0] });
+      assert(r.webgpu.path === 'wgsl' && r.cpu.path === 'cpu', `paths ${r.webgpu.path} / ${r.cpu.path}`);
+      return `actions ${compare(r.webgpu.actions, r.cpu.actions, 1e-4, 'actions')}; logProb ${compare(r.webgpu.logProb, r.cpu.logProb, 1e-3, 'logProb')}`;
+    });
+  }
+  await test('(a) parity with the native CLI on CPU (clamp=false)', () => parityOn(page, P, 'cpu', 'cpu'));
+}
+
+// The binding's rules: seed range, one call at a time on WebGPU, presets, withBackend.
+async function bindingRules(page, adapter) {
+  await test('(a) the binding\'s rules: seeds, one call at a time, presets, withBackend', async () => {
+    const r = await withPackage(page, async (nina, a) => {
+      const out = {};
+      const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
+      const cpu = await nina.NinaPolicy.load(bytes, 'cpu');
+      const obs = Float32Array.from([0.5, -0.3]);
+      const msg = async (f) => { try { await f(); return null; } catch (e) { return String(e.message || e); } };
+      out.maxSeed = await msg(() => cpu.sample(obs, 13, 1, 1, 2 ** 53 - 1));
+      out.badSeeds = [];
+      for (const s of [-1, 0.5, 2 ** 53, NaN]) out.badSeeds.push([String(s), await msg(() => cpu.sample(obs, 13, 1, 1, s))]);
+      out.badBackend = await msg(() => nina.NinaPolicy.load(bytes, 'burn-wgpu'));
+      const again = await cpu.withBackend(a.gpu ? 'webgpu' : 'cpu');
+      const x = await cpu.sample(obs, 13, 2, 1, 3), y = await again.sample(obs, 13, 2, 1, 3);
+      out.withBackend = { path: again.backendInfo().path, diff: Math.max(...Array.from(x.actions, (v, i) => Math.abs(v - y.actions[i]))) };
+      if (a.gpu) {
+        const [p1, p2] = await Promise.allSettled([again.sample(obs, 13, 4, 1, 1), again.sample(obs, 13, 4, 1, 2)]);
+        out.concurrent = [p1.status, p2.status, p2.reason ? String(p2.reason.message) : null];
+      }
+      again.free(); cpu.free();
+      const pre = await nina.NinaPolicy.preset('nina-mlp', 0, 'cpu');
+      const cfg = pre.config();
+      const h = new Float32Array(cfg.vlm_dim).fill(0.1);
+      const s = await pre.sample(h, 0, 2, 1, 0);
+      out.preset = { n_layers: cfg.n_layers, vlm_dim: cfg.vlm_dim, T: cfg.act_window_size, D: cfg.action_dim, values: s.actions.length,
+        info: pre.modelInfo(), encoder: pre.encoder() };
+      pre.free();
+      out.badPreset = await msg(() => nina.NinaPolicy.preset('nina-huge', 0, 'cpu'));
+      return out;
+    }, { model: MODEL || SHIPPED[0], gpu: adapter != null });
+    assert(r.maxSeed === null, `seed 2^53 - 1 refused: ${r.maxSeed}`);
+    for (const [s, m] of r.badSeeds) assert(m && /seed/.test(m), `seed ${s}: ${m === null ? 'accepted' : m}`);
+    assert(r.badBackend && /not in the browser build/.test(r.badBackend), `backend burn-wgpu: ${r.badBackend}`);
+    assert(r.withBackend.diff <= 1e-4, `withBackend(${r.withBackend.path}) differs by ${r.withBackend.diff}`);
+    if (r.concurrent) {
+      assert(r.concurrent[0] === 'fulfilled' && r.concurrent[1] === 'rejected' && /busy/.test(r.concurrent[2]),
+        `two calls at once on one WebGPU policy: ${JSON.stringify(r.concurrent)}`);
+    }
+    const p = r.preset;
+    assert(p.n_layers === 28 && p.vlm_dim === 1024 && p.T === 10 && p.D === 7 && p.values === 2 * 70 && p.encoder === null,
+      `preset nina-mlp: ${JSON.stringify(p)}`);
+    assert(p.info.params > 2e6 && /seeded random weights \(seed 0\)/.test(p.info.source), `preset info ${JSON.stringify(p.info)}`);
+    assert(r.badPreset && /unknown preset/.test(r.badPreset), `preset nina-huge: ${r.badPreset}`);
+    return `bad seeds refused (${r.badSeeds.map((b) => b[0]).join(', ')}); ${r.concurrent ? 'a second call in flight refused as busy; ' : ''}` +
+      `withBackend(${r.withBackend.path}) max diff ${r.withBackend.diff.toExponential(1)}; preset nina-mlp ${p.info.params} parameters`;
+  });
+}
+
+// The model card link points at the card beside the model, and it is served.
+async function cardLink(page) {
+  await test('(a) the model card link is the card beside the model', async () => {
+    const href = await page.getAttribute('#card-link', 'href');
+    const want = (MODEL || SHIPPED[0]).replace(/\.safetensors$/, '.md');
+    assert(href === want, `card link ${href}, expected ${want}`);
+    if (!fs.existsSync(path.join(REPO, want))) throw new Skip(`${want} is not in the repository yet; the link is ${href}`);
+    const status = await page.evaluate(async (u) => (await fetch(u, { method: 'HEAD' })).status, href);
+    assert(status === 200, `GET ${href}: HTTP ${status}`);
+    return `${href}: HTTP 200`;
+  });
+}
+
+// At 390 x 844 (a phone) nothing reaches past the right edge.
+async function phoneLayout(page) {
+  await test('(a) at 390 x 844 (a phone) the page fits: no horizontal scroll', async () => {
+    await page.setViewportSize({ width: 390, height: 844 });
+    await page.reload({ waitUntil: 'load' });
+    await waitReady(page);
+    await drawnRollout(page);
+    const m = await page.evaluate(() => {
+      const right = (sel) => Math.round(document.querySelector(sel).getBoundingClientRect().right);
+      return { scroll: document.documentElement.scrollWidth, canvas: right('#canvas'), controls: right('#controls'),
+        table: right('.table-wrap'), legend: right('.legend'), presets: right('#presets') };
+    });
+    await screenshot(page, 'phone.png');
+    assert(m.scroll <= 390, `document.documentElement.scrollWidth = ${m.scroll} > 390`);
+    for (const [k, v] of Object.entries(m)) assert(v <= 390, `${k} reaches x = ${v} > 390`);
+    await page.setViewportSize({ width: 1280, height: 900 });
+    return `scrollWidth ${m.scroll}; right edges ${JSON.stringify(m)}`;
+  });
+}
+
+// A bad ?model=: the shipped models are listed, no control is left that looks alive, and no other errors.
+async function badModel(L) {
+  const B = await watchedPage(L, 'bad-model');
+  await test('(a) a bad ?model= lists the shipped models and leaves no live-looking controls', async () => {
+    const out = [];
+    for (const [bad, why] of [['models/nope.safetensors', /404/], ['models/mt10-mlp.safetensors', /not a LASA policy/]]) {
+      await B.page.goto(BASE + `index.html?model=${encodeURIComponent(bad)}`, { waitUntil: 'load' });
+      await B.page.waitForFunction(() => ['ready', 'failed'].includes(document.body.dataset.state), null, { timeout: STEP_MS });
+      const st = await B.page.evaluate(() => ({
+        state: document.body.dataset.state, text: document.getElementById('model-error').innerText,
+        message: document.getElementById('model-error-text').textContent,
+        links: [...document.querySelectorAll('#model-choices a')].map((a) => a.getAttribute('href')),
+        visible: ['#shape', '#canvas', '#backend-cpu', '#resample', '#samples'].filter((s) => {
+          const e = document.querySelector(s); return e && e.getClientRects().length > 0;
+        }),
+      }));
+      assert(st.state === 'failed', `${bad}: state ${st.state}`);
+      assert(why.test(st.text), `${bad}: the message does not say why (${why}): "${st.text}"`);
+      for (const m of SHIPPED) assert(st.links.some((l) => l.includes(`model=${encodeURIComponent(m)}`)), `${bad}: no link to ${m}: ${st.links}`);
+      assert(st.visible.length === 0, `${bad}: controls still shown: ${st.visible.join(', ')}`);
+      out.push(`${bad}: "${st.message}"`);
+    }
+    return out.join('; ');
+  });
+  await test('(a) no page errors on the bad-model pages (the 404 is the only console error)', () => noErrors(B, [/404|Failed to load resource/]));
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -541,9 +589,17 @@ const BENCH_MODELS = ['nina-mlp', 'nina-transformer', 'lasa-mlp', 'lasa-transfor
 
 async function benchTest(L, adapter) {
   const W = await watchedPage(L, 'bench');
-  let file = null;
   const jsonPath = path.join(ART, 'bench-page.json');
-  const ok = await test('(a) bench.html?autorun=1 finishes with every record present and checked', async () => {
+  const file = await benchAutorun(W, adapter, jsonPath);
+  await benchSoftwareFlag(W, adapter, file);
+  await benchMerge(adapter, file, jsonPath);
+  await test('(a) no page errors or console errors on bench.html', () => noErrors(W));
+}
+
+// bench.html?autorun=1 finishes, and its JSON has every record with sane fields; returns that JSON (null if none).
+async function benchAutorun(W, adapter, jsonPath) {
+  let file = null;
+  await test('(a) bench.html?autorun=1 finishes with every record present and checked', async () => {
     const t0 = performance.now();
     const q = `autorun=1&seconds=${BENCH_SECONDS}` + (isSoftware(adapter) ? `&max_call_s=${BENCH_MAX_CALL_S}` : '');
     await W.page.goto(BASE + `bench.html?${q}`, { waitUntil: 'load' });
@@ -601,6 +657,11 @@ async function benchTest(L, adapter) {
       [line('nina-mlp', 'cpu', 1), line('nina-mlp', 'wgsl', 1), line('bare-round-trip', 'probe', 1)].filter(Boolean).join(', ') +
       `${gpuRows.length ? '' : ' (no GPU rows)'}`;
   });
+  return file;
+}
+
+// bench.html and its JSON call a software adapter one, in words (a hardware one: not flagged).
+async function benchSoftwareFlag(W, adapter, file) {
   await test('(a) bench.html flags the software adapter in words', async () => {
     if (!adapter) throw new Skip('no adapter');
     if (!file) throw new Error('no bench JSON');
@@ -616,6 +677,10 @@ async function benchTest(L, adapter) {
     assert(warning, 'no warning on the page');
     return warning;
   });
+}
+
+// `nina bench --merge` of the page's JSON and a native run gives one table with both.
+async function benchMerge(adapter, file, jsonPath) {
   await test('(a) nina bench --merge of the page\'s JSON and a native file: one table with both', async () => {
     if (!file) throw new Error('no bench JSON');
     if (!fs.existsSync(NINA_BIN)) {
@@ -639,7 +704,6 @@ async function benchTest(L, adapter) {
     assert(wasm.length >= 1 && nat.length === 1, `merged table lacks the wasm32 or the native row:\n${table}`);
     return `${rows.length - 2} rows: ${web.length} webgpu, ${wasm.length} wasm32, ${nat.length} native; ${path.join(ART, 'bench-merged.md')}`;
   });
-  await test('(a) no page errors or console errors on bench.html', () => noErrors(W));
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -650,91 +714,114 @@ async function launchCpuFallback(P) {
   log(`\n== launch (b): ${L.args.join(' ')}`);
   const M = await watchedPage(L, 'demo');
   const page = M.page;
-  let st = null;
   try {
-    const ok = await test('(b) without --enable-unsafe-webgpu the page falls back to the CPU path', async () => {
-      st = await openPage(L, M, '(b) no WebGPU flag');
-      assert(st.backend === 'cpu', `bound ${st.backend}`);
-      assert(/adapter|navigator\.gpu/i.test(st.desc), `the backend line should say why (no adapter): "${st.desc}"`);
-      return st.desc;
-    });
+    const ok = await openFallback(L, M);
     if (!ok) return;
-    await test('(b) the page says why and disables the WebGPU option', async () => {
-      const fb = await page.textContent('#backend-desc');
-      assert(await page.isVisible('#backend-desc') && /WebGPU not used: .*(adapter|navigator\.gpu)/i.test(fb), `the backend line does not say why: "${fb}"`);
-      assert(await page.isDisabled('#backend-webgpu'), 'WebGPU option is not disabled');
-      const note = await page.textContent('#webgpu-note');
-      assert(/adapter|navigator\.gpu/i.test(note), `#webgpu-note does not give the reason: "${note}"`);
-      return `"${fb.trim()}"; note "${note.trim()}"`;
-    });
-    await test('(b) the default rollout on the CPU fallback', async () => {
-      const r = await drawnRollout(page);
-      assert(r.caption.backend === 'cpu', `ran on ${r.caption.backend}`);
-      assert(/ms/.test(r.latency), `latency not shown: "${r.latency}"`);
-      return checkRows(r, PAGE_K);
-    });
-    await test('(b) the page\'s controls drive a rollout (shape, K, click on the canvas)', async () => {
-      const shapes = await page.locator('#shape option').count();
-      assert(shapes === 30, `shape selector has ${shapes} entries, expected 30`);
-      const marked = await page.locator('#shape option', { hasText: 'multimodal' }).count();
-      assert(marked === 4, `${marked} shapes marked multimodal, expected 4`);
-      await page.selectOption('#shape', '2');
-      await page.selectOption('#k', '4');
-      const box = await page.locator('#canvas').boundingBox();
-      // The square [-1,1]^2 sits inside a 4 % margin; click at state (-0.5, 0.5).
-      const m = 0.04 * box.width, w = box.width - 2 * m;
-      await page.mouse.click(box.x + m + 0.25 * w, box.y + m + 0.25 * w);
-      await page.waitForFunction(() => {
-        const c = document.getElementById('rollout-caption').dataset;
-        const [x, y] = (c.start || '').split(',').map(Number);
-        return c.k === '4' && c.task === '2' && Math.abs(x + 0.5) < 0.02 && Math.abs(y - 0.5) < 0.02 && document.body.dataset.rolloutDone === '1';
-      }, null, { timeout: STEP_MS });
-      const r = await readRollout(page);
-      await screenshot(page, 'cpu-fallback.png');
-      return `${r.caption.text}; ${checkRows(r, 4)}`;
-    });
-    await test('(b) each preset sets its shape and start, and its 8 samples split between modes', async () => {
-      const buttons = await page.$$eval('#presets button', (bs) => bs.map((b) => ({ label: b.textContent, task: b.dataset.task, start: b.dataset.start })));
-      assert(buttons.length === 4, `${buttons.length} presets`);
-      const tasks = new Set(buttons.map((b) => b.task));
-      assert(['12', '13', '14', '15'].every((t) => tasks.has(t)), `presets cover shapes ${[...tasks]}, not the 4 multimodal ones`);
-      const out = [];
-      for (const [i, b] of buttons.entries()) {
-        await page.click(`#presets button >> nth=${i}`);
-        await page.waitForFunction((bt) => {
-          const c = document.getElementById('rollout-caption').dataset;
-          return c.task === bt.task && c.start === bt.start && document.body.dataset.rolloutDone === '1';
-        }, b, { timeout: STEP_MS });
-        const r = await readRollout(page);
-        checkRows(r, PAGE_K);
-        // The split of the same rollout (rollout.js, the package, the preset's seed) measured here.
-        const sp = await withPackage(page, async (nina, a) => {
-          const R = await import('./rollout.js');
-          const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
-          const p = await nina.NinaPolicy.load(bytes, 'cpu');
-          try {
-            const cfg = p.config(), card = p.modelCard();
-            const demos = await (await fetch('lasa_demos.json')).json();
-            const a2s = card && card.data && Number(card.data.action_to_state) > 0 ? Number(card.data.action_to_state) : demos.action_to_state;
-            const ro = R.newRollout({ start: a.start, task: a.task, k: 8, temperature: 1, seed: a.seed, a2s });
-            await R.runRollout(ro, (o, t, n, temp, s) => p.sample(o, t, n, temp, s), { T: cfg.act_window_size, D: cfg.action_dim });
-            const s = R.splitScore(ro.samples);
-            return { score: s.score, groups: s.groups.map((g) => g.length), logpFirst: ro.samples.map((x) => x.logps[0]) };
-          } finally { p.free(); }
-        }, { model: MODEL || SHIPPED[0], task: Number(b.task), start: b.start.split(',').map(Number), seed: Number(r.caption.seed) });
-        compare(r.rows.map((x) => x.logpFirst), sp.logpFirst, 1e-5, `${b.label}: the page's rollout and rollout.js`);
-        if (!MODEL) assert(sp.score >= SPLIT_MIN, `${b.label}: split ${sp.score.toFixed(3)} < ${SPLIT_MIN} (groups ${sp.groups.join('+')})`);
-        out.push(`${b.label} (${b.start}): split ${sp.score.toFixed(2)} (${sp.groups.join('+')})`);
-      }
-      return out.join('; ');
-    });
+    await fallbackReason(page);
+    await fallbackDefaultRollout(page);
+    await fallbackControls(page);
+    await fallbackPresets(page);
     await test('(b) parity with the native CLI on the CPU fallback (clamp=false)', () => parityOn(page, P, 'cpu', 'cpu'));
     await test('(b) no page errors or console errors', () => noErrors(M));
     await test('(b) no requests outside the local server', () => noOffsite(L));
   } finally {
-    for (const W of L.watched) if (W.errors.length) log(`      ${W.name} errors:\n        ${W.errors.join('\n        ')}`);
-    await close(L);
+    await closeReporting(L);
   }
+}
+
+// Without the WebGPU flag the page loads on the CPU path and the backend line says why; returns whether it loaded.
+async function openFallback(L, M) {
+  return test('(b) without --enable-unsafe-webgpu the page falls back to the CPU path', async () => {
+    const st = await openPage(L, M, '(b) no WebGPU flag');
+    assert(st.backend === 'cpu', `bound ${st.backend}`);
+    assert(/adapter|navigator\.gpu/i.test(st.desc), `the backend line should say why (no adapter): "${st.desc}"`);
+    return st.desc;
+  });
+}
+
+// The page says why it fell back and disables the WebGPU option.
+async function fallbackReason(page) {
+  await test('(b) the page says why and disables the WebGPU option', async () => {
+    const fb = await page.textContent('#backend-desc');
+    assert(await page.isVisible('#backend-desc') && /WebGPU not used: .*(adapter|navigator\.gpu)/i.test(fb), `the backend line does not say why: "${fb}"`);
+    assert(await page.isDisabled('#backend-webgpu'), 'WebGPU option is not disabled');
+    const note = await page.textContent('#webgpu-note');
+    assert(/adapter|navigator\.gpu/i.test(note), `#webgpu-note does not give the reason: "${note}"`);
+    return `"${fb.trim()}"; note "${note.trim()}"`;
+  });
+}
+
+// The default rollout runs on the CPU fallback and fills the table.
+async function fallbackDefaultRollout(page) {
+  await test('(b) the default rollout on the CPU fallback', async () => {
+    const r = await drawnRollout(page);
+    assert(r.caption.backend === 'cpu', `ran on ${r.caption.backend}`);
+    assert(/ms/.test(r.latency), `latency not shown: "${r.latency}"`);
+    return checkRows(r, PAGE_K);
+  });
+}
+
+// The shape selector, K and a click on the canvas drive a new rollout.
+async function fallbackControls(page) {
+  await test('(b) the page\'s controls drive a rollout (shape, K, click on the canvas)', async () => {
+    const shapes = await page.locator('#shape option').count();
+    assert(shapes === 30, `shape selector has ${shapes} entries, expected 30`);
+    const marked = await page.locator('#shape option', { hasText: 'multimodal' }).count();
+    assert(marked === 4, `${marked} shapes marked multimodal, expected 4`);
+    await page.selectOption('#shape', '2');
+    await page.selectOption('#k', '4');
+    const box = await page.locator('#canvas').boundingBox();
+    // The square [-1,1]^2 sits inside a 4 % margin; click at state (-0.5, 0.5).
+    const m = 0.04 * box.width, w = box.width - 2 * m;
+    await page.mouse.click(box.x + m + 0.25 * w, box.y + m + 0.25 * w);
+    await page.waitForFunction(() => {
+      const c = document.getElementById('rollout-caption').dataset;
+      const [x, y] = (c.start || '').split(',').map(Number);
+      return c.k === '4' && c.task === '2' && Math.abs(x + 0.5) < 0.02 && Math.abs(y - 0.5) < 0.02 && document.body.dataset.rolloutDone === '1';
+    }, null, { timeout: STEP_MS });
+    const r = await readRollout(page);
+    await screenshot(page, 'cpu-fallback.png');
+    return `${r.caption.text}; ${checkRows(r, 4)}`;
+  });
+}
+
+// Each preset sets its shape and start, the page's rollout matches rollout.js, and its samples split.
+async function fallbackPresets(page) {
+  await test('(b) each preset sets its shape and start, and its 8 samples split between modes', async () => {
+    const buttons = await page.$$eval('#presets button', (bs) => bs.map((b) => ({ label: b.textContent, task: b.dataset.task, start: b.dataset.start })));
+    assert(buttons.length === 4, `${buttons.length} presets`);
+    const tasks = new Set(buttons.map((b) => b.task));
+    assert(['12', '13', '14', '15'].every((t) => tasks.has(t)), `presets cover shapes ${[...tasks]}, not the 4 multimodal ones`);
+    const out = [];
+    for (const [i, b] of buttons.entries()) {
+      await page.click(`#presets button >> nth=${i}`);
+      await page.waitForFunction((bt) => {
+        const c = document.getElementById('rollout-caption').dataset;
+        return c.task === bt.task && c.start === bt.start && document.body.dataset.rolloutDone === '1';
+      }, b, { timeout: STEP_MS });
+      const r = await readRollout(page);
+      checkRows(r, PAGE_K);
+      // The split of the same rollout (rollout.js, the package, the preset's seed) measured here.
+      const sp = await withPackage(page, async (nina, a) => {
+        const R = await import('./rollout.js');
+        const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
+        const p = await nina.NinaPolicy.load(bytes, 'cpu');
+        try {
+          const cfg = p.config(), card = p.modelCard();
+          const demos = await (await fetch('lasa_demos.json')).json();
+          const a2s = card && card.data && Number(card.data.action_to_state) > 0 ? Number(card.data.action_to_state) : demos.action_to_state;
+          const ro = R.newRollout({ start: a.start, task: a.task, k: 8, temperature: 1, seed: a.seed, a2s });
+          await R.runRollout(ro, (o, t, n, temp, s) => p.sample(o, t, n, temp, s), { T: cfg.act_window_size, D: cfg.action_dim });
+          const s = R.splitScore(ro.samples);
+          return { score: s.score, groups: s.groups.map((g) => g.length), logpFirst: ro.samples.map((x) => x.logps[0]) };
+        } finally { p.free(); }
+      }, { model: MODEL || SHIPPED[0], task: Number(b.task), start: b.start.split(',').map(Number), seed: Number(r.caption.seed) });
+      compare(r.rows.map((x) => x.logpFirst), sp.logpFirst, 1e-5, `${b.label}: the page's rollout and rollout.js`);
+      if (!MODEL) assert(sp.score >= SPLIT_MIN, `${b.label}: split ${sp.score.toFixed(3)} < ${SPLIT_MIN} (groups ${sp.groups.join('+')})`);
+      out.push(`${b.label} (${b.start}): split ${sp.score.toFixed(2)} (${sp.groups.join('+')})`);
+    }
+    return out.join('; ');
+  });
 }
 
 async function main() {

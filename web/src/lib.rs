@@ -11,11 +11,11 @@ mod probe;
 use adapter::{browser_adapter, describe, webgpu, BrowserAdapter};
 use js::{js_err, now_ms, to_js};
 use js_sys::{Float32Array, Promise};
-use nina_runtime::policy::load::model_from_bytes;
+use nina_runtime::policy::auto::{self, AutoRule, Device};
 use nina_runtime::policy::BackendChoice;
 use nina_runtime::policy::{BackendInfo, ExecStats, PathKind};
-use nina_runtime::policy::{InputNames, Noise, Observation, Output, Request, Work};
-use nina_runtime::{FlowConfig, NinaError, NinaModel, Policy};
+use nina_runtime::policy::{InputNames, Loaded, Noise, Observation, Output, Request, Target, Work};
+use nina_runtime::{FlowConfig, NinaModel, Policy};
 use probe::{NinaProbe, MAX_PROBE_FLOATS};
 use serde::Serialize;
 use std::cell::{Cell, RefCell, RefMut};
@@ -67,10 +67,8 @@ pub struct NinaPolicy {
 struct Fixed {
     backend: BackendInfo,
     config: FlowConfig,
-    card: Option<serde_json::Value>,
-    encoder: Option<nina_runtime::model::encoder::EncoderConfig>,
-    params: usize,
-    source: Option<String>,
+    /// The runtime's one description of the policy (`Policy::describe`): the getters read it.
+    description: serde_json::Value,
     model: Option<Arc<NinaModel>>,
 }
 
@@ -79,10 +77,7 @@ impl Fixed {
         Fixed {
             backend: p.backend().clone(),
             config: p.config().clone(),
-            card: p.info().model_card.clone(),
-            encoder: p.encoder().map(|e| e.config.clone()),
-            params: p.info().params,
-            source: p.info().source.clone(),
+            description: p.describe(),
             model: p.model().cloned(),
         }
     }
@@ -112,7 +107,11 @@ fn choice_of(backend: &str) -> Result<BackendChoice, JsValue> {
 }
 
 /// Binds a model to the path `choice` names; `t0` is when the whole load began (for `loadMs`).
-async fn bind(model: NinaModel, choice: BackendChoice, t0: f64) -> Result<NinaPolicy, JsValue> {
+async fn bind(
+    model: Arc<NinaModel>,
+    choice: BackendChoice,
+    t0: f64,
+) -> Result<NinaPolicy, JsValue> {
     let browser = browser_adapter().await;
     let t1 = now_ms();
     let (policy, auto_note) = match choice {
@@ -122,8 +121,36 @@ async fn bind(model: NinaModel, choice: BackendChoice, t0: f64) -> Result<NinaPo
                 .map_err(|r| js_err(format!("WebGPU unavailable: {r}")))?;
             (p, None)
         }
-        BackendChoice::Auto => auto(model, &browser).await.map_err(js_err)?,
-        _ => (Policy::on_cpu(model, 1, None), None),
+        BackendChoice::Auto => {
+            // The runtime's one `auto` rule, in its browser option: the device is the page's, and a
+            // software or fallback adapter (which only the page's adapter info shows) is no device.
+            let device = match &browser {
+                Err(reason) => Device::Absent(reason.clone()),
+                Ok(a) => match a.software() {
+                    Some(sw) => Device::Absent(format!("{sw}: not chosen automatically, the CPU path in wasm is faster than a software rasteriser (choose webgpu to use it anyway)")),
+                    None => match webgpu().await {
+                        Ok(g) => Device::Gpu(g),
+                        Err(reason) => Device::Absent(reason),
+                    },
+                },
+            };
+            let rule = AutoRule::Faster { calls: 5, now_ms };
+            let c = auto::choose(model, device, Some(1), rule)
+                .await
+                .map_err(js_err)?;
+            (c.policy, c.note)
+        }
+        _ => (
+            Policy::on(
+                model,
+                Target::Cpu {
+                    threads: 1,
+                    fallback_reason: None,
+                },
+            )
+            .map_err(js_err)?,
+            None,
+        ),
     };
     let setup_ms = now_ms() - t1;
     Ok(NinaPolicy {
@@ -159,22 +186,6 @@ fn seed_of(seed: f64) -> Result<u64, JsValue> {
 }
 
 /// Median ms of `iters` calls of one sample request (8 samples, the page's default) on `p`.
-async fn time_calls(p: &mut Policy, iters: usize) -> Result<f64, NinaError> {
-    let (v, sd) = (p.config().vlm_dim, p.encoder().map(|e| e.config.state_dim));
-    let obs = vec![0.1f32; sd.unwrap_or(v)];
-    let mut t = Vec::with_capacity(iters);
-    for i in 0..iters + 1 {
-        let req = request(&obs, 0, 8, 1.0, Noise::Seed(i as u64), true);
-        let t0 = now_ms();
-        p.run_async(req).await?;
-        if i > 0 {
-            t.push(now_ms() - t0);
-        }
-    }
-    t.sort_by(f64::total_cmp);
-    Ok(t[t.len() / 2])
-}
-
 fn request<'a>(
     obs: &'a [f32],
     task: u32,
@@ -206,12 +217,20 @@ impl NinaPolicy {
     /// runtime's backend names). 'auto' never picks a software or fallback adapter, and where a
     /// hardware adapter is there it times a few warm calls of both paths and keeps the faster.
     /// Pipelines compile (and run once) here, not on the first sample.
-    pub fn load(bytes: Vec<u8>, backend: String) -> Promise {
+    /// `config`: a reference checkpoint's config.json text (as the CLI's `--config` and Python's
+    /// `config=`), for a state_dict without an embedded config.
+    pub fn load(bytes: Vec<u8>, backend: String, config: Option<String>) -> Promise {
         future_to_promise(async move {
             let t0 = now_ms();
             let choice = choice_of(&backend)?;
-            let model = model_from_bytes("<model bytes>", bytes).map_err(js_err)?;
-            bind(model, choice, t0).await.map(Into::into)
+            let config = match config {
+                Some(text) => Some(FlowConfig::from_json(&text).map_err(js_err)?),
+                None => None,
+            };
+            let model = Loaded::from_bytes("<model bytes>", bytes, config)
+                .and_then(|l| l.into_nina("the browser binding"))
+                .map_err(js_err)?;
+            bind(Arc::new(model), choice, t0).await.map(Into::into)
         })
     }
 
@@ -227,7 +246,7 @@ impl NinaPolicy {
             let model = NinaModel::preset(&name, seed)
                 .unwrap_or_else(|| Err(NinaModel::unknown_preset(&name)))
                 .map_err(js_err)?;
-            bind(model, choice, t0).await.map(Into::into)
+            bind(Arc::new(model), choice, t0).await.map(Into::into)
         })
     }
 
@@ -239,9 +258,7 @@ impl NinaPolicy {
         future_to_promise(async move {
             let t0 = now_ms();
             let choice = choice_of(&backend)?;
-            let model = model
-                .map(|m| m.as_ref().clone())
-                .ok_or_else(|| js_err("this policy holds no NinA model"))?;
+            let model = model.ok_or_else(|| js_err("this policy holds no NinA model"))?;
             bind(model, choice, t0).await.map(Into::into)
         })
     }
@@ -301,16 +318,23 @@ impl NinaPolicy {
     }
 
     pub fn config(&self) -> JsValue {
-        to_js(&self.fixed.config)
+        to_js(&self.fixed.description["config"])
     }
 
     #[wasm_bindgen(js_name = modelCard)]
     pub fn model_card(&self) -> JsValue {
-        to_js(&self.fixed.card)
+        to_js(&self.fixed.description["model_card"])
     }
 
     pub fn encoder(&self) -> JsValue {
-        to_js(&self.fixed.encoder)
+        to_js(&self.fixed.description["encoder"])
+    }
+
+    /// The runtime's description of the policy, as `nina info --json` and Python's `info` start
+    /// from it: kind, params, trainable_params, encoder_params, format, tensors, unused_tensors,
+    /// action_stats, model_card, source, config, encoder.
+    pub fn describe(&self) -> JsValue {
+        to_js(&self.fixed.description)
     }
 
     /// Milliseconds from the call of `load` / `preset` / `withBackend` to the bound policy (parse
@@ -332,7 +356,8 @@ impl NinaPolicy {
     /// random weights (seed 0)", or null for a file).
     #[wasm_bindgen(js_name = modelInfo)]
     pub fn model_info(&self) -> JsValue {
-        to_js(&serde_json::json!({ "params": self.fixed.params, "source": self.fixed.source }))
+        let d = &self.fixed.description;
+        to_js(&serde_json::json!({ "params": d["params"], "source": d["source"] }))
     }
 
     /// Device work of the last call: `{ dispatches, submissions }` (0 on the CPU path).
@@ -439,42 +464,9 @@ async fn run(p: &mut Policy, stats: &Cell<ExecStats>, req: Request<'_>) -> Resul
     out.map_err(js_err)
 }
 
-async fn on_gpu(model: NinaModel) -> Result<Policy, String> {
+async fn on_gpu(model: Arc<NinaModel>) -> Result<Policy, String> {
     let g = webgpu().await?;
-    Policy::on_gpu(model, g)
+    Policy::on_device(model, g)
         .await
         .map_err(|e| format!("a kernel failed to compile: {e}"))
-}
-
-/// `auto`: the CPU path unless a hardware WebGPU adapter is both there and faster on this model.
-async fn auto(
-    model: NinaModel,
-    browser: &Result<BrowserAdapter, String>,
-) -> Result<(Policy, Option<String>), NinaError> {
-    let adapter = match browser {
-        Err(reason) => return Ok((Policy::on_cpu(model, 1, Some(reason.clone())), None)),
-        Ok(a) => a,
-    };
-    if let Some(sw) = adapter.software() {
-        let why = format!("{sw}: not chosen automatically, the CPU path in wasm is faster than a software rasteriser (choose webgpu to use it anyway)");
-        return Ok((Policy::on_cpu(model, 1, Some(why)), None));
-    }
-    let mut gpu = match on_gpu(model.clone()).await {
-        Ok(p) => p,
-        Err(reason) => return Ok((Policy::on_cpu(model, 1, Some(reason)), None)),
-    };
-    let mut cpu = Policy::on_cpu(model, 1, None);
-    let g = time_calls(&mut gpu, 5).await?;
-    let c = time_calls(&mut cpu, 5).await?;
-    let timing =
-        format!("auto timed 5 warm 8-sample calls of each: WebGPU {g:.3} ms, CPU {c:.3} ms");
-    if g <= c {
-        Ok((gpu, Some(format!("{timing}; kept WebGPU"))))
-    } else {
-        let cpu = {
-            let m = cpu.model().expect("a NinA model").as_ref().clone();
-            Policy::on_cpu(m, 1, Some(format!("{timing}; the CPU path was faster")))
-        };
-        Ok((cpu, None))
-    }
 }

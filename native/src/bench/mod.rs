@@ -16,7 +16,7 @@ use nina_runtime::baseline::{FlowerConfig, FlowerRunner, FlowerWeights};
 use nina_runtime::exec::burn::{NdArray, Wgpu};
 use nina_runtime::policy::BackendChoice;
 use nina_runtime::policy::PathKind;
-use nina_runtime::policy::{Limits, Noise, Policy, Request};
+use nina_runtime::policy::{Limits, Loaded, Noise, Policy, Request, Target};
 use nina_runtime::NinaModel;
 use rand::SeedableRng;
 pub use records::{machine, now, versions, BenchFile, Record};
@@ -142,7 +142,8 @@ const REFERENCE: PathKind = if cfg!(feature = "burn") {
 impl Subject {
     fn build(name: &str, file: Option<&PathBuf>, seed: u64) -> Result<(String, Subject)> {
         if let Some(f) = file {
-            let m = nina_runtime::NinaModel::open(f, None)
+            let m = Loaded::open(&f.to_string_lossy(), None, seed)
+                .and_then(|l| l.into_nina("nina bench --file"))
                 .with_context(|| format!("loading {}", f.display()))?;
             let stem = f
                 .file_stem()
@@ -199,7 +200,11 @@ impl Subject {
     ) -> Result<Box<dyn Runner>> {
         match self {
             Subject::Nina(m) => {
-                let policy = Policy::open(m.clone(), BackendChoice::Path(kind), filter)?;
+                let target = Target::Backend {
+                    backend: BackendChoice::Path(kind),
+                    adapter: filter.map(str::to_string),
+                };
+                let policy = Policy::on(m.clone(), target)?;
                 Ok(Box::new(NinaRun {
                     policy,
                     h: obs,

@@ -48,63 +48,30 @@ impl fmt::Display for BackendChoice {
     }
 }
 
-/// Builds the executor for `choice` on the adapter matching `adapter` (a name substring or `#N`).
-/// Explicit GPU choices fail with the adapter error; `auto` falls back to the CPU path and records why.
+/// Builds the executor for an explicit path on the adapter matching `adapter` (a name substring or
+/// `#N`); a GPU path fails with the adapter error. `auto` is the policy layer's rule
+/// (`policy::auto`), which comes here only for the paths it settles on.
 pub fn build(
     model: &NinaModel,
-    choice: BackendChoice,
+    path: PathKind,
     adapter: Option<&str>,
 ) -> Result<Box<dyn Executor>> {
     #[cfg(not(all(feature = "wgpu", not(target_arch = "wasm32"))))]
     let _ = adapter;
-    match choice {
-        BackendChoice::Path(PathKind::Cpu) => Ok(Box::new(CpuExec::new(model))),
+    match path {
+        PathKind::Cpu => Ok(Box::new(CpuExec::new(model))),
         #[cfg(feature = "burn")]
-        BackendChoice::Path(PathKind::BurnNdarray) => {
-            Ok(Box::new(super::burn::BurnExec::ndarray(model)))
-        }
+        PathKind::BurnNdarray => Ok(Box::new(super::burn::BurnExec::ndarray(model))),
         #[cfg(all(feature = "wgpu", not(target_arch = "wasm32")))]
-        BackendChoice::Path(PathKind::Wgsl) => Ok(Box::new(super::wgsl::WgslExec::new_blocking(
+        PathKind::Wgsl => Ok(Box::new(super::wgsl::WgslExec::new_blocking(
             model, adapter,
         )?)),
         #[cfg(all(feature = "burn", feature = "wgpu", not(target_arch = "wasm32")))]
-        BackendChoice::Path(PathKind::BurnWgpu) => {
-            Ok(Box::new(super::burn::BurnExec::wgpu(model, adapter)?))
-        }
-        #[cfg(all(feature = "wgpu", not(target_arch = "wasm32")))]
-        BackendChoice::Auto => {
-            // A hardware adapter through the fused kernels; otherwise the CPU path, saying why.
-            let gpu = match super::wgsl::gpu::shared(adapter, false) {
-                Ok(g) => g,
-                Err(e) => {
-                    return Ok(Box::new(
-                        CpuExec::new(model).with_fallback_reason(reason(&e)),
-                    ))
-                }
-            };
-            match pollster::block_on(super::wgsl::WgslExec::new(model, gpu)) {
-                Ok(e) => Ok(Box::new(e)),
-                Err(e) => Ok(Box::new(
-                    CpuExec::new(model).with_fallback_reason(reason(&e)),
-                )),
-            }
-        }
-        #[cfg(not(all(feature = "wgpu", not(target_arch = "wasm32"))))]
-        BackendChoice::Auto => Ok(Box::new(CpuExec::new(model).with_fallback_reason(
-            "this build has no blocking GPU path (feature `wgpu` off, or wasm: use the async API)",
-        ))),
+        PathKind::BurnWgpu => Ok(Box::new(super::burn::BurnExec::wgpu(model, adapter)?)),
         #[allow(unreachable_patterns)]
-        BackendChoice::Path(p) => Err(NinaError::backend(
+        p => Err(NinaError::backend(
             p.as_str(),
             "not compiled into this build",
         )),
-    }
-}
-
-#[cfg(all(feature = "wgpu", not(target_arch = "wasm32")))]
-fn reason(e: &NinaError) -> String {
-    match e {
-        NinaError::Backend { reason, .. } => reason.clone(),
-        other => other.to_string(),
     }
 }

@@ -24,7 +24,11 @@ impl NinaModel {
     }
 
     /// `open` for a file already opened from `path` (the policy loader reads its kind first).
-    pub fn from_path_file(path: &Path, f: &TensorFile, config: Option<&Path>) -> Result<NinaModel> {
+    pub(crate) fn from_path_file(
+        path: &Path,
+        f: &TensorFile,
+        config: Option<&Path>,
+    ) -> Result<NinaModel> {
         let explicit = match config {
             Some(p) => Some(read_config(p)?),
             None => None,

@@ -11,6 +11,7 @@
 //! Shapes: `h` is [B, vlm_dim]; actions, latents and noise are [B, n, T, D] flattened row-major (B
 //! observations, n samples per observation), with T and D from the model's config.
 
+pub mod auto;
 pub mod info;
 pub mod limits;
 pub mod load;
@@ -24,7 +25,7 @@ pub use crate::exec::select::BackendChoice;
 pub use crate::exec::{AdapterInfo, BackendInfo, ExecStats, PathKind};
 pub use info::PolicyInfo;
 pub use limits::Limits;
-pub use load::LoadOptions;
+pub use load::{Loaded, Target};
 /// The noise rule's generator, for the training crate's evaluation and for tests that reproduce a
 /// request's noise; front ends draw noise through `Rules::prepare`.
 pub use noise::{gaussian_noise, seeded_noise};
@@ -133,6 +134,13 @@ impl Policy {
 
     pub fn info(&self) -> &PolicyInfo {
         &self.info
+    }
+
+    /// The one description of the policy (`PolicyInfo::describe`: its info, config and encoder)
+    /// that every front end starts from.
+    pub fn describe(&self) -> serde_json::Value {
+        self.info
+            .describe(self.config(), self.encoder().map(|e| &e.config))
     }
 
     /// The path and adapter that produce this policy's results.
