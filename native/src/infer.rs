@@ -78,7 +78,7 @@ pub fn run(a: Args) -> Result<()> {
         out.push(("sample".into(), OutTensor::f32(&chunk, &inv.values)));
     }
     if let Some(x) = &actions {
-        let req = Request::latent(&h[..], b, x.as_slice(), 1).with_names(NAMES);
+        let req = Request::latent(&h[..], b, x.as_slice()).with_names(NAMES);
         let fwd = policy.run(req).context("forward (density) pass")?;
         info = fwd.backend;
         out.push(("latent".into(), OutTensor::f32(&chunk, &fwd.values)));

@@ -58,7 +58,7 @@ pub fn run(a: Args) -> Result<()> {
             tasks: vec![a.task].into(),
         },
         n_obs: 1,
-        n_samples: a.n,
+        n_samples: Some(a.n),
         work: Work::Sample {
             noise: Noise::Seed(a.seed),
             temperature: a.temperature,

@@ -358,7 +358,7 @@ fn errors_name_the_input_the_user_gave() {
             tasks: vec![2].into(),
         },
         n_obs: 1,
-        n_samples: 1,
+        n_samples: Some(1),
         work: Work::Sample {
             noise: Noise::Seed(0),
             temperature: 1.0,
@@ -419,7 +419,7 @@ fn errors_name_the_input_the_user_gave() {
     let e = sample_err(
         &mut p,
         Request {
-            n_samples: 4_611_686_018_427_387_904,
+            n_samples: Some(4_611_686_018_427_387_904),
             ..req
         },
     );
@@ -434,7 +434,7 @@ fn baselines_refuse_likelihoods_before_work() {
     let f = p.config().flat_dim();
     let e = sample_err(
         &mut p,
-        Request::log_prob(vec![0.0f32; v], 1, vec![0.0f32; f], 1).with_names(InputNames::SERVER),
+        Request::log_prob(vec![0.0f32; v], 1, vec![0.0f32; f]).with_names(InputNames::SERVER),
     );
     assert!(
         e.contains("no exact log-likelihood") && e.contains("`mse`"),
@@ -450,4 +450,43 @@ fn baselines_refuse_likelihoods_before_work() {
         .unwrap();
     assert_eq!(out.values.len(), 2 * f);
     assert!(out.log_prob.is_none());
+}
+
+/// A request on given noise or chunks counts its own samples: the same output as the count given
+/// outright, and a length that is not a whole number of chunks refused naming the array.
+#[test]
+fn given_noise_and_chunks_count_their_own_samples() {
+    let mut p = cpu("lasa-mlp.safetensors");
+    let (v, f) = (p.config().vlm_dim, p.config().flat_dim());
+    let h = vec![0.1f32; 2 * v];
+    let z: Vec<f32> = (0..2 * 3 * f)
+        .map(|i| ((i % 17) as f32 - 8.0) / 8.0)
+        .collect();
+    let counted = p.run(Request::given_noise(&h[..], 2, &z[..])).unwrap();
+    let given = Request::sample(&h[..], 2, 3).with_noise(Noise::Given(z[..].into()));
+    let stated = p.run(given).unwrap();
+    assert_eq!((counted.n_obs, counted.n_samples), (2, 3));
+    assert_eq!(counted.values, stated.values);
+    assert_eq!(counted.log_prob, stated.log_prob);
+    let lp = p
+        .run(Request::log_prob(&h[..], 2, &counted.values[..]))
+        .unwrap();
+    assert_eq!(lp.n_samples, 3);
+    let e = msg(p.run(Request::given_noise(&h[..], 2, &z[1..])).unwrap_err());
+    assert!(
+        e.contains("input `z`") && e.contains("whole number of chunks"),
+        "{e}"
+    );
+    let e = msg(p.run(Request::log_prob(&h[..], 2, Vec::new())).unwrap_err());
+    assert!(
+        e.contains("input `actions`") && e.contains("got 0 values"),
+        "{e}"
+    );
+    let mut seeded = Request::sample(&h[..], 2, 3);
+    seeded.n_samples = None;
+    let e = msg(p.run(seeded).unwrap_err());
+    assert!(
+        e.contains("input `n`") && e.contains("give the number of samples"),
+        "{e}"
+    );
 }

@@ -9,7 +9,7 @@ use nina_runtime::exec::cpu::CpuExec;
 use nina_runtime::flow::convert::{tensor2, to_vec};
 use nina_runtime::flow::NinaHead;
 use nina_runtime::io::{self, TensorFile};
-use nina_runtime::policy::Noise;
+use nina_runtime::policy::{BackendChoice, Noise, PathKind};
 use nina_runtime::{Executor, FlowConfig, NinaError, NinaModel, Policy, Request};
 use std::sync::Arc;
 
@@ -182,7 +182,7 @@ fn paper_sizes_have_the_reference_parameter_counts_and_load() {
     let lp = s.log_prob.as_ref().expect("a NinA policy gives log p");
     assert!(s.values.iter().all(|v| v.is_finite()) && lp[0].is_finite());
     let x = p.run(given().with_clamp(false)).unwrap().values;
-    let back = p.run(Request::latent(&h[..], 1, &x[..], 1)).unwrap().values;
+    let back = p.run(Request::latent(&h[..], 1, &x[..])).unwrap().values;
     assert!(max_abs_diff(&back, &z) < 1e-3);
     std::fs::remove_file(&path).ok();
 }
@@ -279,32 +279,41 @@ fn bad_files_give_typed_errors_naming_the_problem() {
     );
 }
 
+/// An executor called around the front door with inputs `Rules::prepare` would refuse stops at once
+/// naming the door (it does not check them again as errors).
+#[test]
+#[should_panic(expected = "run requests through `Policy`")]
+fn an_executor_given_unprepared_inputs_panics_naming_the_front_door() {
+    let case = load_case("trans-small");
+    let mut exec = CpuExec::new(&case.model);
+    let _ = exec.inverse(&case.h[1..], case.batch, &case.z, 1);
+}
+
 #[test]
 fn bad_inputs_are_rejected_by_every_path() {
+    // Through the front door, on each path: the executors trust what `Rules::prepare` hands them.
     let case = load_case("trans-small");
     let mut h = case.h.clone();
     h[5] = f32::NAN;
-    let paths: Vec<Box<dyn Executor>> = vec![
-        Box::new(CpuExec::new(&case.model)),
-        Box::new(BurnExec::ndarray(&case.model)),
-    ];
-    for mut exec in paths {
-        let err = exec.inverse(&h, case.batch, &case.z, 1).unwrap_err();
+    let paths = [PathKind::Cpu, PathKind::BurnNdarray];
+    for path in paths {
+        let mut p = Policy::on(case.model.clone(), BackendChoice::Path(path)).unwrap();
+        assert_eq!(p.backend().path, path);
+        let req = Request::given_noise(&h[..], case.batch, &case.z[..]);
+        let err = p.run(req).unwrap_err();
         assert!(
             err.to_string().contains("input `h`") && err.to_string().contains("[0, 5]"),
-            "{err}"
+            "{path}: {err}"
         );
-        let err = exec
-            .forward(&case.h, case.batch, &case.actions[1..], 1)
-            .unwrap_err();
+        let req = Request::log_prob(&case.h[..], case.batch, &case.actions[1..]);
+        let err = p.run(req).unwrap_err();
         assert!(
             err.to_string().contains("input `actions`") && err.to_string().contains("got 279"),
-            "{err}"
+            "{path}: {err}"
         );
-        let err = exec
-            .inverse(&case.h, case.batch + 1, &case.z, 1)
-            .unwrap_err();
-        assert!(err.to_string().contains("input `h`"), "{err}");
+        let req = Request::given_noise(&case.h[..], case.batch + 1, &case.z[..]);
+        let err = p.run(req).unwrap_err();
+        assert!(err.to_string().contains("input `"), "{path}: {err}");
     }
     let mut p = Policy::new(
         Arc::new(case.model.clone()),

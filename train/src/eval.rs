@@ -177,7 +177,7 @@ pub fn nll_per_dim(model: &NinaModel, data: &Dataset, horizon: usize, split: Spl
             states: states.into(),
             tasks: tasks.into(),
         };
-        let req = Request::log_prob(Vec::new(), chunk.len(), x, 1).with_obs(obs);
+        let req = Request::log_prob(Vec::new(), chunk.len(), x).with_obs(obs);
         let lp = policy.run(req)?.log_prob.unwrap_or_default();
         total += lp.iter().map(|&v| v as f64).sum::<f64>();
     }

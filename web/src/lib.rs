@@ -185,11 +185,12 @@ fn seed_of(seed: f64) -> Result<u64, JsValue> {
     }
 }
 
-/// Median ms of `iters` calls of one sample request (8 samples, the page's default) on `p`.
+/// A sampling request for one observation (the raw state when it fits the encoder, else h) as the
+/// page's calls make it; `n: None` for as many chunks as given noise holds.
 fn request<'a>(
     obs: &'a [f32],
     task: u32,
-    n: usize,
+    n: Option<usize>,
     temperature: f32,
     noise: Noise<'a>,
     clamp: bool,
@@ -403,7 +404,14 @@ impl NinaPolicy {
             let t0 = now_ms();
             let seed = seed_of(seed)?;
             let mut p = lock(&inner)?;
-            let req = request(&obs, task, n as usize, temperature, Noise::Seed(seed), true);
+            let req = request(
+                &obs,
+                task,
+                Some(n as usize),
+                temperature,
+                Noise::Seed(seed),
+                true,
+            );
             let out = run(&mut p, &stats, req).await?;
             Ok(samples_result(out, now_ms() - t0))
         })
@@ -417,15 +425,14 @@ impl NinaPolicy {
         future_to_promise(async move {
             let t0 = now_ms();
             let mut p = lock(&inner)?;
-            let f = p.config().flat_dim();
-            if z.is_empty() || z.len() % f != 0 {
-                return Err(js_err(format!(
-                    "input `z`: expected a whole number of chunks of {f} values, got {}",
-                    z.len()
-                )));
-            }
-            let n = z.len() / f;
-            let req = request(&obs, task, n, 1.0, Noise::Given(z.as_slice().into()), clamp);
+            let req = request(
+                &obs,
+                task,
+                None,
+                1.0,
+                Noise::Given(z.as_slice().into()),
+                clamp,
+            );
             let out = run(&mut p, &stats, req).await?;
             Ok(samples_result(out, now_ms() - t0))
         })
@@ -438,18 +445,11 @@ impl NinaPolicy {
         let (inner, stats) = (self.inner.clone(), self.stats.clone());
         future_to_promise(async move {
             let mut p = lock(&inner)?;
-            let f = p.config().flat_dim();
-            if actions.is_empty() || actions.len() % f != 0 {
-                return Err(js_err(format!(
-                    "input `actions`: expected a whole number of chunks of {f} values, got {}",
-                    actions.len()
-                )));
-            }
             let req = Request {
                 work: Work::LogProb {
                     actions: actions.as_slice().into(),
                 },
-                ..request(&obs, task, actions.len() / f, 1.0, Noise::Stream, false)
+                ..request(&obs, task, None, 1.0, Noise::Stream, false)
             };
             let out = run(&mut p, &stats, req).await?;
             Ok(Float32Array::from(&out.log_prob.unwrap_or_default()[..]).into())

@@ -255,11 +255,11 @@ fn accept(
             let f = s.rules.flat_dim();
             let n = req.names;
             // The limits first (they name the field), then the predicted time, then the memory.
-            let rows = match s
-                .rules
-                .limits
-                .check(req.n_obs, req.n_samples, f, n.batch, n.samples)
-            {
+            let rows = match s.rules.sample_count(&req).and_then(|n_samples| {
+                s.rules
+                    .limits
+                    .check(req.n_obs, n_samples, f, n.batch, n.samples)
+            }) {
                 Ok(r) => r,
                 Err(e) => return fail(id, &e.to_string()),
             };

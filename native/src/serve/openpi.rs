@@ -306,7 +306,7 @@ pub fn parse(bytes: &[u8], keys: &Keys, encoder: bool) -> Parsed {
         Ok(Frame::Work(Request {
             obs,
             n_obs,
-            n_samples,
+            n_samples: Some(n_samples),
             work: Work::Sample {
                 noise,
                 temperature,
@@ -383,7 +383,7 @@ mod tests {
         };
         assert_eq!(
             (r.n_obs, r.n_samples, p.shape.batched, p.shape.samples),
-            (1, 4, false, true)
+            (1, Some(4), false, true)
         );
         match r.obs {
             Observation::State { states, tasks } => {

@@ -226,7 +226,7 @@ pub fn parse(bytes: &[u8], max_obs: usize, default: Floats) -> Parsed {
                 Ok(Frame::Work(Request {
                     obs: input(&m, batch)?,
                     n_obs: batch,
-                    n_samples: uint(&m, "num_samples", 1, usize::MAX)?,
+                    n_samples: Some(uint(&m, "num_samples", 1, usize::MAX)?),
                     work: Work::Sample {
                         noise,
                         temperature,
@@ -241,7 +241,7 @@ pub fn parse(bytes: &[u8], max_obs: usize, default: Floats) -> Parsed {
                 Ok(Frame::Work(Request {
                     obs: input(&m, batch)?,
                     n_obs: batch,
-                    n_samples: uint(&m, "num_samples", 1, usize::MAX)?,
+                    n_samples: Some(uint(&m, "num_samples", 1, usize::MAX)?),
                     work: Work::LogProb {
                         actions: floats(
                             field(&m, "actions").ok_or("missing field `actions`")?,

@@ -95,7 +95,7 @@ pub fn call(
             tasks: vec![task].into(),
         },
         n_obs: 1,
-        n_samples: n,
+        n_samples: Some(n),
         work: Work::Sample {
             noise: Noise::Seed(seed),
             temperature,

@@ -12,7 +12,7 @@ use super::{FlowerConfig, FlowerRunner, FlowerWeights};
 use crate::config::FlowConfig;
 use crate::error::{NinaError, Result};
 use crate::exec::select::BackendChoice;
-use crate::exec::{check_io, BackendInfo, Executor, ForwardOut, InverseOut, PathKind};
+use crate::exec::{assert_prepared, BackendInfo, Executor, ForwardOut, InverseOut, PathKind};
 use crate::io::names::meta;
 use crate::io::TensorFile;
 use crate::model::encoder::{EncoderConfig, ObsEncoder};
@@ -306,7 +306,7 @@ where
         z: &[f32],
         n_samples: usize,
     ) -> Result<InverseOut> {
-        check_io(&self.shape, h, n_obs, "z", z, n_samples)?;
+        assert_prepared(&self.shape, h, n_obs, "z", z, n_samples);
         let actions = self.runner.sample(h, n_obs, 1, z, n_samples)?;
         Ok(InverseOut {
             actions,
@@ -338,7 +338,7 @@ impl Executor for MseExec {
         z: &[f32],
         n_samples: usize,
     ) -> Result<InverseOut> {
-        check_io(&self.shape, h, n_obs, "z", z, n_samples)?;
+        assert_prepared(&self.shape, h, n_obs, "z", z, n_samples);
         let v = self.shape.vlm_dim;
         let mut actions = Vec::with_capacity(z.len());
         for o in 0..n_obs {

@@ -1,7 +1,7 @@
 //! The burn path: the NinA head's burn Modules run op by op on any burn backend (burn-ndarray on the
 //! CPU, burn-wgpu on a GPU adapter). It is the reference the fast paths are checked against.
 
-use super::{check_io, BackendInfo, Executor, ForwardOut, InverseOut, PathKind};
+use super::{assert_prepared, BackendInfo, Executor, ForwardOut, InverseOut, PathKind};
 use crate::config::FlowConfig;
 use crate::error::Result;
 use crate::flow::convert::{tensor2, to_vec};
@@ -100,7 +100,7 @@ where
         z: &[f32],
         n_samples: usize,
     ) -> Result<InverseOut> {
-        check_io(&self.cfg, h, n_obs, "z", z, n_samples)?;
+        assert_prepared(&self.cfg, h, n_obs, "z", z, n_samples);
         let (h, z) = self.inputs(h, n_obs, z, n_samples);
         let (x, lp) = self.head.inverse(z, h, Some(&self.cache));
         Ok(InverseOut {
@@ -116,7 +116,7 @@ where
         x: &[f32],
         n_samples: usize,
     ) -> Result<ForwardOut> {
-        check_io(&self.cfg, h, n_obs, "actions", x, n_samples)?;
+        assert_prepared(&self.cfg, h, n_obs, "actions", x, n_samples);
         let (h, x) = self.inputs(h, n_obs, x, n_samples);
         let (z, lp) = self.head.forward(x, h);
         Ok(ForwardOut {

@@ -139,7 +139,9 @@ pub struct ForwardOut {
 }
 
 /// One way to run a NinA head. Rows are observation-major: the samples of observation `o` are rows
-/// `o * n_samples .. (o + 1) * n_samples`. Inputs are validated by [`check_io`].
+/// `o * n_samples .. (o + 1) * n_samples`. Inputs are the policy layer's prepared ones
+/// (`Rules::prepare` has checked every length and value): an executor asserts the lengths
+/// ([`assert_prepared`]) and does not check them again.
 pub trait Executor: MaybeSend {
     fn info(&self) -> &BackendInfo;
     fn config(&self) -> &FlowConfig;
@@ -200,7 +202,37 @@ impl<T> MaybeSend for T {}
 /// A boxed future that need not be `Send` (wasm's WebGPU futures are not).
 pub type LocalFuture<'a, T> = std::pin::Pin<Box<dyn std::future::Future<Output = T> + 'a>>;
 
-/// Shape and finiteness checks shared by every executor and the policy.
+/// What an executor asserts of its inputs, which `Rules::prepare` has already checked: the lengths
+/// always (an O(1) guard in front of the unchecked SIMD loads), finiteness in debug builds only. A
+/// failure is a caller that went around the front door, so it panics naming it.
+#[track_caller]
+pub fn assert_prepared(
+    cfg: &FlowConfig,
+    h: &[f32],
+    n_obs: usize,
+    x_name: &str,
+    x: &[f32],
+    n_samples: usize,
+) {
+    let (v, f) = (cfg.vlm_dim, cfg.flat_dim());
+    let lengths_ok = n_obs > 0
+        && n_samples > 0
+        && n_obs.checked_mul(v) == Some(h.len())
+        && n_obs.checked_mul(n_samples).and_then(|r| r.checked_mul(f)) == Some(x.len());
+    if !lengths_ok || (cfg!(debug_assertions) && !(finite(h) && finite(x))) {
+        let why = check_io(cfg, h, n_obs, x_name, x, n_samples)
+            .err()
+            .map_or_else(|| "lengths disagree".to_string(), |e| e.to_string());
+        panic!("an executor was given inputs `Rules::prepare` did not prepare ({why}): run requests through `Policy`");
+    }
+}
+
+fn finite(x: &[f32]) -> bool {
+    x.iter().all(|v| v.is_finite())
+}
+
+/// Shape and finiteness checks, as errors: for the diagnostic hooks that take a caller's arrays
+/// directly (`WgslExec::run_partial`) and for [`assert_prepared`]'s message.
 pub fn check_io(
     cfg: &FlowConfig,
     h: &[f32],

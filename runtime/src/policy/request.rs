@@ -112,8 +112,10 @@ pub struct Request<'a> {
     pub obs: Observation<'a>,
     /// B, the observations in `obs`.
     pub n_obs: usize,
-    /// n, samples (or given chunks) per observation.
-    pub n_samples: usize,
+    /// n, samples (or given chunks) per observation; `None` for as many as the given noise or
+    /// chunks hold (`Rules::sample_count`: a whole number of chunks per observation, or an error
+    /// naming the array).
+    pub n_samples: Option<usize>,
     pub work: Work<'a>,
     pub names: InputNames,
 }
@@ -125,7 +127,7 @@ impl<'a> Request<'a> {
         Request {
             obs: Observation::H(h.into()),
             n_obs,
-            n_samples,
+            n_samples: Some(n_samples),
             work: Work::Sample {
                 noise: Noise::Stream,
                 temperature: 1.0,
@@ -136,17 +138,29 @@ impl<'a> Request<'a> {
         }
     }
 
-    /// log p of `actions` ([B, n, T, D]) given embeddings h.
+    /// Sampling from the base noise `z` ([B, n, T, D]; n is what it holds) given embeddings h: the
+    /// temperature does not apply.
+    pub fn given_noise(
+        h: impl Into<Cow<'a, [f32]>>,
+        n_obs: usize,
+        z: impl Into<Cow<'a, [f32]>>,
+    ) -> Self {
+        Request {
+            n_samples: None,
+            ..Self::sample(h, n_obs, 0).with_noise(Noise::Given(z.into()))
+        }
+    }
+
+    /// log p of `actions` ([B, n, T, D]; n is what it holds) given embeddings h.
     pub fn log_prob(
         h: impl Into<Cow<'a, [f32]>>,
         n_obs: usize,
         actions: impl Into<Cow<'a, [f32]>>,
-        n_samples: usize,
     ) -> Self {
         Request {
             obs: Observation::H(h.into()),
             n_obs,
-            n_samples,
+            n_samples: None,
             work: Work::LogProb {
                 actions: actions.into(),
             },
@@ -154,18 +168,17 @@ impl<'a> Request<'a> {
         }
     }
 
-    /// The latent z of `actions` (and log p) given embeddings h.
+    /// The latent z of `actions` (and log p) given embeddings h; n as for `log_prob`.
     pub fn latent(
         h: impl Into<Cow<'a, [f32]>>,
         n_obs: usize,
         actions: impl Into<Cow<'a, [f32]>>,
-        n_samples: usize,
     ) -> Self {
         Request {
             work: Work::Latent {
                 actions: actions.into(),
             },
-            ..Self::log_prob(h, n_obs, Vec::new(), n_samples)
+            ..Self::log_prob(h, n_obs, Vec::new())
         }
     }
 

@@ -170,15 +170,47 @@ impl Rules {
         )
     }
 
+    /// n of a request: the count it gives, or (`n_samples: None`) as many chunks per observation
+    /// as its given noise or chunks hold, which must be a whole number.
+    pub fn sample_count(&self, req: &Request<'_>) -> Result<usize> {
+        if let Some(n) = req.n_samples {
+            return Ok(n);
+        }
+        let names = req.names;
+        let (name, len) = match &req.work {
+            Work::Sample {
+                noise: Noise::Given(z),
+                ..
+            } => (names.noise, z.len()),
+            Work::LogProb { actions } | Work::Latent { actions } => (names.actions, actions.len()),
+            Work::Sample { .. } => return Err(NinaError::input(
+                names.samples,
+                "missing: give the number of samples (only given noise or chunks count themselves)",
+            )),
+        };
+        let (t, d) = (self.shape.act_window_size, self.shape.action_dim);
+        match len_of(req.n_obs, self.flat_dim()) {
+            Some(per) if per > 0 && len % per == 0 && len > 0 => Ok(len / per),
+            _ => Err(NinaError::input(
+                name,
+                format!(
+                    "expected a whole number of chunks of {t} x {d} values for each of {} observations, got {len} values",
+                    req.n_obs
+                ),
+            )),
+        }
+    }
+
     /// Validates `req` and prepares its inputs. Nothing proportional to the request's declared
     /// sizes is allocated before they pass the limits and match the arrays actually given; the noise
     /// is drawn last, from `stream` for `Noise::Stream` (which is left untouched by a refusal).
     pub fn prepare<'a>(&self, req: Request<'a>, stream: &mut ChaCha8Rng) -> Result<Prepared<'a>> {
         let n = req.names;
         let f = self.flat_dim();
+        let n_samples = self.sample_count(&req)?;
         let rows = self
             .limits
-            .check(req.n_obs, req.n_samples, f, n.batch, n.samples)?;
+            .check(req.n_obs, n_samples, f, n.batch, n.samples)?;
         super::limits::check_memory(rows, f, n.samples)?;
         let needs_density = !matches!(
             req.work,
@@ -204,7 +236,7 @@ impl Rules {
         let chunk_what = |s: &str| {
             format!(
                 "{} observations x {} samples x {} x {}{s}",
-                req.n_obs, req.n_samples, self.shape.act_window_size, self.shape.action_dim
+                req.n_obs, n_samples, self.shape.act_window_size, self.shape.action_dim
             )
         };
         let chunks = |name: &str, x: &[f32]| -> Result<()> {
@@ -214,7 +246,7 @@ impl Rules {
                 x,
                 &[
                     req.n_obs,
-                    req.n_samples,
+                    n_samples,
                     self.shape.act_window_size,
                     self.shape.action_dim,
                 ],
@@ -291,7 +323,7 @@ impl Rules {
         Ok(Prepared {
             h,
             n_obs: req.n_obs,
-            n_samples: req.n_samples,
+            n_samples,
             direction,
             input,
             returns,

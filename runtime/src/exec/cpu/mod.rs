@@ -15,7 +15,7 @@ mod trans;
 pub use trans::Snapshot;
 
 use super::pack::ContextPack;
-use super::{check_io, log_normal, BackendInfo, Executor, ForwardOut, InverseOut};
+use super::{assert_prepared, log_normal, BackendInfo, Executor, ForwardOut, InverseOut};
 use crate::config::{Backbone, FlowConfig};
 use crate::error::Result;
 use crate::model::NinaModel;
@@ -522,7 +522,7 @@ impl Executor for CpuExec {
         z: &[f32],
         n_samples: usize,
     ) -> Result<InverseOut> {
-        check_io(&self.plan.cfg, h, n_obs, "z", z, n_samples)?;
+        assert_prepared(&self.plan.cfg, h, n_obs, "z", z, n_samples);
         let (actions, log_prob) = self.run(h, n_obs, z, n_samples, true);
         Ok(InverseOut { actions, log_prob })
     }
@@ -534,7 +534,7 @@ impl Executor for CpuExec {
         x: &[f32],
         n_samples: usize,
     ) -> Result<ForwardOut> {
-        check_io(&self.plan.cfg, h, n_obs, "actions", x, n_samples)?;
+        assert_prepared(&self.plan.cfg, h, n_obs, "actions", x, n_samples);
         let (latent, log_prob) = self.run(h, n_obs, x, n_samples, false);
         Ok(ForwardOut { latent, log_prob })
     }

@@ -13,7 +13,7 @@ mod trans;
 pub use probe::Probe;
 
 use super::pack::ContextPack;
-use super::{check_io, BackendInfo, ExecStats, ForwardOut, InverseOut, PathKind};
+use super::{assert_prepared, check_io, BackendInfo, ExecStats, ForwardOut, InverseOut, PathKind};
 use crate::config::{Backbone, FlowConfig};
 use crate::error::{NinaError, Result};
 use crate::model::NinaModel;
@@ -220,7 +220,7 @@ impl WgslExec {
         z: &[f32],
         n_samples: usize,
     ) -> Result<InverseOut> {
-        check_io(&self.cfg, h, n_obs, "z", z, n_samples)?;
+        assert_prepared(&self.cfg, h, n_obs, "z", z, n_samples);
         let (actions, log_prob) = self.run(h, n_obs, z, n_samples, false).await?;
         Ok(InverseOut { actions, log_prob })
     }
@@ -232,7 +232,7 @@ impl WgslExec {
         x: &[f32],
         n_samples: usize,
     ) -> Result<ForwardOut> {
-        check_io(&self.cfg, h, n_obs, "actions", x, n_samples)?;
+        assert_prepared(&self.cfg, h, n_obs, "actions", x, n_samples);
         let (latent, log_prob) = self.run(h, n_obs, x, n_samples, true).await?;
         Ok(ForwardOut { latent, log_prob })
     }
