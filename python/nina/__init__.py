@@ -13,9 +13,9 @@ docs/python.md has the details.
 """
 from ._errors import (BackendError, ConfigError, FileError, InputError, MissingFileError, ModelError,
                       NinaError, NonFiniteError, OutOfMemoryError)
-from ._nina import BUILD, Policy, __version__, load
+from ._nina import BUILD, Policy, __version__, load, to_flow_units, to_task_units
 
-__all__ = ["load", "Policy", "BUILD", "__version__", "NinaError", "InputError", "NonFiniteError",
+__all__ = ["load", "Policy", "to_task_units", "to_flow_units", "BUILD", "__version__", "NinaError", "InputError", "NonFiniteError",
            "ModelError", "ConfigError", "FileError", "MissingFileError", "BackendError", "OutOfMemoryError",
            "lerobot"]
 

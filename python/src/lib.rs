@@ -7,6 +7,7 @@
 
 mod arrays;
 mod errors;
+mod units;
 
 use arrays::{floats, tasks, to_numpy, Floats};
 use nina_runtime::model::ActionStats;
@@ -254,24 +255,7 @@ impl PyPolicy {
             }
             Err(e) => return Err(errors::raise(py, errors::Class::Input, e.clone(), None)),
         };
-        let x = floats(NAMES.actions, actions)?;
-        let shape = x.shape().to_vec();
-        if shape.last() != Some(&self.d) {
-            let d = self.d;
-            return Err(errors::input(
-                py,
-                NAMES.actions,
-                format!("expected a last axis of {d} (the action dimension), got shape {shape:?}"),
-            ));
-        }
-        let mut v = x.data().to_vec();
-        let r = if to_task {
-            stats.to_task(&mut v)
-        } else {
-            stats.to_flow(&mut v)
-        };
-        r.map_err(|e| errors::to_py(py, e))?;
-        Ok(to_numpy(py, v, shape)?.into_any())
+        units::map(py, stats, actions, to_task)
     }
 
     fn log_prob_array<'py>(
@@ -311,7 +295,7 @@ impl PyPolicy {
         let req = Request {
             obs: o.observation(),
             n_obs: o.n_obs,
-            n_samples: n,
+            n_samples: Some(n),
             work: Work::Sample {
                 noise: seed.map_or(Noise::Stream, Noise::Seed),
                 temperature,
@@ -373,7 +357,7 @@ impl PyPolicy {
         let req = Request {
             obs: o.observation(),
             n_obs: o.n_obs,
-            n_samples: c.n_samples,
+            n_samples: Some(c.n_samples),
             work: Work::Sample {
                 noise: Noise::Given(Cow::Borrowed(c.values.data())),
                 temperature: 1.0,
@@ -412,7 +396,7 @@ impl PyPolicy {
         let req = Request {
             obs: o.observation(),
             n_obs: o.n_obs,
-            n_samples: c.n_samples,
+            n_samples: Some(c.n_samples),
             work: Work::LogProb {
                 actions: Cow::Borrowed(c.values.data()),
             },
@@ -442,7 +426,7 @@ impl PyPolicy {
         let req = Request {
             obs: o.observation(),
             n_obs: o.n_obs,
-            n_samples: c.n_samples,
+            n_samples: Some(c.n_samples),
             work: Work::Latent {
                 actions: Cow::Borrowed(c.values.data()),
             },
@@ -659,6 +643,8 @@ fn _nina(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
     m.add_class::<PyPolicy>()?;
     m.add_function(wrap_pyfunction!(load, m)?)?;
+    m.add_function(wrap_pyfunction!(units::to_task_units, m)?)?;
+    m.add_function(wrap_pyfunction!(units::to_flow_units, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     let build = PyDict::new(py);
     build.set_item(

@@ -168,6 +168,14 @@ def test_units_map_is_the_runtime_s_and_exact(tmp_path):
     bad = nina.load(with_action_stats(tmp_path, [0.0, 1.0], [1.0, 1.0]), backend="cpu")
     with pytest.raises(ValueError, match="dimension 1: high 1 is not above low 1"):
         bad.to_task_units(a)
+    # The same map without a policy (a server client holds the stats from the metadata): the same bits.
+    stats = p.action_stats
+    np.testing.assert_array_equal(nina.to_task_units(stats, a), task)
+    np.testing.assert_array_equal(nina.to_flow_units(stats, task), p.to_flow_units(task))
+    with pytest.raises(ValueError, match="dimension 1: high 1 is not above low 1"):
+        nina.to_task_units({"low": [0.0, 1.0], "high": [1.0, 1.0]}, a)
+    with pytest.raises(ValueError, match="action_stats.high"):
+        nina.to_task_units({"low": [0.0, 1.0]}, a)
 
 
 def test_array_like_inputs():

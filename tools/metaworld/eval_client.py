@@ -215,10 +215,13 @@ def check_model(meta, suite=None):
                          f"{len(mw_common.SUITES[suite])}: give the suite it was trained on (--suite)")
     stats = meta.get("action_stats")
     if stats:
-        low, high = np.asarray(stats["low"], np.float64), np.asarray(stats["high"], np.float64)
+        # The runtime's one formula (f32), in every mode: the server's metadata carries the stats.
+        import nina
+
+        nina.to_task_units(stats, np.zeros((1, D), np.float32))  # bad stats fail here, naming the field
 
         def action_map(a):
-            return low + (np.asarray(a, np.float64) + 1.0) * 0.5 * (high - low)
+            return np.asarray(nina.to_task_units(stats, np.asarray(a, np.float32)), np.float64)
     else:
         def action_map(a):
             return np.asarray(a, np.float64)

@@ -11,9 +11,7 @@ use crate::flags;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 #[cfg(feature = "burn")]
-use nina_runtime::baseline::{FlowerConfig, FlowerRunner, FlowerWeights};
-#[cfg(feature = "burn")]
-use nina_runtime::exec::burn::{NdArray, Wgpu};
+use nina_runtime::baseline::{BaselineFile, FlowerConfig, FlowerWeights};
 use nina_runtime::policy::BackendChoice;
 use nina_runtime::policy::PathKind;
 use nina_runtime::policy::{Limits, Loaded, Noise, Policy, Request, Target};
@@ -128,7 +126,7 @@ pub fn time_runs(
 enum Subject {
     Nina(Arc<NinaModel>),
     #[cfg(feature = "burn")]
-    Flower(FlowerWeights),
+    Flower(Arc<BaselineFile>),
 }
 
 /// The path every other path is checked against: burn op by op, or (in a build without burn) the
@@ -157,7 +155,9 @@ impl Subject {
         if let Some(cfg) = FlowerConfig::preset(name) {
             return Ok((
                 name.to_string(),
-                Subject::Flower(FlowerWeights::random(cfg, seed)?),
+                Subject::Flower(Arc::new(BaselineFile::flower(FlowerWeights::random(
+                    cfg, seed,
+                )?)?)),
             ));
         }
         bail!("unknown model `{name}` (nina-mlp, nina-transformer, flower-330m, flower-31m)")
@@ -167,7 +167,7 @@ impl Subject {
         match self {
             Subject::Nina(m) => m.config.flat_dim(),
             #[cfg(feature = "burn")]
-            Subject::Flower(w) => w.config.act_window_size * w.config.action_dim,
+            Subject::Flower(b) => b.shape.flat_dim(),
         }
     }
 
@@ -176,7 +176,7 @@ impl Subject {
         match self {
             Subject::Nina(m) => noise(m.config.vlm_dim, seed),
             #[cfg(feature = "burn")]
-            Subject::Flower(w) => noise(w.config.context_len * w.config.vlm_dim, seed),
+            Subject::Flower(b) => noise(b.shape.vlm_dim, seed),
         }
     }
 
@@ -198,45 +198,26 @@ impl Subject {
         z: Vec<f32>,
         batch: usize,
     ) -> Result<Box<dyn Runner>> {
-        match self {
-            Subject::Nina(m) => {
-                let target = Target::Backend {
-                    backend: BackendChoice::Path(kind),
-                    adapter: filter.map(str::to_string),
-                };
-                let policy = Policy::on(m.clone(), target)?;
-                Ok(Box::new(NinaRun {
-                    policy,
-                    h: obs,
-                    z,
-                    batch,
-                }))
-            }
+        let loaded = match self {
+            Subject::Nina(m) => Loaded::Nina(m.clone()),
             #[cfg(feature = "burn")]
-            Subject::Flower(w) => {
-                let s = w.config.context_len;
-                match kind {
-                    PathKind::BurnNdarray => Ok(Box::new(FlowerRun {
-                        r: FlowerRunner::<NdArray>::new(w, Default::default())?,
-                        f: obs,
-                        z,
-                        s,
-                        batch,
-                    })),
-                    PathKind::BurnWgpu => {
-                        let gpu = nina_runtime::exec::wgsl::gpu::shared(filter, true)?;
-                        Ok(Box::new(FlowerRun {
-                            r: FlowerRunner::<Wgpu>::new(w, gpu.burn_device())?,
-                            f: obs,
-                            z,
-                            s,
-                            batch,
-                        }))
-                    }
-                    other => bail!("FLOWER has no {other} path"),
-                }
-            }
+            Subject::Flower(b) => Loaded::Baseline(b.clone()),
+        };
+        let target = Target::Backend {
+            backend: BackendChoice::Path(kind),
+            adapter: filter.map(str::to_string),
+        };
+        let policy = Policy::on(loaded, target)?;
+        if policy.backend().path != kind {
+            bail!("{} ran on {} instead", kind, policy.backend().path);
         }
+        Ok(Box::new(PolicyRun {
+            log_prob: policy.kind().has_density(),
+            policy,
+            h: obs,
+            z,
+            batch,
+        }))
     }
 }
 
@@ -247,41 +228,27 @@ trait Runner {
     }
 }
 
-/// A NinA chunk call through the front door (the policy layer's checks included), unclamped so the
-/// raw inverse is compared.
-struct NinaRun {
+/// A chunk call through the front door (the policy layer's checks included), unclamped so the raw
+/// inverse is compared; with log p where the policy has one (NinA: the call users make).
+struct PolicyRun {
     policy: Policy,
+    log_prob: bool,
     h: Vec<f32>,
     z: Vec<f32>,
     batch: usize,
 }
 
-impl Runner for NinaRun {
+impl Runner for PolicyRun {
     fn call(&mut self) -> Result<Vec<f32>> {
         let req = Request::sample(&self.h[..], 1, self.batch)
             .with_noise(Noise::Given(self.z.as_slice().into()))
-            .with_clamp(false);
+            .with_clamp(false)
+            .with_log_prob(self.log_prob);
         Ok(self.policy.run(req)?.values)
     }
     fn stats(&self) -> (usize, usize) {
         let s = self.policy.stats();
         (s.dispatches, s.submissions)
-    }
-}
-
-#[cfg(feature = "burn")]
-struct FlowerRun<B: burn::prelude::Backend> {
-    r: FlowerRunner<B>,
-    f: Vec<f32>,
-    z: Vec<f32>,
-    s: usize,
-    batch: usize,
-}
-
-#[cfg(feature = "burn")]
-impl<B: burn::prelude::Backend> Runner for FlowerRun<B> {
-    fn call(&mut self) -> Result<Vec<f32>> {
-        Ok(self.r.sample(&self.f, 1, self.s, &self.z, self.batch)?)
     }
 }
 

@@ -163,6 +163,29 @@ impl BaselineFile {
         }))
     }
 
+    /// FLOWER on weights held in memory (the paper-size presets `nina bench` times, `FlowerWeights::
+    /// random`): its observation is the context's `context_len` tokens of `vlm_dim` features, so a
+    /// policy's h is `context_len * vlm_dim` values per observation (a trained file's context is one
+    /// token).
+    pub fn flower(weights: FlowerWeights) -> Result<Self> {
+        let c = &weights.config;
+        c.validate()?;
+        let shape = FlowConfig {
+            act_window_size: c.act_window_size,
+            action_dim: c.action_dim,
+            vlm_dim: c.context_len.saturating_mul(c.vlm_dim),
+            ..FlowConfig::nina_mlp()
+        };
+        Ok(BaselineFile {
+            kind: BaselineKind::Flower,
+            shape,
+            encoder: None,
+            model_card: None,
+            action_stats: None,
+            weights: Weights::Flower(weights),
+        })
+    }
+
     /// Parameters of the action head (without the encoder).
     pub fn head_params(&self) -> usize {
         match &self.weights {
@@ -217,6 +240,7 @@ impl BaselineFile {
                 let ndarray = |reason: Option<String>| -> Result<Box<dyn Executor>> {
                     Ok(Box::new(FlowerExec {
                         runner: FlowerRunner::<NdArray>::new(w, Default::default())?,
+                        context: w.config.context_len,
                         shape: self.shape.clone(),
                         info: BackendInfo {
                             path: PathKind::BurnNdarray,
@@ -263,6 +287,7 @@ impl BaselineFile {
         let gpu = crate::exec::wgsl::gpu::shared(adapter, allow_software)?;
         Ok(Box::new(FlowerExec {
             runner: FlowerRunner::<burn::backend::Wgpu>::new(w, gpu.burn_device())?,
+            context: w.config.context_len,
             shape: self.shape.clone(),
             info: BackendInfo {
                 path: PathKind::BurnWgpu,
@@ -285,6 +310,8 @@ fn no_density(kind: BaselineKind) -> NinaError {
 
 struct FlowerExec<B: Backend> {
     runner: FlowerRunner<B>,
+    /// Context tokens per observation (h is `context * vlm_dim` features).
+    context: usize,
     shape: FlowConfig,
     info: BackendInfo,
 }
@@ -307,7 +334,7 @@ where
         n_samples: usize,
     ) -> Result<InverseOut> {
         assert_prepared(&self.shape, h, n_obs, "z", z, n_samples);
-        let actions = self.runner.sample(h, n_obs, 1, z, n_samples)?;
+        let actions = self.runner.sample(h, n_obs, self.context, z, n_samples)?;
         Ok(InverseOut {
             actions,
             log_prob: vec![f32::NAN; n_obs * n_samples],

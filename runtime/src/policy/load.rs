@@ -18,7 +18,7 @@ use std::sync::Arc;
 pub enum Loaded {
     Nina(Arc<NinaModel>),
     #[cfg(feature = "burn")]
-    Baseline(Box<crate::baseline::BaselineFile>),
+    Baseline(Arc<crate::baseline::BaselineFile>),
 }
 
 /// Where a loaded model runs (step two).
@@ -90,7 +90,7 @@ impl Loaded {
 
     #[cfg(feature = "burn")]
     fn baseline(f: &TensorFile) -> Result<Loaded> {
-        Ok(Loaded::Baseline(Box::new(
+        Ok(Loaded::Baseline(Arc::new(
             crate::baseline::BaselineFile::from_file(f)?.expect("a non-NinA kind is a baseline"),
         )))
     }
