@@ -1,6 +1,9 @@
 #!/usr/bin/env python3
 """Load and soak test for `nina serve`: many clients, each reply checked bit for bit.
 
+One file (about 570 lines) so it runs with one command and no package: the client, the server
+control, the checks and the report are sections of it.
+
     python3 tools/loadtest.py --nina target/release/nina --model models/mt10-mlp.safetensors \
         --clients 8,64,256 --requests 200 --json out.json
 

@@ -2,6 +2,10 @@
 """The result tables of docs/ generated from the raw reports in docs/results/ (and, for LASA, from the
 shipped models' cards), so that a table cannot drift from the report it names.
 
+One file of about 1000 lines on purpose: every table shares the report readers, the Wilson intervals,
+the paired differences and the --check/--write machinery, and each study's tables are one function
+(`TABLES` names them); splitting per study would scatter what --check compares.
+
     python3 tools/results.py --write            # regenerate every table in place
     python3 tools/results.py --check            # exit 1 with a diff if a doc's table is not what it would be
     python3 tools/results.py --check docs/metaworld.md

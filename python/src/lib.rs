@@ -4,6 +4,11 @@
 //! moves the results into numpy. Every rule (lengths, finiteness, limits, the encoder, the noise, the
 //! temperature, the clamp, non-finite results) is the runtime's, with the runtime's messages; the
 //! binding only maps Python shapes onto the request's counts. See docs/python.md.
+//!
+//! Why this file is long (about 650 lines): `Policy`'s Python methods are one `#[pymethods]` block
+//! (pyo3 allows one per class without its `multiple-pymethods` feature, which costs a registry
+//! dependency); array conversion (arrays.rs), errors (errors.rs) and the unit maps (units.rs) live
+//! in their own files.
 
 mod arrays;
 mod errors;

@@ -5,6 +5,10 @@
 // auto), ?shape=NAME or index, ?start=x,y, ?k=1..16, ?seed=N.
 // The page reports its state in the DOM (web/README.md): body[data-state], body[data-backend],
 // body[data-rollout-done], the rollout caption's data-* and the samples table's rows.
+//
+// One file of about 700 lines because the page has no bundler: a second module would be one more
+// request and import map for a page that must run from a plain static server; rollout.js holds the
+// rollout itself.
 
 import { MAX_CHUNKS, NEAR, newRollout, runRollout } from './rollout.js';
 

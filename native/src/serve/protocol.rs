@@ -1,6 +1,8 @@
 //! The msgpack request and reply frames of `nina serve` (docs/protocol.md). Parsing never panics: every
 //! problem becomes an error message naming the field. Parsing only reads the frame into the runtime's
 //! request form; every size, length and finiteness rule is the policy layer's (`Rules::prepare`).
+//! About 575 lines, half of them the frame tests below: one file, so each frame's parser sits beside
+//! the reply it answers with and the tests that hold both to docs/protocol.md.
 
 use nina_runtime::policy::{InputNames, Noise, Observation, Request, Work};
 use rmpv::Value;

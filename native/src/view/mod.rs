@@ -2,6 +2,9 @@
 //! rollouts from a start point, the held-out demonstration, the goal, each sample's log p, and a status
 //! line with the backend, the adapter and the latency per call. In a window (winit) with keys and the
 //! mouse, or headless (`--screenshot FILE.png --frames N`: offscreen, no window system, a PNG).
+//! About 560 lines: the scene, its drawing and the window's event loop share one state struct; the
+//! command line is view/command.rs, the window glue window.rs, the rollout rollout.rs, the drawing
+//! paint.rs and render.rs.
 //!
 //! # Design
 //!
