@@ -31,19 +31,7 @@ const S_OUT: u32 = 5120u;
 const LN_EPS: f32 = 1e-5;
 // @end-constants
 
-struct Params {
-    n_obs: u32,
-    n_samples: u32,
-    rows: u32,
-    k: u32,
-    j: u32,
-    first: u32,
-    last: u32,
-    pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> w: array<f32>;
+// Params, params (binding 0) and w (binding 1): trans_common.wgsl, prepended by the host.
 @group(0) @binding(2) var<storage, read_write> scratch: array<f32>;
 
 var<workgroup> a: array<f32, T2 * H>;

@@ -31,19 +31,7 @@ const SCR: u32 = 10240u;
 const S_G: u32 = 5120u;
 // @end-constants
 
-struct Params {
-    n_obs: u32,
-    n_samples: u32,
-    rows: u32,
-    k: u32,
-    j: u32,
-    first: u32,
-    last: u32,
-    pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> w: array<f32>;
+// Params, params (binding 0) and w (binding 1): trans_common.wgsl, prepended by the host.
 @group(0) @binding(2) var<storage, read> idx: array<u32>;
 @group(0) @binding(3) var<storage, read_write> x: array<f32>;
 @group(0) @binding(4) var<storage, read_write> scratch: array<f32>;

@@ -157,7 +157,7 @@ fn every_kernel_translates_to_every_backend_within_the_limits() {
         .iter()
         .find(|(n, _)| *n == "probe.wgsl")
         .unwrap();
-    if let Err(e) = check("probe.wgsl", &shaders::with_prelude(probe)) {
+    if let Err(e) = check("probe.wgsl", &shaders::with_prelude("probe.wgsl", probe)) {
         failures.push(e);
     }
     names.insert("probe.wgsl".into());

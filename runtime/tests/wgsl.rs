@@ -40,15 +40,16 @@ fn naga_validates_every_shader_file() {
         // Every file in shaders/ is compiled into the runtime, so none can be forgotten.
         assert!(
             name == "common.wgsl"
+                || name == "trans_common.wgsl"
                 || shaders::KERNELS
                     .iter()
                     .any(|(n, s)| *n == name && *s == src),
             "{name} is not in shaders::KERNELS (or differs from the compiled-in copy)"
         );
-        let full = if name == "common.wgsl" {
-            src.clone()
-        } else {
-            shaders::with_prelude(&src)
+        let full = match name.as_str() {
+            "common.wgsl" => src.clone(),
+            "trans_common.wgsl" => format!("{}\n{src}", shaders::COMMON),
+            _ => shaders::with_prelude(&name, &src),
         };
         validate(&name, &full).unwrap_or_else(|e| panic!("{name} does not validate:\n{e}"));
         println!("naga ok: {name}");
@@ -61,13 +62,21 @@ fn a_broken_shader_fails_with_nagas_message() {
         "acc += x[i] * w[off + i * F + j];",
         "acc += x[i] * w[off + i * F + j]",
     );
-    let err = validate("mlp_flow.wgsl", &shaders::with_prelude(&broken)).unwrap_err();
+    let err = validate(
+        "mlp_flow.wgsl",
+        &shaders::with_prelude("mlp_flow.wgsl", &broken),
+    )
+    .unwrap_err();
     assert!(err.contains("expected") && err.contains("wgsl:"), "{err}");
     let typed = shaders::CONTEXT.replace(
         "var acc = m[C * NCTX + o];",
         "var acc: u32 = m[C * NCTX + o];",
     );
-    let err = validate("context.wgsl", &shaders::with_prelude(&typed)).unwrap_err();
+    let err = validate(
+        "context.wgsl",
+        &shaders::with_prelude("context.wgsl", &typed),
+    )
+    .unwrap_err();
     assert!(err.contains("u32") && err.contains("f32"), "{err}");
     // The host refuses to specialise with a missing or unknown constant.
     let err = shaders::specialize(
@@ -258,4 +267,74 @@ fn probe_round_trip_is_exact() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("expected 70 values"), "{e}");
+}
+
+/// The fields of `struct NAME { ... }` in `src` (Rust or WGSL), as (name, type), comments dropped.
+fn struct_fields(src: &str, name: &str) -> Vec<(String, String)> {
+    let start = src
+        .find(&format!("struct {name} {{"))
+        .unwrap_or_else(|| panic!("no struct {name}"));
+    let body = &src[start..];
+    let body = &body[body.find('{').unwrap() + 1..body.find('}').unwrap()];
+    body.lines()
+        .map(|l| l.split("//").next().unwrap().trim())
+        .filter(|l| !l.is_empty())
+        .map(|l| {
+            let l = l.trim_end_matches(',').trim_start_matches("pub ");
+            let (n, t) = l.split_once(':').unwrap();
+            (n.trim().to_string(), t.trim().to_string())
+        })
+        .collect()
+}
+
+/// The uniforms are declared once per family in WGSL (trans_common.wgsl for the four Transformer
+/// kernels; context and mlp_flow each their own) and once on the host: the same fields, in order,
+/// all u32 (so the sizes agree too).
+#[test]
+fn the_kernels_uniforms_match_the_host_structs() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let host = |f: &str| std::fs::read_to_string(root.join("src/exec/wgsl").join(f)).unwrap();
+    let pairs = [
+        (
+            shaders::TRANS_COMMON,
+            "trans_common.wgsl",
+            host("trans.rs"),
+            "StepParams",
+        ),
+        (shaders::CONTEXT, "context.wgsl", host("host.rs"), "Params"),
+        (
+            shaders::MLP_FLOW,
+            "mlp_flow.wgsl",
+            host("host.rs"),
+            "Params",
+        ),
+    ];
+    for (wgsl, file, rust, rust_name) in &pairs {
+        let w = struct_fields(wgsl, "Params");
+        let r = struct_fields(rust, rust_name);
+        assert!(w.len() >= 4, "{file}: {w:?}");
+        let names = |v: &[(String, String)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+        assert_eq!(
+            names(&w),
+            names(&r),
+            "{file}'s Params and the host's {rust_name}"
+        );
+        for (n, t) in w.iter().chain(&r) {
+            assert_eq!(t, "u32", "{file} / {rust_name}: field {n} is {t}");
+        }
+    }
+    // The four Transformer kernels declare no uniform of their own: the prelude's is the one.
+    for (name, src) in shaders::KERNELS
+        .iter()
+        .filter(|(n, _)| n.starts_with("trans_"))
+    {
+        assert!(
+            !src.contains("struct Params"),
+            "{name} declares its own Params"
+        );
+        assert!(
+            !src.contains("@binding(0)") && !src.contains("@binding(1)"),
+            "{name} redeclares bindings 0-1"
+        );
+    }
 }

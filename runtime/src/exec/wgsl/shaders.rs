@@ -6,6 +6,8 @@
 use crate::error::{NinaError, Result};
 
 pub const COMMON: &str = include_str!("../../../../shaders/common.wgsl");
+/// The Transformer kernels' second prelude: their uniform `Params` and bindings 0 and 1.
+pub const TRANS_COMMON: &str = include_str!("../../../../shaders/trans_common.wgsl");
 pub const CONTEXT: &str = include_str!("../../../../shaders/context.wgsl");
 pub const MLP_FLOW: &str = include_str!("../../../../shaders/mlp_flow.wgsl");
 pub const TRANS_EMBED: &str = include_str!("../../../../shaders/trans_embed.wgsl");
@@ -14,7 +16,8 @@ pub const TRANS_ATTN: &str = include_str!("../../../../shaders/trans_attn.wgsl")
 pub const TRANS_OUT: &str = include_str!("../../../../shaders/trans_out.wgsl");
 pub const PROBE: &str = include_str!("../../../../shaders/probe.wgsl");
 
-/// Every kernel file (name, source); `common.wgsl` is the prelude prepended to each of them.
+/// Every kernel file (name, source); `common.wgsl` is the prelude prepended to each of them, and
+/// `trans_common.wgsl` the second one of each `trans_*` kernel ([`prelude`]).
 pub const KERNELS: &[(&str, &str)] = &[
     ("context.wgsl", CONTEXT),
     ("mlp_flow.wgsl", MLP_FLOW),
@@ -92,10 +95,20 @@ pub fn specialize(name: &str, src: &str, values: &[(&str, Value)]) -> Result<Str
         block.push_str(&format!("const {n}: {ty} = {lit};\n"));
     }
     let (_, before, after) = split(name, src)?;
-    Ok(format!("{COMMON}\n{before}{block}{after}"))
+    Ok(format!("{}{before}{block}{after}", prelude(name)))
 }
 
-/// The prelude plus `src` as written (the defaults), for validation.
-pub fn with_prelude(src: &str) -> String {
-    format!("{COMMON}\n{src}")
+/// What the host prepends to kernel `name`: common.wgsl, and trans_common.wgsl for the Transformer
+/// kernels (`trans_*.wgsl`).
+pub fn prelude(name: &str) -> String {
+    if name.starts_with("trans_") {
+        format!("{COMMON}\n{TRANS_COMMON}\n")
+    } else {
+        format!("{COMMON}\n")
+    }
+}
+
+/// Kernel `name`'s preludes plus `src` as written (the defaults), for validation.
+pub fn with_prelude(name: &str, src: &str) -> String {
+    format!("{}{src}", prelude(name))
 }

@@ -11,7 +11,8 @@ use crate::error::{NinaError, Result};
 use crate::exec::pack::{ln_linear_offsets, TransLayout, TransPack};
 use crate::model::NinaModel;
 
-/// The per-dispatch uniform of the Transformer kernels (32 bytes).
+/// The per-dispatch uniform of the Transformer kernels (32 bytes): `Params` of
+/// shaders/trans_common.wgsl, field for field (runtime/tests/wgsl.rs compares the two).
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct StepParams {
