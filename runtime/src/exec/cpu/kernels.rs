@@ -329,6 +329,15 @@ pub fn permute_rows(x: &mut [f32], tmp: &mut [f32], idx: &[usize], group: usize,
     for r in 0..rows {
         let src = &x[r * n..(r + 1) * n];
         let dst = &mut tmp[r * n..(r + 1) * n];
+        if group == 1 {
+            // One value per index (the MLP's feature permutation): a plain gather, not a
+            // one-element copy per index (measured: 15-20% of NinA-MLP at batch 64 when the group
+            // was not a constant the compiler could see).
+            for (d, &i) in dst.iter_mut().zip(idx) {
+                *d = src[i];
+            }
+            continue;
+        }
         for (j, &i) in idx.iter().enumerate() {
             dst[j * group..(j + 1) * group].copy_from_slice(&src[i * group..(i + 1) * group]);
         }

@@ -2,10 +2,8 @@
 //! layers fused into one [half -> 2h] matrix, W and W^-1 of every PLU. Per observation (see
 //! `exec::pack::ContextPack`): c = cond_proj(h) and each coupling's conditioning term W0[:, half:] c + b0.
 
-use super::kernels::{
-    couple_rows, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
-};
-use super::step::{PluCpu, Scratch};
+use super::kernels::{ensure, gelu_rows, tanh_all, Dense, Norm};
+use super::step::{Scratch, StepFrame};
 use crate::model::{Coupling, FlowStep, MlpNet};
 
 /// The two hidden layers and the output layer of one conditioner net.
@@ -17,13 +15,11 @@ struct NetTail {
 }
 
 pub(super) struct MlpStep {
-    perm: Vec<usize>,
-    inv_perm: Vec<usize>,
+    frame: StepFrame,
     /// [half -> 2h]: the x1 part of both nets' first layer (scale first), no bias; the conditioning
     /// part with the biases is in the per-observation context (`ContextPack`).
     first_x: Dense,
     nets: [NetTail; 2],
-    plu: Option<PluCpu>,
     h: usize,
     half: usize,
 }
@@ -47,11 +43,9 @@ impl MlpStep {
             Dense::from_linear_cols(&m.shift_net.l0, 0, half, false),
         ]);
         MlpStep {
-            perm: st.perm.clone(),
-            inv_perm: st.inv_perm.clone(),
+            frame: StepFrame::new(st, 1, half),
             first_x,
             nets: [tail(&m.scale_net), tail(&m.shift_net)],
-            plu: st.plu.as_ref().map(PluCpu::new),
             h,
             half,
         }
@@ -104,14 +98,9 @@ impl MlpStep {
         ld: &mut [f64],
         sc: &mut Scratch,
     ) {
-        ensure(&mut sc.tmp, rows * fdim);
-        if let Some(p) = &self.plu {
-            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w_inv, fdim, rows);
-        }
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
-        let plu_ld = self.plu.as_ref().map_or(0.0, |p| p.log_det);
-        couple_rows::<FMA>(x, fdim, self.half, rows, &sc.s, &sc.t, ld, plu_ld, true);
-        permute_rows(x, &mut sc.tmp, &self.inv_perm, 1, rows);
+        self.frame.inverse::<FMA>(x, fdim, rows, ld, sc, |x, sc| {
+            self.conditioner::<FMA>(x, fdim, rows, ctx, sc)
+        });
     }
 
     /// One step of the forward (density) direction.
@@ -125,13 +114,8 @@ impl MlpStep {
         ld: &mut [f64],
         sc: &mut Scratch,
     ) {
-        ensure(&mut sc.tmp, rows * fdim);
-        permute_rows(x, &mut sc.tmp, &self.perm, 1, rows);
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc);
-        let plu_ld = self.plu.as_ref().map_or(0.0, |p| p.log_det);
-        couple_rows::<FMA>(x, fdim, self.half, rows, &sc.s, &sc.t, ld, plu_ld, false);
-        if let Some(p) = &self.plu {
-            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);
-        }
+        self.frame.forward::<FMA>(x, fdim, rows, ld, sc, |x, sc| {
+            self.conditioner::<FMA>(x, fdim, rows, ctx, sc)
+        });
     }
 }

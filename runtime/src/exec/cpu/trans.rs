@@ -5,10 +5,8 @@
 //! Precomputed at load: transposed weights, the two heads' first layers fused into [h -> 4h].
 
 use super::fastmath::madd;
-use super::kernels::{
-    couple_rows, ensure, gelu_rows, matvec_rows, permute_rows, tanh_all, Dense, Norm,
-};
-use super::step::{PluCpu, Scratch};
+use super::kernels::{ensure, gelu_rows, tanh_all, Dense, Norm};
+use super::step::{Scratch, StepFrame};
 use super::team::Team;
 use crate::config::FlowConfig;
 use crate::model::{Coupling, FlowStep};
@@ -36,8 +34,7 @@ struct SubCpu {
 }
 
 pub(super) struct TransStep {
-    perm: Vec<usize>,
-    inv_perm: Vec<usize>,
+    frame: StepFrame,
     input_proj: Dense,
     subs: Vec<SubCpu>,
     norm3: Norm,
@@ -45,7 +42,6 @@ pub(super) struct TransStep {
     heads0: Dense,
     mult3: Dense,
     shift3: Dense,
-    plu: Option<PluCpu>,
     h: usize,
     heads: usize,
     d: usize,
@@ -72,8 +68,7 @@ impl TransStep {
             })
             .collect();
         TransStep {
-            perm: st.perm.clone(),
-            inv_perm: st.inv_perm.clone(),
+            frame: StepFrame::new(st, cfg.action_dim, cfg.half_tokens() * cfg.action_dim),
             input_proj: Dense::from_linear(&t.input_proj),
             subs,
             norm3: Norm::from(&t.norm3),
@@ -83,7 +78,6 @@ impl TransStep {
             ]),
             mult3: Dense::from_linear(&t.ff_mult.l3),
             shift3: Dense::from_linear(&t.ff_shift.l3),
-            plu: st.plu.as_ref().map(PluCpu::new),
             h: cfg.affine_dim,
             heads: cfg.n_heads,
             d: cfg.action_dim,
@@ -225,21 +219,6 @@ impl TransStep {
     }
 
     #[inline(always)]
-    fn couple<const FMA: bool>(
-        &self,
-        x: &mut [f32],
-        fdim: usize,
-        samples: usize,
-        ld: &mut [f64],
-        sc: &Scratch,
-        inverse: bool,
-    ) {
-        let nd = self.half_tokens * self.d;
-        let plu_ld = self.plu.as_ref().map_or(0.0, |p| p.log_det);
-        couple_rows::<FMA>(x, fdim, nd, samples, &sc.s, &sc.t, ld, plu_ld, inverse);
-    }
-
-    #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     pub(super) fn inverse<const FMA: bool>(
         &self,
@@ -252,14 +231,10 @@ impl TransStep {
         team: Option<&Team>,
         snap: Snap<'_>,
     ) {
-        ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
-        if let Some(p) = &self.plu {
-            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w_inv, fdim, rows);
-        }
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, snap);
-        self.couple::<FMA>(x, fdim, rows, ld, sc, true);
-        permute_rows(x, &mut sc.tmp, &self.inv_perm, self.d, rows);
+        self.frame.inverse::<FMA>(x, fdim, rows, ld, sc, |x, sc| {
+            self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, &mut *snap)
+        });
         snap(Snapshot {
             kernel: "trans_out.wgsl",
             sub: None,
@@ -281,14 +256,10 @@ impl TransStep {
         team: Option<&Team>,
         snap: Snap<'_>,
     ) {
-        ensure(&mut sc.tmp, rows * fdim);
         ensure(&mut sc.scores, self.half_tokens);
-        permute_rows(x, &mut sc.tmp, &self.perm, self.d, rows);
-        self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, snap);
-        self.couple::<FMA>(x, fdim, rows, ld, sc, false);
-        if let Some(p) = &self.plu {
-            matvec_rows::<FMA>(x, &mut sc.tmp, &p.w, fdim, rows);
-        }
+        self.frame.forward::<FMA>(x, fdim, rows, ld, sc, |x, sc| {
+            self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, &mut *snap)
+        });
         snap(Snapshot {
             kernel: "trans_out.wgsl",
             sub: None,
