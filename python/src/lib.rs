@@ -263,6 +263,38 @@ impl PyPolicy {
         units::map(py, stats, actions, to_task)
     }
 
+    /// log p (or, with `latent`, the latent) of the given chunks `actions`: the output and the
+    /// chunks' shape.
+    #[allow(clippy::too_many_arguments)]
+    fn on_chunks<'py>(
+        &self,
+        py: Python<'py>,
+        h: Option<&Bound<'py, PyAny>>,
+        actions: Option<&Bound<'py, PyAny>>,
+        obs: Option<&Bound<'py, PyAny>>,
+        task: Option<&Bound<'py, PyAny>>,
+        latent: bool,
+    ) -> PyResult<(Output, Vec<usize>)> {
+        let o = self.obs(py, h, obs, task)?;
+        let a = actions.ok_or_else(|| {
+            errors::input(py, NAMES.actions, "missing: give the chunks `actions`")
+        })?;
+        let c = self.chunks(py, NAMES.actions, a, &o)?;
+        let actions = Cow::Borrowed(c.values.data());
+        let req = Request {
+            obs: o.observation(),
+            n_obs: o.n_obs,
+            n_samples: Some(c.n_samples),
+            work: if latent {
+                Work::Latent { actions }
+            } else {
+                Work::LogProb { actions }
+            },
+            names: NAMES,
+        };
+        Ok((self.run(py, req)?, c.shape))
+    }
+
     fn log_prob_array<'py>(
         &self,
         py: Python<'py>,
@@ -393,22 +425,8 @@ impl PyPolicy {
         obs: Option<&Bound<'py, PyAny>>,
         task: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let o = self.obs(py, h, obs, task)?;
-        let a = actions.ok_or_else(|| {
-            errors::input(py, NAMES.actions, "missing: give the chunks `actions`")
-        })?;
-        let c = self.chunks(py, NAMES.actions, a, &o)?;
-        let req = Request {
-            obs: o.observation(),
-            n_obs: o.n_obs,
-            n_samples: Some(c.n_samples),
-            work: Work::LogProb {
-                actions: Cow::Borrowed(c.values.data()),
-            },
-            names: NAMES,
-        };
-        let mut out = self.run(py, req)?;
-        let shape = c.shape[..c.shape.len() - 2].to_vec();
+        let (mut out, chunks) = self.on_chunks(py, h, actions, obs, task, false)?;
+        let shape = chunks[..chunks.len() - 2].to_vec();
         self.log_prob_array(py, &mut out, shape)?
             .ok_or_else(|| errors::input(py, NAMES.actions, "the policy returned no log p"))
     }
@@ -423,22 +441,8 @@ impl PyPolicy {
         obs: Option<&Bound<'py, PyAny>>,
         task: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let o = self.obs(py, h, obs, task)?;
-        let a = actions.ok_or_else(|| {
-            errors::input(py, NAMES.actions, "missing: give the chunks `actions`")
-        })?;
-        let c = self.chunks(py, NAMES.actions, a, &o)?;
-        let req = Request {
-            obs: o.observation(),
-            n_obs: o.n_obs,
-            n_samples: Some(c.n_samples),
-            work: Work::Latent {
-                actions: Cow::Borrowed(c.values.data()),
-            },
-            names: NAMES,
-        };
-        let out = self.run(py, req)?;
-        Ok(to_numpy(py, out.values, c.shape)?.into_any())
+        let (out, shape) = self.on_chunks(py, h, actions, obs, task, true)?;
+        Ok(to_numpy(py, out.values, shape)?.into_any())
     }
 
     /// Restarts the policy's own noise stream (what `sample(seed=None)` draws from) with `seed`.
