@@ -179,14 +179,15 @@ class TorchEager:
         return torch.cat([x1, (x2 - sh) * torch.exp(-s)], 1)
 
 
-def record(model, path, adapter, batch, host, times, first_ms, setup_ms, diff, status, reference):
+def record(model, path, adapter, batch, host, times, first_ms, setup_ms, diff, status, reference, threads):
     s = sorted(times)
     med = percentile(s, 0.5)
     return {"model": model, "path": path, "adapter": adapter, "api": "cpu", "machine": host,
             "batch": batch, "setup_ms": setup_ms, "first_call_ms": first_ms, "median_ms": med,
             "p10_ms": percentile(s, 0.1), "p90_ms": percentile(s, 0.9), "per_sample_us": med * 1e3 / batch,
             "runs": len(s), "dispatches": 0, "submissions": 0, "max_abs_diff": diff, "status": status,
-            "samples_ms": times, "reference": reference}
+            "samples_ms": times, "reference": reference, "threads": threads,
+            "gflop": 0.0}  # `nina bench --merge` reads the flop count off the nina record of the same model and batch
 
 
 def nina_bench(nina, model_file, batch, threads, seconds, tmp):
@@ -275,6 +276,7 @@ def main(argv=None):
 
     versions = {}
     best = {}  # (model, path, threads, batch) -> record with the lowest median
+    peaks = {}  # threads -> the highest FMA peak nina bench measured
     checked = {}  # (model, batch) -> (feeds, expected, scale)
     nina_file = None
     for rnd in range(a.rounds):
@@ -298,6 +300,9 @@ def main(argv=None):
                     waited = wait_for_quiet(a.max_load, a.max_wait)
                     load0 = os.getloadavg()[0]
                     rec, nina_file = nina_bench(a.nina, f, batch, th, a.seconds, tmp)
+                    for pk in nina_file.get("fma_peak", []):  # the best of nina bench's FMA peak probes
+                        if pk["threads"] not in peaks or pk["gflops"] > peaks[pk["threads"]]["gflops"]:
+                            peaks[pk["threads"]] = pk
                     rec["adapter"] = f"{thread_label(th)} (nina {nina_file['versions']['nina']})"
                     rec["model"] = name
                     runs = [("cpu", rec)]
@@ -318,7 +323,8 @@ def main(argv=None):
                         times = time_runs(lambda: r.call(feeds), a.seconds, first)
                         adapter = f"{thread_label(1 if p == 'tract' else th)} ({r.version})"
                         runs.append((r.path, record(name, r.path, adapter, batch, host, times, first, setup, diff,
-                                                    status, "nina cpu (nina sample --no-clamp, same noise)")))
+                                                    status, "nina cpu (nina sample --no-clamp, same noise)",
+                                                    1 if p == "tract" else th)))
                         del r
                     load1 = os.getloadavg()[0]
                     for path, rr in runs:
@@ -342,6 +348,7 @@ def main(argv=None):
         "revision": rev.stdout.strip(),
         "runner": f"tools/peers_bench.py ({a.rounds} interleaved rounds, best median each; "
                   f"load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f})",
+        "fma_peak": [peaks[t] for t in sorted(peaks)],
         "results": list(best.values()),
     }
     with open(a.json, "w") as fh:

@@ -17,7 +17,7 @@ use nina_runtime::policy::PathKind;
 use nina_runtime::policy::{Limits, Loaded, Noise, Policy, Request, Target};
 use nina_runtime::NinaModel;
 use rand::SeedableRng;
-pub use records::{machine, now, versions, BenchFile, Record};
+pub use records::{machine, now, versions, BenchFile, PeakRecord, Record};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -177,6 +177,15 @@ impl Subject {
             Subject::Nina(m) => noise(m.config.vlm_dim, seed),
             #[cfg(feature = "burn")]
             Subject::Flower(b) => noise(b.shape.vlm_dim, seed),
+        }
+    }
+
+    /// GFLOP of one call of `batch` samples (0: not counted, FLOWER).
+    fn gflop(&self, batch: usize) -> f64 {
+        match self {
+            Subject::Nina(m) => m.sampling_flops(1, batch) / 1e9,
+            #[cfg(feature = "burn")]
+            Subject::Flower(_) => 0.0,
         }
     }
 
@@ -349,6 +358,9 @@ pub fn run(mut a: Args) -> Result<()> {
     );
     let budget = Duration::from_secs_f64(a.seconds);
     let host = machine().hostname;
+    let cpu_threads = nina_runtime::exec::cpu::default_threads();
+    bar.set_message("the FMA peak");
+    let fma_peak = peaks(&host, cpu_threads);
     let mut results = Vec::new();
     for (mname, subject) in &subjects {
         let obs = subject.observation(a.seed + 1);
@@ -383,6 +395,12 @@ pub fn run(mut a: Args) -> Result<()> {
                     status: "ok".into(),
                     samples_ms: Vec::new(),
                     reference: REFERENCE.as_str().into(),
+                    gflop: subject.gflop(batch),
+                    threads: if *kind == PathKind::Cpu {
+                        cpu_threads
+                    } else {
+                        0
+                    },
                 };
                 if let Err(e) = measure(
                     &mut rec,
@@ -434,9 +452,31 @@ pub fn run(mut a: Args) -> Result<()> {
         date: now(),
         revision: env!("NINA_REVISION").to_string(),
         runner: format!("nina bench ({})", std::env::consts::OS),
+        fma_peak,
         results,
     };
     output(&file, &a)
+}
+
+/// The FMA peak on one thread and on the CPU path's `threads` (0.2 s each, best of 3 rounds).
+fn peaks(host: &str, threads: usize) -> Vec<PeakRecord> {
+    use nina_runtime::exec::cpu::peak::fma_peak;
+    let mut counts = vec![1];
+    if threads > 1 {
+        counts.push(threads);
+    }
+    counts
+        .into_iter()
+        .map(|t| {
+            let p = fma_peak(t, Duration::from_millis(200));
+            PeakRecord {
+                machine: host.to_string(),
+                threads: p.threads,
+                gflops: p.gflops,
+                kernel: p.kernel,
+            }
+        })
+        .collect()
 }
 
 fn output(file: &BenchFile, a: &Args) -> Result<()> {
@@ -466,11 +506,17 @@ fn merge(a: &Args) -> Result<()> {
                 r.machine = f.machine.hostname.clone();
             }
         }
+        for p in &mut f.fma_peak {
+            if p.machine.is_empty() {
+                p.machine = f.machine.hostname.clone();
+            }
+        }
         files.push(f);
     }
     let mut merged = files[0].clone();
     for f in &files[1..] {
         merged.adapters.extend(f.adapters.iter().cloned());
+        merged.fma_peak.extend(f.fma_peak.iter().cloned());
         merged.results.extend(f.results.iter().cloned());
     }
     // One name per distinct machine (files from the same machine merge into one).

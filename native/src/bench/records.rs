@@ -38,6 +38,24 @@ pub struct Record {
     /// browser benchmark page).
     #[serde(default)]
     pub reference: String,
+    /// GFLOP of one call as the fast paths compute it (`NinaModel::sampling_flops`; 0 = not counted:
+    /// FLOWER). The table reads a peer's from the nina record of the same model and batch.
+    #[serde(default)]
+    pub gflop: f64,
+    /// CPU threads the path may use (the CPU path's `NINA_CPU_THREADS` or core count; a peer's
+    /// intra-op threads); 0 = not a CPU path.
+    #[serde(default)]
+    pub threads: usize,
+}
+
+/// The machine's FMA peak on `threads` threads (`nina_runtime::exec::cpu::peak`), measured where
+/// the records were.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PeakRecord {
+    pub machine: String,
+    pub threads: usize,
+    pub gflops: f64,
+    pub kernel: String,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -60,6 +78,9 @@ pub struct BenchFile {
     /// Where it ran when not a native `nina bench` (the browser benchmark page: its user agent).
     #[serde(default)]
     pub runner: String,
+    /// The FMA peak on 1 thread and on the CPU path's thread count (absent in older files).
+    #[serde(default)]
+    pub fma_peak: Vec<PeakRecord>,
     pub results: Vec<Record>,
 }
 

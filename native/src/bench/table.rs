@@ -14,6 +14,30 @@ pub fn ok(r: &Record) -> bool {
     r.status == "ok"
 }
 
+/// A record's achieved GFLOP/s (its own flop count, or that of a record of the same model and batch:
+/// a peer's or the browser's) and, for a CPU record on a machine whose peak at its thread count was
+/// measured, its share of that peak.
+pub fn achieved(f: &BenchFile, r: &Record) -> Option<(f64, Option<f64>)> {
+    let gflop = if r.gflop > 0.0 {
+        r.gflop
+    } else {
+        f.results
+            .iter()
+            .find(|o| o.gflop > 0.0 && o.model == r.model && o.batch == r.batch)?
+            .gflop
+    };
+    if r.median_ms <= 0.0 {
+        return None;
+    }
+    let rate = gflop / (r.median_ms / 1e3);
+    let peak = f
+        .fma_peak
+        .iter()
+        .find(|p| r.threads > 0 && p.threads == r.threads && p.machine == r.machine)
+        .map(|p| 100.0 * rate / p.gflops);
+    Some((rate, peak))
+}
+
 /// The Markdown report: every record, the fast paths' speed-up over burn op by op, and each NinA
 /// model's speed-up over each diffusion preset on the same adapter.
 pub fn table(f: &BenchFile) -> String {
@@ -26,19 +50,41 @@ pub fn table(f: &BenchFile) -> String {
         f.versions["nina"].as_str().unwrap_or("?"),
         f.versions["profile"].as_str().unwrap_or("?")
     ));
-    s.push_str("| model | path | adapter | api | batch | setup ms | first call ms | median ms | p10 ms | p90 ms | per sample us | dispatches | submissions | max abs diff | status |\n");
-    s.push_str("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    for p in &f.fma_peak {
+        s.push_str(&format!(
+            "FMA peak on {}: {:.1} GFLOP/s on {} thread{} ({})\n",
+            p.machine,
+            p.gflops,
+            p.threads,
+            if p.threads == 1 { "" } else { "s" },
+            p.kernel
+        ));
+    }
+    if !f.fma_peak.is_empty() {
+        s.push('\n');
+    }
+    s.push_str("| model | path | adapter | api | batch | setup ms | first call ms | median ms | p10 ms | p90 ms | per sample us | GFLOP/s | % of FMA peak | dispatches | submissions | max abs diff | status |\n");
+    s.push_str(
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n",
+    );
     for r in &f.results {
         if !(ok(r) || r.status == "mismatch") {
             s.push_str(&format!(
-                "| {} | {} | {} | {} | {} | | | | | | | | | | {} |\n",
+                "| {} | {} | {} | {} | {} | | | | | | | | | | | | {} |\n",
                 r.model, r.path, r.adapter, r.api, r.batch, r.status
             ));
             continue;
         }
+        let (rate, share) = match achieved(f, r) {
+            Some((g, p)) => (
+                format!("{g:.1}"),
+                p.map_or(String::new(), |p| format!("{p:.0}%")),
+            ),
+            None => (String::new(), String::new()),
+        };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.1} | {:.2} | {:.4} | {:.4} | {:.4} | {:.1} | {} | {} | {:.1e} | {} |\n",
-            r.model, r.path, r.adapter, r.api, r.batch, r.setup_ms, r.first_call_ms, r.median_ms, r.p10_ms, r.p90_ms, r.per_sample_us, r.dispatches, r.submissions, r.max_abs_diff, r.status
+            "| {} | {} | {} | {} | {} | {:.1} | {:.2} | {:.4} | {:.4} | {:.4} | {:.1} | {} | {} | {} | {} | {:.1e} | {} |\n",
+            r.model, r.path, r.adapter, r.api, r.batch, r.setup_ms, r.first_call_ms, r.median_ms, r.p10_ms, r.p90_ms, r.per_sample_us, rate, share, r.dispatches, r.submissions, r.max_abs_diff, r.status
         ));
     }
     let same_place = |a: &Record, b: &Record| {

@@ -10,6 +10,7 @@
 pub mod action_stats;
 pub mod encoder;
 pub mod file;
+pub mod flops;
 pub mod flow;
 pub mod layers;
 pub mod walk;

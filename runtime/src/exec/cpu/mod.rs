@@ -8,6 +8,7 @@ mod gemm;
 mod kernels;
 mod mlp;
 mod panels;
+pub mod peak;
 mod step;
 mod team;
 mod trans;
