@@ -3,7 +3,7 @@
 # real wgpu adapter when lavapipe is installed; the burn paths included); the lean CLI (no burn) built
 # and run; a type-check of the CUDA training build; the Python package installed the README's way and
 # its tests; the browser package built and driven in headless Chromium (WebGPU and the CPU fallback,
-# parity with the native CLI, the benchmark page); the MetaWorld client against a real `nina serve`;
+# parity with the native CLI, the benchmark page with onnxruntime-web beside nina); the MetaWorld client against a real `nina serve`;
 # a small load test of the server; the docs' result tables against the raw reports. Prerequisites are
 # installed by .ci/run.
 set -euo pipefail
@@ -62,8 +62,9 @@ else
 fi
 
 if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -d web/e2e/node_modules ]; then
-  step "browser: build the wasm package, drive the page in headless Chromium"
+  step "browser: build the wasm package and the benchmark page's peers, drive the page in headless Chromium"
   bash web/build.sh
+  bash web/peers.sh "$NINA" "$PY"
   parity=$(mktemp --suffix .json)
   "$NINA" sample --model models/lasa-mlp.safetensors --obs 0.5,-0.3 --task 13 --n 2 \
     --seed 7 --no-clamp --backend cpu --json "$parity" --model-url models/lasa-mlp.safetensors

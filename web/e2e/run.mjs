@@ -24,7 +24,8 @@
 //
 // Launch (a), --enable-unsafe-webgpu: auto on a software adapter binds the CPU path and says why; the
 // default view; the table in step with the drawing; the WebGPU and CPU switches; cross-backend agreement;
-// parity on both; the binding's rules; a 390 x 844 phone; a bad ?model=; bench.html?autorun=1 merged
+// parity on both; the binding's rules, a given config and describe(); a 390 x 844 phone; a bad
+// ?model=; bench.html?autorun=1 (nina's paths and onnxruntime-web's on the same weights) merged
 // with a native `nina bench` file. Launch (b), no flag: the CPU fallback with its reason, the controls,
 // the presets. Screenshots and the bench JSON go to web/e2e/artifacts/. Prints "N passed, M failed".
 
@@ -326,6 +327,7 @@ async function launchWebGPU(P) {
     const rWgsl = await webgpuSwitch(page, P, adapter);
     await cpuSwitch(page, P, rWgsl);
     await bindingRules(page, adapter);
+    await bindingConfigAndDescribe(page);
     await cardLink(page);
     await phoneLayout(page);
     await test('(a) no page errors or console errors on the demo', () => noErrors(M));
@@ -522,6 +524,39 @@ async function bindingRules(page, adapter) {
   });
 }
 
+// load(bytes, backend, config) takes a checkpoint's config as the CLI's --config does, and describe()
+// is the runtime's one description, which the getters agree with.
+async function bindingConfigAndDescribe(page) {
+  await test('(a) the binding loads with a given config and describes itself as the runtime does', async () => {
+    const r = await withPackage(page, async (nina, a) => {
+      const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
+      const msg = async (f) => { try { await f(); return null; } catch (e) { return String(e.message || e); } };
+      const p0 = await nina.NinaPolicy.load(bytes, 'cpu');
+      const cfg = p0.config();
+      const p1 = await nina.NinaPolicy.load(bytes, 'cpu', JSON.stringify(cfg));
+      const obs = Float32Array.from([0.5, -0.3]);
+      const x = await p0.sample(obs, 13, 3, 1, 5), y = await p1.sample(obs, 13, 3, 1, 5);
+      const out = { diff: Math.max(...Array.from(x.actions, (v, i) => Math.abs(v - y.actions[i]))), d: p0.describe(),
+        info: p0.modelInfo(), cfg, enc: p0.encoder(), card: p0.modelCard() };
+      out.badJson = await msg(() => nina.NinaPolicy.load(bytes, 'cpu', '{"backbone": '));
+      out.badField = await msg(() => nina.NinaPolicy.load(bytes, 'cpu', JSON.stringify({ ...cfg, backbone: 'lstm' })));
+      p0.free(); p1.free();
+      return out;
+    }, { model: MODEL || SHIPPED[0] });
+    assert(r.diff === 0, `the same file with its own config given samples differently (max diff ${r.diff})`);
+    assert(r.badJson && /config/i.test(r.badJson), `malformed config JSON: ${r.badJson}`);
+    assert(r.badField && /backbone/.test(r.badField), `backbone lstm: ${r.badField}`);
+    const d = r.d;
+    for (const k of ['kind', 'params', 'trainable_params', 'encoder_params', 'format', 'tensors', 'unused_tensors', 'action_stats', 'model_card', 'source', 'config', 'encoder']) {
+      assert(k in d, `describe() has no ${k}: ${Object.keys(d)}`);
+    }
+    assert(d.kind === 'nina' && d.params === r.info.params && d.source === r.info.source, `describe() ${JSON.stringify({ kind: d.kind, params: d.params })} vs modelInfo() ${JSON.stringify(r.info)}`);
+    assert(JSON.stringify(d.config) === JSON.stringify(r.cfg) && JSON.stringify(d.encoder) === JSON.stringify(r.enc) &&
+      JSON.stringify(d.model_card) === JSON.stringify(r.card), 'config() / encoder() / modelCard() differ from describe()');
+    return `config given: same samples; malformed and bad configs refused ("${r.badField.slice(0, 80)}"); describe(): ${d.kind}, ${d.params} params, ${d.format}`;
+  });
+}
+
 // The model card link points at the card beside the model, and it is served.
 async function cardLink(page) {
   await test('(a) the model card link is the card beside the model', async () => {
@@ -586,6 +621,8 @@ async function badModel(L) {
 // bench.html?autorun=1, its JSON, and `nina bench --merge` with a native file
 
 const BENCH_MODELS = ['nina-mlp', 'nina-transformer', 'lasa-mlp', 'lasa-transformer'];
+// bench.html's peers: onnxruntime-web's wasm and WebGPU providers.
+const PEERS = ['onnxruntime-web-wasm', 'onnxruntime-web-webgpu'];
 
 async function benchTest(L, adapter) {
   const W = await watchedPage(L, 'bench');
@@ -623,8 +660,10 @@ async function benchAutorun(W, adapter, jsonPath) {
     assert(file.versions && file.versions.nina && file.versions.profile, `versions ${JSON.stringify(file.versions)}`);
     const want = [];
     if (adapter) for (const b of [1, 64]) want.push(['bare-round-trip', 'probe', b]);
-    for (const m of BENCH_MODELS) for (const b of [1, 64]) for (const p of adapter ? ['wgsl', 'cpu'] : ['cpu']) want.push([m, p, b]);
-    const api = { wgsl: 'webgpu', cpu: 'wasm32', probe: 'webgpu' };
+    // nina's paths, then onnxruntime-web's providers on the same weights (web/peers.sh serves them).
+    const paths = adapter ? ['wgsl', 'cpu', ...PEERS] : ['cpu', PEERS[0]];
+    for (const m of BENCH_MODELS) for (const b of [1, 64]) for (const p of paths) want.push([m, p, b]);
+    const api = { wgsl: 'webgpu', cpu: 'wasm32', probe: 'webgpu', 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
     const bad = [], skipped = [];
     for (const [m, p, b] of want) {
       const rs = file.results.filter((r) => r.model === m && r.path === p && r.batch === b);
@@ -638,7 +677,7 @@ async function benchAutorun(W, adapter, jsonPath) {
       if (r.api !== api[p]) bad.push(`${id}: api ${r.api}`);
       if (r.reference !== 'wasm32 cpu') bad.push(`${id}: reference ${r.reference}`);
       if (typeof r.max_abs_diff !== 'number' || !Number.isFinite(r.max_abs_diff)) bad.push(`${id}: max_abs_diff ${r.max_abs_diff}`);
-      if (/^skipped: one call predicted/.test(r.status) && isSoftware(adapter) && p === 'wgsl' && b > 1) { skipped.push(id); continue; }
+      if (/^skipped: one call predicted/.test(r.status) && isSoftware(adapter) && api[p] === 'webgpu' && b > 1) { skipped.push(id); continue; }
       if (r.status !== 'ok') { bad.push(`${id}: status ${r.status} (max |diff| ${r.max_abs_diff})`); continue; }
       if (!(r.runs >= 3 && r.samples_ms.length === r.runs && r.samples_ms.every((v) => Number.isFinite(v) && v >= 0))) bad.push(`${id}: ${r.runs} runs, ${r.samples_ms.length} samples`);
       if (!(r.p10_ms <= r.median_ms && r.median_ms <= r.p90_ms)) bad.push(`${id}: p10 ${r.p10_ms} median ${r.median_ms} p90 ${r.p90_ms}`);
@@ -646,6 +685,12 @@ async function benchAutorun(W, adapter, jsonPath) {
       if (p === 'wgsl' && !(r.dispatches > 0 && r.submissions > 0)) bad.push(`${id}: ${r.dispatches} dispatches, ${r.submissions} submissions`);
     }
     if (file.results.length !== want.length) bad.push(`${file.results.length} records, expected ${want.length}`);
+    // Each runtime's download, as served: nina's package and ort's files for each provider.
+    for (const rt of ['nina', ...PEERS]) {
+      const d = file.downloads && file.downloads[rt];
+      if (!(d && d.bytes > 0 && d.files.length >= 2)) bad.push(`downloads.${rt}: ${JSON.stringify(d)}`);
+    }
+    if (!/^\d+\.\d+\.\d+$/.test(file.versions['onnxruntime-web'] || '')) bad.push(`versions.onnxruntime-web ${file.versions['onnxruntime-web']}`);
     assert(bad.length === 0, `bad records:\n    ${bad.join('\n    ')}`);
     const ran = want.length - skipped.length;
     assert(st.rows === want.length && st.plotBars === ran, `page shows ${st.rows} table rows and ${st.plotBars} bars for ${want.length} records (${ran} ran)`);
@@ -673,7 +718,7 @@ async function benchSoftwareFlag(W, adapter, file) {
     const a = file.adapters[0];
     assert(a && /software adapter/.test(a.driver) && /say nothing about real GPUs/.test(a.driver), `adapters[0] ${JSON.stringify(a)}`);
     if (/swiftshader/i.test(JSON.stringify(adapter))) assert(/SwiftShader/.test(a.driver) && /SwiftShader/.test(warning || ''), `SwiftShader not named: ${a.driver} / ${warning}`);
-    for (const r of file.results.filter((x) => x.path !== 'cpu')) assert(/\[software\]$/.test(r.adapter), `${r.model} ${r.path}: adapter "${r.adapter}" not flagged`);
+    for (const r of file.results.filter((x) => x.api === 'webgpu')) assert(/\[software\]$/.test(r.adapter), `${r.model} ${r.path}: adapter "${r.adapter}" not flagged`);
     assert(warning, 'no warning on the page');
     return warning;
   });

@@ -8,6 +8,12 @@
 // lasa-transformer), ?paths=wgsl,cpu, ?batch=1,64, ?probe=0 (leave the probe out), ?seed=N,
 // ?max_call_s=S (skip, as a row saying so, a WebGPU record whose one call is predicted from a smaller
 // batch of the same model to take over S seconds: a software adapter's NinA-Transformer at batch 64).
+// ?peers=onnxruntime-web-wasm,onnxruntime-web-webgpu (the default; ?peers= leaves them out) times
+// onnxruntime-web on the same weights: the graphs tools/onnx_export.py writes from the same files
+// (web/peers.sh puts them in onnx/ and ort's runtime in ort/, served from here, no CDN), its wasm
+// provider on ?ort_threads=N threads (default 1; more only where the page is cross-origin isolated, as
+// web/serve.py serves it) and its WebGPU provider, each checked against the wasm CPU path like nina's
+// rows. The presets' graphs are of seed 0's weights: with another ?seed their rows say so.
 // When a run ends: body[data-bench-done="1"] and the JSON in <pre id="bench-json">
 // (body[data-bench-done="error"] and #bench-error when it could not run at all).
 
@@ -26,14 +32,23 @@ const CFG = {
   // Skip a WebGPU record whose calls would take longer than this, predicted from the same model at a
   // smaller batch (linearly: an upper bound); unset, everything runs. For CI on software adapters.
   maxCallS: Number(params.get('max_call_s')) > 0 ? Number(params.get('max_call_s')) : 0,
+  peers: params.has('peers') ? list('peers', '') : ['onnxruntime-web-wasm', 'onnxruntime-web-webgpu'],
+  ortThreads: Number.isInteger(Number(params.get('ort_threads'))) && Number(params.get('ort_threads')) > 0 ? Number(params.get('ort_threads')) : 1,
 };
 // The paper's chunk (T = 10, D = 7): the probe moves batch x 70 floats each way.
 const PROBE_FLOATS_PER_SAMPLE = 70;
 // The LASA models' observation: the README's example (shape 13 from (0.5, -0.3)).
 const LASA_OBS = { state: [0.5, -0.3], task: 13 };
 const REFERENCE = 'wasm32 cpu';
-const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', probe: 'webgpu' };
-const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', probe: '#8c8c8c' };
+const PEER_API = { 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
+const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', probe: 'webgpu', ...PEER_API };
+const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', probe: '#8c8c8c', 'onnxruntime-web-wasm': '#2ca02c', 'onnxruntime-web-webgpu': '#9467bd' };
+// What each runtime downloads (the files the page fetches for it; the models' weights apart).
+const RUNTIME_FILES = {
+  nina: ['pkg/nina_web.js', 'pkg/nina_web_bg.wasm'],
+  'onnxruntime-web-wasm': ['ort/ort.wasm.min.mjs', 'ort/ort-wasm-simd-threaded.mjs', 'ort/ort-wasm-simd-threaded.wasm'],
+  'onnxruntime-web-webgpu': ['ort/ort.webgpu.min.mjs', 'ort/ort-wasm-simd-threaded.asyncify.mjs', 'ort/ort-wasm-simd-threaded.asyncify.wasm'],
+};
 
 const $ = (id) => document.getElementById(id);
 const B = { nina: null, adapter: null, build: null, timerMs: null, file: null, running: false };
@@ -139,12 +154,23 @@ function gpuAdapterLabel() {
 }
 
 function newRecord(model, path, batch) {
+  const ort = `onnxruntime-web ${B.ortVersion || '?'}`;
+  const adapter = path === 'cpu' ? 'cpu'
+    : path === 'onnxruntime-web-wasm' ? `${ort}, ${ortThreads()} thread${ortThreads() === 1 ? '' : 's'}`
+      : path === 'onnxruntime-web-webgpu' ? `${ort} on ${gpuAdapterLabel()}` : gpuAdapterLabel();
   return {
-    model, path, adapter: path === 'cpu' ? 'cpu' : gpuAdapterLabel(), api: PATH_API[path] || path,
+    model, path, adapter, api: PATH_API[path] || path,
     machine: B.host, batch, setup_ms: 0, first_call_ms: 0, median_ms: 0, p10_ms: 0, p90_ms: 0,
     per_sample_us: 0, runs: 0, dispatches: 0, submissions: 0, max_abs_diff: 0, status: 'ok',
     samples_ms: [], reference: REFERENCE,
+    threads: path === 'cpu' ? 1 : path === 'onnxruntime-web-wasm' ? ortThreads() : 0,
   };
+}
+
+// The wasm provider's threads: what ?ort_threads asks, where the page may run threads at all (ort
+// falls back to one without cross-origin isolation).
+function ortThreads() {
+  return globalThis.crossOriginIsolated ? CFG.ortThreads : 1;
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -169,7 +195,7 @@ async function subject(name) {
 function plan() {
   const rows = [];
   if (CFG.probe && CFG.paths.includes('wgsl')) for (const b of CFG.batch) rows.push({ model: 'bare-round-trip', path: 'probe', batch: b });
-  for (const m of CFG.models) for (const b of CFG.batch) for (const p of CFG.paths) rows.push({ model: m, path: p, batch: b });
+  for (const m of CFG.models) for (const b of CFG.batch) for (const p of [...CFG.paths, ...CFG.peers]) rows.push({ model: m, path: p, batch: b });
   return rows;
 }
 
@@ -236,10 +262,94 @@ async function measureProbe(rec, gpuPolicy, say) {
   }
 }
 
+// onnxruntime-web, loaded once per provider (its own bundle each; ort reads env.wasm before the first
+// session, so the thread count is fixed per page load).
+async function ortModule(path) {
+  B.ort = B.ort || {};
+  if (!B.ort[path]) {
+    B.ort[path] = (async () => {
+      const file = path === 'onnxruntime-web-webgpu' ? 'ort.webgpu.min.mjs' : 'ort.wasm.min.mjs';
+      let ort;
+      try { ort = await import(`./ort/${file}`); } catch (e) {
+        throw new Error(`onnxruntime-web is not served here (ort/${file}: ${errText(e)}; run web/peers.sh)`);
+      }
+      ort.env.wasm.wasmPaths = new URL('ort/', location.href).href;
+      ort.env.wasm.numThreads = path === 'onnxruntime-web-wasm' ? ortThreads() : 1;
+      return ort;
+    })();
+  }
+  return B.ort[path];
+}
+
+// The ONNX graph of a model, fetched once.
+async function onnxGraph(model) {
+  B.graphs = B.graphs || {};
+  if (!B.graphs[model]) {
+    B.graphs[model] = (async () => {
+      const r = await fetch(`onnx/${model}.onnx`);
+      if (!r.ok) throw new Error(`no ONNX graph onnx/${model}.onnx (HTTP ${r.status}; run web/peers.sh)`);
+      return new Uint8Array(await r.arrayBuffer());
+    })();
+  }
+  return B.graphs[model];
+}
+
+// One peer record: a session on the provider, the same observation and noise as nina's rows, the
+// actions checked against the wasm CPU path before the timing.
+async function measurePeer(rec, s, z, xRef, scale, say) {
+  if (s.name.startsWith('nina-') && CFG.seed !== 0) throw new Error(`the ONNX graphs are of seed 0's weights (this run: ?seed=${CFG.seed})`);
+  const ort = await ortModule(rec.path);
+  const graph = await onnxGraph(s.name);
+  say('creating the session');
+  const t0 = performance.now();
+  const ep = rec.path === 'onnxruntime-web-webgpu' ? 'webgpu' : 'wasm';
+  const sess = await ort.InferenceSession.create(graph, { executionProviders: [ep], graphOptimizationLevel: 'all' });
+  try {
+    rec.setup_ms = performance.now() - t0;
+    const { act_window_size: T, action_dim: D } = s.cfg;
+    const b = rec.batch;
+    const feeds = { z: new ort.Tensor('float32', z, [1, b, T, D]) };
+    if (sess.inputNames.includes('h')) feeds.h = new ort.Tensor('float32', s.obs, [1, s.obs.length]);
+    if (sess.inputNames.includes('obs')) feeds.obs = new ort.Tensor('float32', s.obs, [1, s.obs.length]);
+    if (sess.inputNames.includes('task')) feeds.task = new ort.Tensor('int64', BigInt64Array.from([BigInt(s.task)]), [1]);
+    const call = () => sess.run(feeds, ['actions']);
+    say('first call and check');
+    const t1 = performance.now();
+    const out = (await call()).actions.data;
+    rec.first_call_ms = performance.now() - t1;
+    if (out.length !== xRef.length) throw new Error(`returned ${out.length} values, expected ${xRef.length}`);
+    let d = 0;
+    for (let i = 0; i < xRef.length; i++) d = Math.max(d, Math.abs(out[i] - xRef[i]));
+    rec.max_abs_diff = d;
+    const times = await timeRuns(call, rec.first_call_ms, (n) => say(`timing (${n} runs)`));
+    summarise(rec, times);
+    if (!(rec.max_abs_diff <= 1e-3 * scale)) rec.status = 'mismatch';
+  } finally {
+    await sess.release();
+  }
+}
+
+// Bytes of each runtime's files as served (Content-Length of a HEAD request; null where not served).
+async function downloads() {
+  const size = async (u) => {
+    try {
+      const r = await fetch(u, { method: 'HEAD' });
+      const n = Number(r.headers.get('content-length'));
+      return r.ok && Number.isFinite(n) ? n : null;
+    } catch { return null; }
+  };
+  const out = {};
+  for (const [rt, files] of Object.entries(RUNTIME_FILES)) {
+    const sizes = await Promise.all(files.map(size));
+    out[rt] = sizes.some((n) => n == null) ? null : { files, bytes: sizes.reduce((a, b) => a + b, 0) };
+  }
+  return out;
+}
+
 // Seconds one WebGPU call of (model, batch) would take, scaled linearly from the largest smaller batch
 // that ran, when that is over ?max_call_s; else null.
 function predictedCallS(results, model, path, batch) {
-  if (!CFG.maxCallS || path !== 'wgsl') return null;
+  if (!CFG.maxCallS || PATH_API[path] !== 'webgpu' || path === 'probe') return null;
   const base = results.filter((r) => r.model === model && r.path === path && r.batch < batch && r.status === 'ok')
     .sort((a, b) => b.batch - a.batch)[0];
   if (!base) return null;
@@ -306,9 +416,10 @@ async function run() {
             results.push(rec); done++; render(results);
             continue;
           }
-          if (row.path === 'wgsl' && !B.adapter.available) throw new Error(`no WebGPU adapter: ${B.adapter.reason}`);
-          if (!(row.path in PATH_API) || row.path === 'probe') throw new Error(`unknown path \`${row.path}\` (wgsl, cpu)`);
-          await measurePolicy(rec, s, z, xRef, scale, (w) => say(row, w));
+          if (PATH_API[row.path] === 'webgpu' && !B.adapter.available) throw new Error(`no WebGPU adapter: ${B.adapter.reason}`);
+          if (!(row.path in PATH_API) || row.path === 'probe') throw new Error(`unknown path \`${row.path}\` (wgsl, cpu, ${Object.keys(PEER_API).join(', ')})`);
+          if (row.path in PEER_API) await measurePeer(rec, s, z, xRef, scale, (w) => say(row, w));
+          else await measurePolicy(rec, s, z, xRef, scale, (w) => say(row, w));
         } catch (e) { rec.status = `failed: ${errText(e)}`; }
         results.push(rec); done++; render(results);
         await yieldNow();
@@ -344,10 +455,13 @@ function benchFile(results) {
     versions: {
       nina: B.build.nina, profile: B.build.profile, wasm_bindgen: B.buildFile.wasm_bindgen || 'unknown',
       browser: browserName(), timer_resolution_ms: B.timerMs, cross_origin_isolated: !!globalThis.crossOriginIsolated,
+      ...(B.ortVersion ? { 'onnxruntime-web': B.ortVersion } : {}),
     },
     date: `unix ${Math.floor(Date.now() / 1000)}`,
     revision: B.buildFile.revision || 'unknown',
     runner: navigator.userAgent,
+    // What each runtime downloads, in bytes as served (the models' weights apart).
+    downloads: B.downloads,
     results,
   };
 }
@@ -432,6 +546,10 @@ async function main() {
   B.build = mod.buildInfo();
   B.adapter = await mod.webgpuAdapter();
   B.host = `browser (${browserName()})`;
+  B.ortVersion = await fetch('ort/VERSION').then((r) => (r.ok ? r.text() : null)).then((t) => (t ? t.trim() : null)).catch(() => null);
+  B.downloads = await downloads();
+  const mb = (d) => (d ? `${(d.bytes / 1e6).toFixed(2)} MB` : 'not served here');
+  $('env-downloads').textContent = Object.entries(B.downloads).map(([k, d]) => `${k}: ${mb(d)}`).join('; ');
   const a = B.adapter;
   $('env-adapter').textContent = a.available
     ? `${adapterName(a)}: vendor "${a.vendor}", architecture "${a.architecture}", device "${a.device}", description "${a.description}", isFallbackAdapter ${a.is_fallback_adapter}`
