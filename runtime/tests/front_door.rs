@@ -101,9 +101,15 @@ const EXEC_ALLOWED: &[&str] = &[
 #[test]
 fn front_ends_import_the_policy_layer_not_the_executors() {
     let mut files = Vec::new();
-    for d in &front_ends() {
+    // Every crate above the runtime, the training crate's evaluation included.
+    let train = Path::new(env!("CARGO_MANIFEST_DIR")).join("../train/src");
+    for d in front_ends().iter().chain([&train]) {
         rust_files(d, &mut files);
     }
+    assert!(
+        files.iter().any(|f| f.ends_with("eval.rs")),
+        "train/src not scanned"
+    );
     let mut found = Vec::new();
     for f in &files {
         let text = std::fs::read_to_string(f).unwrap();

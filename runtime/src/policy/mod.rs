@@ -45,7 +45,7 @@ use std::sync::Arc;
 /// Sampled action chunks with their log-likelihoods (the convenience API's result).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Samples {
-    /// [B, n, T, D] flattened; clamped to [-1, 1] when the policy's clamp is on.
+    /// [B, n, T, D] flattened; clamped to [-1, 1] (the reference's final clamp; `Request::with_clamp(false)` for the raw inverse).
     pub actions: Vec<f32>,
     /// log p(x | h) of the unclamped sample x, [B, n], in nats.
     pub log_prob: Vec<f32>,
@@ -61,7 +61,6 @@ pub struct Policy {
     model: Option<Arc<NinaModel>>,
     info: PolicyInfo,
     rng: ChaCha8Rng,
-    clamp: bool,
 }
 
 impl Policy {
@@ -88,7 +87,6 @@ impl Policy {
             model,
             info,
             rng: ChaCha8Rng::seed_from_u64(0),
-            clamp: true,
         }
     }
 
@@ -151,15 +149,6 @@ impl Policy {
     /// Device work of the last call (dispatches and submissions on the fused GPU path).
     pub fn stats(&self) -> ExecStats {
         self.exec.stats()
-    }
-
-    /// The reference clamps sampled actions to [-1, 1]; on by default (the convenience API).
-    pub fn set_clamp(&mut self, on: bool) {
-        self.clamp = on;
-    }
-
-    pub fn clamp(&self) -> bool {
-        self.clamp
     }
 
     /// Restarts the policy's own noise stream (`Noise::Stream`).
@@ -359,7 +348,6 @@ impl Policy {
         let req = Request::sample(h, n_obs, n_samples)
             .with_noise(noise)
             .with_temperature(temperature)
-            .with_clamp(self.clamp)
             .with_log_prob(self.kind().has_density());
         self.samples(req)
     }
