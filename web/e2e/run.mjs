@@ -661,9 +661,11 @@ async function benchAutorun(W, adapter, jsonPath) {
     const want = [];
     if (adapter) for (const b of [1, 64]) want.push(['bare-round-trip', 'probe', b]);
     // nina's paths, then onnxruntime-web's providers on the same weights (web/peers.sh serves them).
-    const paths = adapter ? ['wgsl', 'cpu', ...PEERS] : ['cpu', PEERS[0]];
+    // cpu-workers: the CPU path on the browser's cores in Web Workers (where it has more than one).
+    const workers = file.machine.cores > 1 ? ['cpu-workers'] : [];
+    const paths = adapter ? ['wgsl', 'cpu', ...workers, ...PEERS] : ['cpu', ...workers, PEERS[0]];
     for (const m of BENCH_MODELS) for (const b of [1, 64]) for (const p of paths) want.push([m, p, b]);
-    const api = { wgsl: 'webgpu', cpu: 'wasm32', probe: 'webgpu', 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
+    const api = { wgsl: 'webgpu', cpu: 'wasm32', 'cpu-workers': 'wasm32', probe: 'webgpu', 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
     const bad = [], skipped = [];
     for (const [m, p, b] of want) {
       const rs = file.results.filter((r) => r.model === m && r.path === p && r.batch === b);

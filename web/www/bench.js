@@ -8,6 +8,8 @@
 // lasa-transformer), ?paths=wgsl,cpu, ?batch=1,64, ?probe=0 (leave the probe out), ?seed=N,
 // ?max_call_s=S (skip, as a row saying so, a WebGPU record whose one call is predicted from a smaller
 // batch of the same model to take over S seconds: a software adapter's NinA-Transformer at batch 64).
+// ?workers=N (default: the browser's logical cores, at most 8; 1 leaves the row out): the cpu-workers
+// rows run the CPU path in wasm on N Web Workers (workers.js), each call split by its samples.
 // ?peers=onnxruntime-web-wasm,onnxruntime-web-webgpu (the default; ?peers= leaves them out) times
 // onnxruntime-web on the same weights: the graphs tools/onnx_export.py writes from the same files
 // (web/peers.sh puts them in onnx/ and ort's runtime in ort/, served from here, no CDN), its wasm
@@ -17,6 +19,8 @@
 // When a run ends: body[data-bench-done="1"] and the JSON in <pre id="bench-json">
 // (body[data-bench-done="error"] and #bench-error when it could not run at all).
 
+import { NinaWorkers } from './workers.js';
+
 const params = new URLSearchParams(location.search);
 const list = (k, d) => (params.get(k) || d).split(',').map((s) => s.trim()).filter(Boolean);
 const ALL_MODELS = ['nina-mlp', 'nina-transformer', 'lasa-mlp', 'lasa-transformer'];
@@ -25,7 +29,9 @@ const CFG = {
   seconds: Number(params.get('seconds')) > 0 ? Number(params.get('seconds')) : 1,
   runs: Number.isInteger(Number(params.get('runs'))) && Number(params.get('runs')) > 0 ? Number(params.get('runs')) : 0,
   models: list('models', ALL_MODELS.join(',')),
-  paths: list('paths', 'wgsl,cpu'),
+  paths: list('paths', 'wgsl,cpu,cpu-workers'),
+  workers: Number.isInteger(Number(params.get('workers'))) && Number(params.get('workers')) > 0
+    ? Number(params.get('workers')) : Math.min(8, navigator.hardwareConcurrency || 1),
   batch: list('batch', '1,64').map(Number),
   probe: params.get('probe') !== '0',
   seed: Number.isSafeInteger(Number(params.get('seed'))) && Number(params.get('seed')) >= 0 ? Number(params.get('seed')) : 0,
@@ -41,8 +47,8 @@ const PROBE_FLOATS_PER_SAMPLE = 70;
 const LASA_OBS = { state: [0.5, -0.3], task: 13 };
 const REFERENCE = 'wasm32 cpu';
 const PEER_API = { 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
-const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', probe: 'webgpu', ...PEER_API };
-const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', probe: '#8c8c8c', 'onnxruntime-web-wasm': '#2ca02c', 'onnxruntime-web-webgpu': '#9467bd' };
+const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', 'cpu-workers': 'wasm32', probe: 'webgpu', ...PEER_API };
+const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', 'cpu-workers': '#d62728', probe: '#8c8c8c', 'onnxruntime-web-wasm': '#2ca02c', 'onnxruntime-web-webgpu': '#9467bd' };
 // What each runtime downloads (the files the page fetches for it; the models' weights apart).
 const RUNTIME_FILES = {
   nina: ['pkg/nina_web.js', 'pkg/nina_web_bg.wasm'],
@@ -155,7 +161,7 @@ function gpuAdapterLabel() {
 
 function newRecord(model, path, batch) {
   const ort = `onnxruntime-web ${B.ortVersion || '?'}`;
-  const adapter = path === 'cpu' ? 'cpu'
+  const adapter = path === 'cpu' ? 'cpu' : path === 'cpu-workers' ? `cpu, ${CFG.workers} workers`
     : path === 'onnxruntime-web-wasm' ? `${ort}, ${ortThreads()} thread${ortThreads() === 1 ? '' : 's'}`
       : path === 'onnxruntime-web-webgpu' ? `${ort} on ${gpuAdapterLabel()}` : gpuAdapterLabel();
   return {
@@ -163,7 +169,7 @@ function newRecord(model, path, batch) {
     machine: B.host, batch, setup_ms: 0, first_call_ms: 0, median_ms: 0, p10_ms: 0, p90_ms: 0,
     per_sample_us: 0, runs: 0, dispatches: 0, submissions: 0, max_abs_diff: 0, status: 'ok',
     samples_ms: [], reference: REFERENCE,
-    threads: path === 'cpu' ? 1 : path === 'onnxruntime-web-wasm' ? ortThreads() : 0,
+    threads: path === 'cpu' ? 1 : path === 'cpu-workers' ? CFG.workers : path === 'onnxruntime-web-wasm' ? ortThreads() : 0,
   };
 }
 
@@ -181,21 +187,27 @@ async function subject(name) {
   if (name === 'nina-mlp' || name === 'nina-transformer') {
     const ref = await N.preset(name, CFG.seed, 'cpu');
     const cfg = ref.config();
-    return { name, ref, cfg, obs: normals(cfg.vlm_dim, CFG.seed + 1), task: 0 };
+    const chunk = cfg.act_window_size * cfg.action_dim;
+    return { name, ref, cfg, obs: normals(cfg.vlm_dim, CFG.seed + 1), task: 0,
+      workers: () => NinaWorkers.preset(name, CFG.seed, CFG.workers, chunk) };
   }
   const m = /^lasa-(mlp|transformer)$/.exec(name);
   if (!m) throw new Error(`unknown model \`${name}\` (${ALL_MODELS.join(', ')})`);
   const url = `models/${name}.safetensors`;
   const resp = await fetch(url);
   if (!resp.ok) throw new Error(`could not fetch ${url}: HTTP ${resp.status}`);
-  const ref = await N.load(new Uint8Array(await resp.arrayBuffer()), 'cpu');
-  return { name, ref, cfg: ref.config(), obs: Float32Array.from(LASA_OBS.state), task: LASA_OBS.task };
+  const bytes = new Uint8Array(await resp.arrayBuffer());
+  const ref = await N.load(bytes, 'cpu');
+  const cfg = ref.config();
+  return { name, ref, cfg, obs: Float32Array.from(LASA_OBS.state), task: LASA_OBS.task,
+    workers: () => NinaWorkers.load(bytes, CFG.workers, cfg.act_window_size * cfg.action_dim) };
 }
 
 function plan() {
   const rows = [];
   if (CFG.probe && CFG.paths.includes('wgsl')) for (const b of CFG.batch) rows.push({ model: 'bare-round-trip', path: 'probe', batch: b });
-  for (const m of CFG.models) for (const b of CFG.batch) for (const p of [...CFG.paths, ...CFG.peers]) rows.push({ model: m, path: p, batch: b });
+  const paths = CFG.paths.filter((p) => p !== 'cpu-workers' || CFG.workers > 1);
+  for (const m of CFG.models) for (const b of CFG.batch) for (const p of [...paths, ...CFG.peers]) rows.push({ model: m, path: p, batch: b });
   return rows;
 }
 
@@ -260,6 +272,30 @@ async function measureProbe(rec, gpuPolicy, say) {
   } finally {
     probe.free();
   }
+}
+
+// The CPU path on CFG.workers Web Workers, built once per model (setup_ms: that build, on each of its
+// records), each call split by its samples.
+async function measureWorkers(rec, s, z, xRef, scale, say) {
+  if (!s.pool) {
+    say(`starting ${CFG.workers} workers`);
+    const t0 = performance.now();
+    s.pool = await s.workers();
+    s.poolMs = performance.now() - t0;
+  }
+  rec.setup_ms = s.poolMs;
+  const call = () => s.pool.sampleWithNoise(s.obs, s.task, z, false);
+  say('first call and check');
+  const t1 = performance.now();
+  const r = await call();
+  rec.first_call_ms = performance.now() - t1;
+  if (r.actions.length !== xRef.length) throw new Error(`returned ${r.actions.length} values, expected ${xRef.length}`);
+  let d = 0;
+  for (let i = 0; i < xRef.length; i++) d = Math.max(d, Math.abs(r.actions[i] - xRef[i]));
+  rec.max_abs_diff = d;
+  const times = await timeRuns(call, rec.first_call_ms, (n) => say(`timing (${n} runs)`));
+  summarise(rec, times);
+  if (!(rec.max_abs_diff <= 1e-3 * scale)) rec.status = 'mismatch';
 }
 
 // onnxruntime-web, loaded once per provider (its own bundle each; ort reads env.wasm before the first
@@ -417,15 +453,16 @@ async function run() {
             continue;
           }
           if (PATH_API[row.path] === 'webgpu' && !B.adapter.available) throw new Error(`no WebGPU adapter: ${B.adapter.reason}`);
-          if (!(row.path in PATH_API) || row.path === 'probe') throw new Error(`unknown path \`${row.path}\` (wgsl, cpu, ${Object.keys(PEER_API).join(', ')})`);
+          if (!(row.path in PATH_API) || row.path === 'probe') throw new Error(`unknown path \`${row.path}\` (wgsl, cpu, cpu-workers, ${Object.keys(PEER_API).join(', ')})`);
           if (row.path in PEER_API) await measurePeer(rec, s, z, xRef, scale, (w) => say(row, w));
+          else if (row.path === 'cpu-workers') await measureWorkers(rec, s, z, xRef, scale, (w) => say(row, w));
           else await measurePolicy(rec, s, z, xRef, scale, (w) => say(row, w));
         } catch (e) { rec.status = `failed: ${errText(e)}`; }
         results.push(rec); done++; render(results);
         await yieldNow();
       }
     }
-    if (s) s.ref.free();
+    if (s) { s.ref.free(); if (s.pool) s.pool.free(); }
   }
 
   B.file = benchFile(results);
