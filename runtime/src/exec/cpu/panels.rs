@@ -105,14 +105,86 @@ unsafe fn panels_portable<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize) {
     while o0 < end {
         let mut r0 = 0;
         while r0 + 4 <= g.rows {
-            portable_tile::<FMA, 4>(g, r0, o0);
+            tile::<FMA, 4>(g, r0, o0);
             r0 += 4;
         }
         while r0 < g.rows {
-            portable_tile::<FMA, 1>(g, r0, o0);
+            tile::<FMA, 1>(g, r0, o0);
             r0 += 1;
         }
         o0 += PAD;
+    }
+}
+
+/// The portable tile, or in a wasm build with simd128 the explicit form of its 4-row tiles (the same
+/// arithmetic in the same order, so the same bits; `simd128` below). Single rows stay portable: the
+/// explicit 1-row form measured slower (NinA-MLP batch 1 in Chromium 0.36-0.40 ms against 0.28).
+#[inline(always)]
+unsafe fn tile<const FMA: bool, const R: usize>(g: &RawGemm, r0: usize, o0: usize) {
+    #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+    if R == 4 {
+        simd128::tile::<R>(g, r0, o0, 0);
+        simd128::tile::<R>(g, r0, o0, 8);
+        return;
+    }
+    portable_tile::<FMA, R>(g, r0, o0);
+}
+
+/// The browser's tile: wasm simd128, R rows x 8 columns (half a panel) in 2R vectors, so the
+/// accumulators, the two weight vectors and the splat fit x86's 16 vector registers when the browser
+/// compiles it (the portable 4 x 16 tile, auto-vectorised, does not). Multiply, then add, in the
+/// portable tile's order: the same bits as `portable_tile::<false, R>`.
+#[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+mod simd128 {
+    use super::{RawGemm, PAD};
+    use core::arch::wasm32::*;
+    use core::ptr::{read_unaligned, write_unaligned};
+
+    /// Rows r0..r0+R, columns o0+h..o0+h+8 of the panel at o0 (h is 0 or 8).
+    ///
+    /// # Safety
+    /// As `portable_tile`.
+    #[inline(always)]
+    pub unsafe fn tile<const R: usize>(g: &RawGemm, r0: usize, o0: usize, h: usize) {
+        let n = g.out.saturating_sub(o0 + h).min(8);
+        if n == 0 {
+            return;
+        }
+        let panel = g.w.add(o0 * g.inp + h);
+        let mut acc = [[f32x4_splat(0.0); 2]; R];
+        for (r, a) in acc.iter_mut().enumerate() {
+            let mut t = [0.0f32; 8];
+            if g.accumulate {
+                core::ptr::copy_nonoverlapping(
+                    g.y.add((r0 + r) * g.ys + o0 + h),
+                    t.as_mut_ptr(),
+                    n,
+                );
+            } else if !g.bias.is_null() {
+                // The bias has ws (a multiple of PAD) entries: this half panel is in bounds.
+                core::ptr::copy_nonoverlapping(g.bias.add(o0 + h), t.as_mut_ptr(), 8);
+            }
+            *a = [
+                read_unaligned(t.as_ptr() as *const v128),
+                read_unaligned(t.as_ptr().add(4) as *const v128),
+            ];
+        }
+        for i in 0..g.inp {
+            let wp = panel.add(i * PAD);
+            let w0 = read_unaligned(wp as *const v128);
+            let w1 = read_unaligned(wp.add(4) as *const v128);
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xi = f32x4_splat(*g.x.add((r0 + r) * g.xs + i));
+                a[0] = f32x4_add(f32x4_mul(xi, w0), a[0]);
+                a[1] = f32x4_add(f32x4_mul(xi, w1), a[1]);
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            let mut t = [0.0f32; 8];
+            write_unaligned(t.as_mut_ptr() as *mut v128, a[0]);
+            write_unaligned(t.as_mut_ptr().add(4) as *mut v128, a[1]);
+            core::ptr::copy_nonoverlapping(t.as_ptr(), g.y.add((r0 + r) * g.ys + o0 + h), n);
+        }
     }
 }
 
