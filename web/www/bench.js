@@ -225,27 +225,32 @@ function progress(done, total, text) {
   if (!tick.timer) tick.timer = setInterval(() => { if (B.running) show(); }, 500);
 }
 
+// The first call (timed, and checked against the wasm CPU path's actions xRef: beyond 1e-3 * scale the
+// record is marked mismatch and kept), then the timed calls.
+async function checkAndTime(rec, call, actionsOf, xRef, scale, say) {
+  say('first call and check');
+  const t1 = performance.now();
+  const a = actionsOf(await call());
+  rec.first_call_ms = performance.now() - t1;
+  if (a.length !== xRef.length) throw new Error(`returned ${a.length} values, expected ${xRef.length}`);
+  let d = 0;
+  for (let i = 0; i < xRef.length; i++) d = Math.max(d, Math.abs(a[i] - xRef[i]));
+  rec.max_abs_diff = d;
+  const times = await timeRuns(call, rec.first_call_ms, (n) => say(`timing (${n} runs)`));
+  summarise(rec, times);
+  if (!(rec.max_abs_diff <= 1e-3 * scale)) rec.status = 'mismatch';
+}
+
 async function measurePolicy(rec, s, z, xRef, scale, say) {
   const pol = await s.ref.withBackend(rec.path === 'wgsl' ? 'webgpu' : 'cpu');
   try {
     const info = pol.backendInfo();
     if (info.path !== rec.path) throw new Error(`bound ${info.path}, not ${rec.path}: ${info.description}`);
     rec.setup_ms = pol.setupMs();
-    say('first call and check');
-    const t1 = performance.now();
-    const r = await pol.sampleWithNoise(s.obs, s.task, z, false);
-    rec.first_call_ms = performance.now() - t1;
-    let d = 0;
-    for (let i = 0; i < xRef.length; i++) d = Math.max(d, Math.abs(r.actions[i] - xRef[i]));
-    if (r.actions.length !== xRef.length) throw new Error(`returned ${r.actions.length} values, expected ${xRef.length}`);
-    rec.max_abs_diff = d;
-    const times = await timeRuns(() => pol.sampleWithNoise(s.obs, s.task, z, false), rec.first_call_ms,
-      (n) => say(`timing (${n} runs)`));
-    summarise(rec, times);
+    await checkAndTime(rec, () => pol.sampleWithNoise(s.obs, s.task, z, false), (r) => r.actions, xRef, scale, say);
     const st = pol.lastStats();
     rec.dispatches = st.dispatches;
     rec.submissions = st.submissions;
-    if (!(rec.max_abs_diff <= 1e-3 * scale)) rec.status = 'mismatch';
   } finally {
     pol.free();
   }
@@ -284,18 +289,7 @@ async function measureWorkers(rec, s, z, xRef, scale, say) {
     s.poolMs = performance.now() - t0;
   }
   rec.setup_ms = s.poolMs;
-  const call = () => s.pool.sampleWithNoise(s.obs, s.task, z, false);
-  say('first call and check');
-  const t1 = performance.now();
-  const r = await call();
-  rec.first_call_ms = performance.now() - t1;
-  if (r.actions.length !== xRef.length) throw new Error(`returned ${r.actions.length} values, expected ${xRef.length}`);
-  let d = 0;
-  for (let i = 0; i < xRef.length; i++) d = Math.max(d, Math.abs(r.actions[i] - xRef[i]));
-  rec.max_abs_diff = d;
-  const times = await timeRuns(call, rec.first_call_ms, (n) => say(`timing (${n} runs)`));
-  summarise(rec, times);
-  if (!(rec.max_abs_diff <= 1e-3 * scale)) rec.status = 'mismatch';
+  await checkAndTime(rec, () => s.pool.sampleWithNoise(s.obs, s.task, z, false), (r) => r.actions, xRef, scale, say);
 }
 
 // onnxruntime-web, loaded once per provider (its own bundle each; ort reads env.wasm before the first
@@ -348,18 +342,7 @@ async function measurePeer(rec, s, z, xRef, scale, say) {
     if (sess.inputNames.includes('h')) feeds.h = new ort.Tensor('float32', s.obs, [1, s.obs.length]);
     if (sess.inputNames.includes('obs')) feeds.obs = new ort.Tensor('float32', s.obs, [1, s.obs.length]);
     if (sess.inputNames.includes('task')) feeds.task = new ort.Tensor('int64', BigInt64Array.from([BigInt(s.task)]), [1]);
-    const call = () => sess.run(feeds, ['actions']);
-    say('first call and check');
-    const t1 = performance.now();
-    const out = (await call()).actions.data;
-    rec.first_call_ms = performance.now() - t1;
-    if (out.length !== xRef.length) throw new Error(`returned ${out.length} values, expected ${xRef.length}`);
-    let d = 0;
-    for (let i = 0; i < xRef.length; i++) d = Math.max(d, Math.abs(out[i] - xRef[i]));
-    rec.max_abs_diff = d;
-    const times = await timeRuns(call, rec.first_call_ms, (n) => say(`timing (${n} runs)`));
-    summarise(rec, times);
-    if (!(rec.max_abs_diff <= 1e-3 * scale)) rec.status = 'mismatch';
+    await checkAndTime(rec, () => sess.run(feeds, ['actions']), (r) => r.actions.data, xRef, scale, say);
   } finally {
     await sess.release();
   }
