@@ -18,6 +18,9 @@
 // rows. The presets' graphs are of seed 0's weights: with another ?seed their rows say so.
 // When a run ends: body[data-bench-done="1"] and the JSON in <pre id="bench-json">
 // (body[data-bench-done="error"] and #bench-error when it could not run at all).
+//
+// One module of about 600 lines because the page has no bundler (the same reason as app.js); the
+// workers are workers.js, ort's runtime and graphs are served files (web/peers.sh).
 
 import { NinaWorkers } from './workers.js';
 

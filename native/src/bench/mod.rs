@@ -3,6 +3,9 @@
 //! fast path, the fused WGSL kernels and burn op by op; the FLOWER diffusion baseline runs on burn
 //! (ndarray on the CPU, wgpu on each adapter) with its context K/V cached across the Euler steps.
 //! Records keep stable names (docs/benchmarks.md) so files from several machines merge.
+//!
+//! About 580 lines: the flags, the subjects, the runners and the run loop with its merge; the record
+//! and file format are records.rs, the printed table table.rs, the FMA peak runtime/src/exec/cpu/peak.rs.
 
 pub mod records;
 mod table;
