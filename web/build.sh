@@ -13,8 +13,19 @@ cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web
 rm -rf web/www/pkg
 wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg \
   "${CARGO_TARGET_DIR:-target}/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
+# The same package with relaxed SIMD (fused multiply-adds in the CPU path's GEMM tiles) into
+# web/www/pkg-relaxed/; web/www/nina.js loads it where the browser validates relaxed SIMD. Its own
+# target folder: the flags differ, and sharing one would rebuild everything each time.
+RELAXED_TARGET="${CARGO_TARGET_DIR:-target}/wasm-relaxed"
+RUSTFLAGS="-C target-feature=+simd128,+relaxed-simd" CARGO_TARGET_DIR="$RELAXED_TARGET" \
+  cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web
+rm -rf web/www/pkg-relaxed
+wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg-relaxed \
+  "$RELAXED_TARGET/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
 # The page's revision (the benchmark page records it in its JSON, as `nina bench` records its own).
 REV=$(git describe --always --abbrev=12 --dirty 2>/dev/null || echo unknown)
 printf '{"revision": "%s", "wasm_bindgen": "%s", "built": "%s"}\n' "$REV" "$WBV" "$(date -u +%Y-%m-%dT%H:%M:%SZ)" \
   > web/www/pkg/build-info.json
 echo "web/www/pkg: $(du -b web/www/pkg/nina_web_bg.wasm | cut -f1) bytes wasm, $(gzip -9c web/www/pkg/nina_web_bg.wasm | wc -c) gzipped"
+cp web/www/pkg/build-info.json web/www/pkg-relaxed/build-info.json
+echo "web/www/pkg-relaxed: $(du -b web/www/pkg-relaxed/nina_web_bg.wasm | cut -f1) bytes wasm (relaxed SIMD)"

@@ -328,6 +328,7 @@ async function launchWebGPU(P) {
     await cpuSwitch(page, P, rWgsl);
     await bindingRules(page, adapter);
     await bindingConfigAndDescribe(page);
+    await relaxedBuild(page);
     await cardLink(page);
     await phoneLayout(page);
     await test('(a) no page errors or console errors on the demo', () => noErrors(M));
@@ -554,6 +555,40 @@ async function bindingConfigAndDescribe(page) {
     assert(JSON.stringify(d.config) === JSON.stringify(r.cfg) && JSON.stringify(d.encoder) === JSON.stringify(r.enc) &&
       JSON.stringify(d.model_card) === JSON.stringify(r.card), 'config() / encoder() / modelCard() differ from describe()');
     return `config given: same samples; malformed and bad configs refused ("${r.badField.slice(0, 80)}"); describe(): ${d.kind}, ${d.params} params, ${d.format}`;
+  });
+}
+
+// web/www/nina.js picks the relaxed-SIMD build where the browser validates it (Chromium does), and that
+// build (fused multiply-adds in the GEMM tiles) agrees with the simd128 one, the parity tests' package.
+async function relaxedBuild(page) {
+  await test('(a) the relaxed-SIMD build is the one this Chromium runs, and it agrees with the simd128 build', async () => {
+    const r = await page.evaluate(async (a) => {
+      const loader = await import('./nina.js');
+      const load = async (d) => { const m = await import(`./${d}/nina_web.js`); await m.default(); return m; };
+      const base = await load('pkg'), relaxed = await load('pkg-relaxed');
+      const out = { picked: loader.PKG, validates: loader.RELAXED_SIMD, simd: [base.buildInfo().simd, relaxed.buildInfo().simd], cases: [] };
+      const bytes = new Uint8Array(await (await fetch(a.model)).arrayBuffer());
+      const cases = [
+        ['lasa', (m) => m.NinaPolicy.load(bytes, 'cpu'), Float32Array.from([0.5, -0.3]), 13],
+        ['nina-mlp', (m) => m.NinaPolicy.preset('nina-mlp', 0, 'cpu'), new Float32Array(1024).fill(0.05), 0],
+      ];
+      for (const [name, make, obs, task] of cases) {
+        const p = await make(base), q = await make(relaxed);
+        // 16 samples: the 4-row GEMM tiles (the ones relaxed SIMD changes) run.
+        const x = await p.sample(obs, task, 16, 1, 3), y = await q.sample(obs, task, 16, 1, 3);
+        const d = (u, v) => Math.max(...Array.from(u, (e, i) => Math.abs(e - v[i])));
+        out.cases.push({ name, actions: d(x.actions, y.actions), logProb: d(x.logProb, y.logProb),
+          scale: Math.max(...Array.from(x.logProb, Math.abs)) });
+        p.free(); q.free();
+      }
+      return out;
+    }, { model: MODEL || SHIPPED[0] });
+    assert(r.simd[0] === 'simd128' && r.simd[1] === 'relaxed-simd', `buildInfo().simd of pkg / pkg-relaxed: ${r.simd}`);
+    assert(r.validates && r.picked === 'pkg-relaxed', `this Chromium has relaxed SIMD, but nina.js picked ${r.picked} (validates: ${r.validates})`);
+    for (const c of r.cases) {
+      assert(c.actions <= 1e-4 && c.logProb <= 1e-4 * Math.max(1, c.scale), `${c.name}: relaxed vs simd128 differ: actions ${c.actions}, log p ${c.logProb}`);
+    }
+    return `nina.js picked ${r.picked}; relaxed vs simd128: ` + r.cases.map((c) => `${c.name} actions ${c.actions.toExponential(1)}, log p ${c.logProb.toExponential(1)}`).join('; ');
   });
 }
 

@@ -29,12 +29,21 @@ pub fn start() {
     console_error_panic_hook::set_once();
 }
 
-/// The package's own version and build profile: `{ nina, profile }`.
+/// The package's own version, build profile and SIMD level: `{ nina, profile, simd }` (`simd`:
+/// `relaxed-simd` for pkg-relaxed/, whose GEMM tiles fuse multiply-adds, `simd128` for pkg/).
 #[wasm_bindgen(js_name = buildInfo)]
 pub fn build_info() -> JsValue {
+    let simd = if cfg!(target_feature = "relaxed-simd") {
+        "relaxed-simd"
+    } else if cfg!(target_feature = "simd128") {
+        "simd128"
+    } else {
+        "none"
+    };
     to_js(&serde_json::json!({
         "nina": env!("CARGO_PKG_VERSION"),
         "profile": if cfg!(debug_assertions) { "debug" } else { "wasm-release" },
+        "simd": simd,
     }))
 }
 

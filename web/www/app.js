@@ -10,6 +10,7 @@
 // request and import map for a page that must run from a plain static server; rollout.js holds the
 // rollout itself.
 
+import { loadNina } from './nina.js';
 import { MAX_CHUNKS, NEAR, newRollout, runRollout } from './rollout.js';
 
 const params = new URLSearchParams(location.search);
@@ -695,13 +696,10 @@ async function main() {
       if (!r.ok) throw new Error(`could not fetch lasa_demos.json: HTTP ${r.status}`);
       return r.json();
     }),
-    import('./pkg/nina_web.js').catch((e) => {
-      throw new Error(`could not import ./pkg/nina_web.js (build the nina-web package: bash web/build.sh): ${errText(e)}`);
-    }),
+    loadNina(),
   ]);
   S.demos = demosResp;
   S.nina = mod;
-  await mod.default();
   wireUi();
   draw();
   const gpu = await setupWebGPUOption();

@@ -22,6 +22,7 @@
 // One module of about 600 lines because the page has no bundler (the same reason as app.js); the
 // workers are workers.js, ort's runtime and graphs are served files (web/peers.sh).
 
+import { PKG, loadNina } from './nina.js';
 import { NinaWorkers } from './workers.js';
 
 const params = new URLSearchParams(location.search);
@@ -54,7 +55,7 @@ const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', 'cpu-workers': 'wasm32', probe
 const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', 'cpu-workers': '#d62728', probe: '#8c8c8c', 'onnxruntime-web-wasm': '#2ca02c', 'onnxruntime-web-webgpu': '#9467bd' };
 // What each runtime downloads (the files the page fetches for it; the models' weights apart).
 const RUNTIME_FILES = {
-  nina: ['pkg/nina_web.js', 'pkg/nina_web_bg.wasm'],
+  nina: [`${PKG}/nina_web.js`, `${PKG}/nina_web_bg.wasm`],
   'onnxruntime-web-wasm': ['ort/ort.wasm.min.mjs', 'ort/ort-wasm-simd-threaded.mjs', 'ort/ort-wasm-simd-threaded.wasm'],
   'onnxruntime-web-webgpu': ['ort/ort.webgpu.min.mjs', 'ort/ort-wasm-simd-threaded.asyncify.mjs', 'ort/ort-wasm-simd-threaded.asyncify.wasm'],
 };
@@ -164,7 +165,8 @@ function gpuAdapterLabel() {
 
 function newRecord(model, path, batch) {
   const ort = `onnxruntime-web ${B.ortVersion || '?'}`;
-  const adapter = path === 'cpu' ? 'cpu' : path === 'cpu-workers' ? `cpu, ${CFG.workers} workers`
+  const simd = B.build && B.build.simd ? ` (${B.build.simd})` : '';
+  const adapter = path === 'cpu' ? `cpu${simd}` : path === 'cpu-workers' ? `cpu${simd}, ${CFG.workers} workers`
     : path === 'onnxruntime-web-wasm' ? `${ort}, ${ortThreads()} thread${ortThreads() === 1 ? '' : 's'}`
       : path === 'onnxruntime-web-webgpu' ? `${ort} on ${gpuAdapterLabel()}` : gpuAdapterLabel();
   return {
@@ -476,7 +478,7 @@ function benchFile(results) {
     machine: { cpu: 'browser', cores: navigator.hardwareConcurrency || 0, os: navigator.userAgentData?.platform || navigator.platform || '', hostname: B.host },
     adapters,
     versions: {
-      nina: B.build.nina, profile: B.build.profile, wasm_bindgen: B.buildFile.wasm_bindgen || 'unknown',
+      nina: B.build.nina, profile: B.build.profile, wasm_simd: B.build.simd, wasm_bindgen: B.buildFile.wasm_bindgen || 'unknown',
       browser: browserName(), timer_resolution_ms: B.timerMs, cross_origin_isolated: !!globalThis.crossOriginIsolated,
       ...(B.ortVersion ? { 'onnxruntime-web': B.ortVersion } : {}),
     },
@@ -558,12 +560,9 @@ async function main() {
   });
   B.timerMs = timerResolution();
   const [mod, buildFile] = await Promise.all([
-    import('./pkg/nina_web.js').catch((e) => {
-      throw new Error(`could not import ./pkg/nina_web.js (build the package: bash web/build.sh): ${errText(e)}`);
-    }),
+    loadNina(),
     fetch('pkg/build-info.json').then((r) => (r.ok ? r.json() : {})).catch(() => ({})),
   ]);
-  await mod.default();
   B.nina = mod;
   B.buildFile = buildFile;
   B.build = mod.buildInfo();

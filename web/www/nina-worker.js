@@ -1,16 +1,17 @@
-// One worker of NinaWorkers (workers.js): its own instance of the nina wasm package and its own policy
+// One worker of NinaWorkers (workers.js): its own instance of the nina wasm package (the build nina.js
+// picks, as the page's) and its own policy
 // on the CPU path, answering the pool's messages one at a time.
 //   {op: 'load', bytes} | {op: 'preset', name, seed}  ->  {ok: true} | {error}
 //   {op: 'sampleWithNoise', obs, task, z, clamp}      ->  {actions, logProb} | {error}
-import init, { NinaPolicy } from './pkg/nina_web.js';
+import { loadNina } from './nina.js';
 
 let policy = null;
-const ready = init();
+const ready = loadNina();
 
 self.onmessage = async (ev) => {
   const m = ev.data;
   try {
-    await ready;
+    const { NinaPolicy } = await ready;
     if (m.op === 'load' || m.op === 'preset') {
       if (policy) policy.free();
       policy = m.op === 'load' ? await NinaPolicy.load(m.bytes, 'cpu') : await NinaPolicy.preset(m.name, m.seed, 'cpu');

@@ -175,8 +175,16 @@ mod simd128 {
             let w1 = read_unaligned(wp.add(4) as *const v128);
             for (r, a) in acc.iter_mut().enumerate() {
                 let xi = f32x4_splat(*g.x.add((r0 + r) * g.xs + i));
-                a[0] = f32x4_add(f32x4_mul(xi, w0), a[0]);
-                a[1] = f32x4_add(f32x4_mul(xi, w1), a[1]);
+                #[cfg(target_feature = "relaxed-simd")]
+                {
+                    a[0] = f32x4_relaxed_madd(xi, w0, a[0]);
+                    a[1] = f32x4_relaxed_madd(xi, w1, a[1]);
+                }
+                #[cfg(not(target_feature = "relaxed-simd"))]
+                {
+                    a[0] = f32x4_add(f32x4_mul(xi, w0), a[0]);
+                    a[1] = f32x4_add(f32x4_mul(xi, w1), a[1]);
+                }
             }
         }
         for (r, a) in acc.iter().enumerate() {
