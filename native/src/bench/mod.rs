@@ -144,7 +144,7 @@ impl Subject {
     fn build(name: &str, file: Option<&PathBuf>, seed: u64) -> Result<(String, Subject)> {
         if let Some(f) = file {
             let m = Loaded::open(&f.to_string_lossy(), None, seed)
-                .and_then(|l| l.into_nina("nina bench --file"))
+                .and_then(|l| l.into_nina("nina bench --model"))
                 .with_context(|| format!("loading {}", f.display()))?;
             let stem = f
                 .file_stem()

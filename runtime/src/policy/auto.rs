@@ -38,8 +38,9 @@ pub struct AutoChoice {
     pub note: Option<String>,
 }
 
-/// The CPU path with `threads` worker threads (`None`: the CPU path's default) and the reason.
-fn cpu(model: Arc<NinaModel>, threads: Option<usize>, reason: Option<String>) -> Policy {
+/// The CPU path with `threads` worker threads (`None`: the CPU path's default) and the reason a
+/// preferred path was not used: `auto`'s fallback and `Target::Cpu`.
+pub(super) fn cpu(model: Arc<NinaModel>, threads: Option<usize>, reason: Option<String>) -> Policy {
     let mut e = CpuExec::new(&model);
     if let Some(n) = threads {
         e = e.with_threads(n);

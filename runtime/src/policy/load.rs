@@ -152,29 +152,23 @@ impl Policy {
     pub fn on(loaded: impl Into<Loaded>, target: impl Into<Target>) -> Result<Policy> {
         let target = target.into();
         match loaded.into() {
-            Loaded::Nina(model) => {
-                let exec: Box<dyn crate::exec::Executor> = match target {
-                    Target::Backend {
-                        backend: BackendChoice::Auto,
-                        adapter,
-                    } => return super::auto::native(model, adapter.as_deref()),
-                    Target::Backend {
-                        backend: BackendChoice::Path(path),
-                        adapter,
-                    } => select::build(&model, path, adapter.as_deref())?,
-                    Target::Cpu {
-                        threads,
-                        fallback_reason,
-                    } => {
-                        let mut e = crate::exec::cpu::CpuExec::new(&model).with_threads(threads);
-                        if let Some(r) = fallback_reason {
-                            e = e.with_fallback_reason(r);
-                        }
-                        Box::new(e)
-                    }
-                };
-                Ok(Self::new(model, exec))
-            }
+            Loaded::Nina(model) => match target {
+                Target::Backend {
+                    backend: BackendChoice::Auto,
+                    adapter,
+                } => super::auto::native(model, adapter.as_deref()),
+                Target::Backend {
+                    backend: BackendChoice::Path(path),
+                    adapter,
+                } => {
+                    let exec = select::build(&model, path, adapter.as_deref())?;
+                    Ok(Self::new(model, exec))
+                }
+                Target::Cpu {
+                    threads,
+                    fallback_reason,
+                } => Ok(super::auto::cpu(model, Some(threads), fallback_reason)),
+            },
             #[cfg(feature = "burn")]
             Loaded::Baseline(b) => {
                 let exec = match target {
