@@ -88,13 +88,16 @@ fn front_ends_go_through_the_policy_layer() {
 
 /// The only parts of `nina_runtime::exec` a front end names: the GPU device and its diagnostic probe
 /// (a window or a page shares the policy's device), the CPU path's thread count `nina adapters`
-/// reports and the FMA peak probe `nina bench` prints (`nina bench` times every path, FLOWER's included, through `Policy`). Everything else a front end needs of the execution
+/// reports, the browser's helper threads (a Web Worker serves as one) and the FMA peak probe `nina
+/// bench` prints (`nina bench` times every path, FLOWER's included, through `Policy`). Everything else a front end needs of the execution
 /// layer (the backend a result came from, path names, the backend choice) `nina_runtime::policy`
 /// re-exports.
 const EXEC_ALLOWED: &[&str] = &[
     "nina_runtime::exec::wgsl::gpu",
     "nina_runtime::exec::wgsl::Probe",
     "nina_runtime::exec::cpu::default_threads",
+    "nina_runtime::exec::cpu::serve_as_helper",
+    "nina_runtime::exec::cpu::free_helpers",
     "nina_runtime::exec::cpu::peak",
 ];
 

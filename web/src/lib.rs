@@ -33,7 +33,9 @@ pub fn start() {
 /// `relaxed-simd` for pkg-relaxed/, whose GEMM tiles fuse multiply-adds, `simd128` for pkg/).
 #[wasm_bindgen(js_name = buildInfo)]
 pub fn build_info() -> JsValue {
-    let simd = if cfg!(target_feature = "relaxed-simd") {
+    let simd = if cfg!(target_feature = "relaxed-simd") && cfg!(target_feature = "atomics") {
+        "relaxed-simd+threads"
+    } else if cfg!(target_feature = "relaxed-simd") {
         "relaxed-simd"
     } else if cfg!(target_feature = "simd128") {
         "simd128"
@@ -45,6 +47,27 @@ pub fn build_info() -> JsValue {
         "profile": if cfg!(debug_assertions) { "debug" } else { "wasm-release" },
         "simd": simd,
     }))
+}
+
+/// Whether this build shares its memory between threads (web/build.sh's pkg-threads/): then a Web
+/// Worker given this module and its memory can serve as the CPU path's helper (`serveAsHelper`).
+#[wasm_bindgen(js_name = sharedMemory)]
+pub fn shared_memory() -> bool {
+    cfg!(target_feature = "atomics")
+}
+
+/// Makes the calling Web Worker a helper of the CPU path, for ever (its event loop blocks here; the
+/// CPU path splits each large product of a call between the page's thread and a free helper). In a
+/// build without shared memory it returns at once and nothing changes (`sharedMemory()` is false).
+#[wasm_bindgen(js_name = serveAsHelper)]
+pub fn serve_as_helper() {
+    nina_runtime::exec::cpu::serve_as_helper();
+}
+
+/// Helpers free for the next call (0 in a build without shared memory).
+#[wasm_bindgen(js_name = freeHelpers)]
+pub fn free_helpers() -> usize {
+    nina_runtime::exec::cpu::free_helpers()
 }
 
 #[derive(Serialize)]

@@ -33,3 +33,56 @@ export async function loadNina(dir = PKG) {
   await mod.default();
   return mod;
 }
+
+// The threads build (pkg-threads/: relaxed SIMD and shared memory, web/build.sh), where the page may
+// share memory with Web Workers: cross-origin isolated (COOP same-origin + COEP require-corp, as
+// web/serve.py serves) and with SharedArrayBuffer.
+export const SHARED_MEMORY = typeof SharedArrayBuffer === 'function' && globalThis.crossOriginIsolated === true;
+
+/** Why loadNinaThreads cannot run on this page, or null when it can. */
+export function threadsUnavailable() {
+  if (!SHARED_MEMORY) return 'the page is not cross-origin isolated (it needs Cross-Origin-Opener-Policy: same-origin and Cross-Origin-Embedder-Policy: require-corp, as web/serve.py sends), so it cannot share memory with workers';
+  if (!RELAXED_SIMD) return 'this browser has no relaxed SIMD, which the threads build uses';
+  return null;
+}
+
+const helperWorkers = [];
+
+/**
+ * Imports and initialises pkg-threads/ and starts `helpers` Web Workers on the same module and memory,
+ * each serving as the CPU path's helper thread (it takes half of every large product of a call, so
+ * even one sample runs on two cores). Resolves once they are all serving. A second call returns the
+ * same package (its helpers already running).
+ */
+export async function loadNinaThreads(helpers = 1) {
+  const why = threadsUnavailable();
+  if (why) throw new Error(`the threads build cannot run here: ${why}`);
+  const glue = new URL('./pkg-threads/nina_web.js', import.meta.url).href;
+  let mod;
+  try {
+    mod = await import(glue);
+  } catch (e) {
+    throw new Error(`could not import ./pkg-threads/nina_web.js (build it: bash web/build.sh): ${e && e.message ? e.message : e}`);
+  }
+  if (helperWorkers.length) return mod;
+  const wasmUrl = new URL('./pkg-threads/nina_web_bg.wasm', import.meta.url);
+  const module = await WebAssembly.compile(await (await fetch(wasmUrl)).arrayBuffer());
+  const wasm = await mod.default({ module_or_path: module });
+  if (!mod.sharedMemory()) throw new Error('pkg-threads/ was built without shared memory (web/build.sh)');
+  for (let i = 0; i < helpers; i++) {
+    const w = new Worker(new URL('./nina-helper.js', import.meta.url), { type: 'module' });
+    await new Promise((ok, fail) => {
+      w.onmessage = ({ data }) => (data.error ? fail(new Error(`nina helper ${i}: ${data.error}`)) : ok());
+      w.onerror = (e) => fail(new Error(`nina helper ${i} failed to start: ${e.message || e}`));
+      w.postMessage({ glue, module, memory: wasm.memory });
+    });
+    helperWorkers.push(w);
+  }
+  // Each helper joins the pool as it enters serveAsHelper, just after its message.
+  const t0 = performance.now();
+  while (mod.freeHelpers() < helpers) {
+    if (performance.now() - t0 > 10000) throw new Error(`only ${mod.freeHelpers()} of ${helpers} helpers joined within 10 s`);
+    await new Promise((r) => setTimeout(r, 1));
+  }
+  return mod;
+}

@@ -13,6 +13,7 @@ mod step;
 mod team;
 mod trans;
 
+pub use team::{free_helpers, serve_as_helper};
 pub use trans::Snapshot;
 
 use super::pack::ContextPack;
@@ -286,7 +287,7 @@ impl CpuExec {
             1
         };
         // Too few samples to split: split the large products instead (`team`).
-        let helper = if parts == 1 && self.threads >= 2 && self.pair {
+        let helper = if parts == 1 && (self.threads >= 2 || !Helper::KEPT) && self.pair {
             self.helper.take().or_else(|| Helper::spawn(self.fma))
         } else {
             None
@@ -298,7 +299,7 @@ impl CpuExec {
             }
             None => self.run_parts(h, n_obs, input, n_samples, inverse, parts, None),
         };
-        if helper.is_some() {
+        if Helper::KEPT && helper.is_some() {
             self.helper = helper;
         }
         out
@@ -411,7 +412,7 @@ impl CpuExec {
                 kernel: s.kernel,
                 step: k,
                 sub: s.sub,
-                values: s.values.to_vec(),
+                values: s.reference_values(),
                 extra: s.extra.to_vec(),
             })
         };

@@ -9,13 +9,19 @@
 //! that has not picked a job up by the time the caller finished its own half (descheduled: a loaded
 //! machine) has the job taken back by the caller, so a busy machine degrades to one thread instead
 //! of waiting for the scheduler.
+//!
+//! In a browser build with shared memory (wasm32 with the `atomics` target feature: web/build.sh's
+//! threads package) no thread can be spawned from Rust: a Web Worker that shares the module's memory
+//! calls `serve_as_helper`, which puts the worker's thread in a pool and serves from it; a call takes
+//! a helper from that pool and gives it back when done. The page's main thread never blocks
+//! (browsers forbid `Atomics.wait` there): it only spins, in `split`, and takes a late job back.
 
 use super::panels::{run_cols, RawGemm};
 use std::cell::UnsafeCell;
 use std::hint::spin_loop;
 use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::thread::JoinHandle;
+use std::thread::{JoinHandle, Thread};
 
 const IDLE: u8 = 0;
 const ACTIVE: u8 = 1;
@@ -136,43 +142,129 @@ impl Team {
 /// The executor's helper thread.
 pub(crate) struct Helper {
     team: Arc<Team>,
-    thread: Option<JoinHandle<()>>,
+    thread: Thread,
+    /// Native: the thread this helper spawned (joined on drop). None for a pooled Web Worker.
+    #[cfg_attr(
+        all(target_arch = "wasm32", target_feature = "atomics"),
+        allow(dead_code)
+    )]
+    join: Option<JoinHandle<()>>,
 }
 
 impl Helper {
     /// Starts the helper (parked). `fma`: it runs the AVX2/FMA tiles (only when the CPU has them).
-    /// None when the platform cannot start a thread (the caller then runs alone).
+    /// None when the platform cannot start a thread (the caller then runs alone); in a browser
+    /// build with shared memory, a helper from the pool of Web Workers (`serve_as_helper`), or None
+    /// when none is free.
     pub fn spawn(fma: bool) -> Option<Self> {
-        let team = Arc::new(Team::new(fma));
-        let t = team.clone();
-        let thread = std::thread::Builder::new()
-            .name("nina-cpu-helper".into())
-            .spawn(move || t.serve())
-            .ok()?;
-        Some(Helper {
-            team,
-            thread: Some(thread),
-        })
+        #[cfg(all(target_arch = "wasm32", target_feature = "atomics"))]
+        {
+            let _ = fma;
+            pool::take()
+        }
+        #[cfg(not(all(target_arch = "wasm32", target_feature = "atomics")))]
+        {
+            let team = Arc::new(Team::new(fma));
+            let t = team.clone();
+            let join = std::thread::Builder::new()
+                .name("nina-cpu-helper".into())
+                .spawn(move || t.serve())
+                .ok()?;
+            Some(Helper {
+                team,
+                thread: join.thread().clone(),
+                join: Some(join),
+            })
+        }
     }
 
     /// Wakes the helper for one call; it goes back to parking when the session is dropped (also
     /// when the call unwinds).
     pub fn session(&self) -> Session<'_> {
         self.team.state.store(ACTIVE, Ordering::Release);
-        if let Some(t) = &self.thread {
-            t.thread().unpark();
-        }
+        self.thread.unpark();
         Session(&self.team)
     }
+
+    /// Whether a helper should stay with its executor between calls (native), or go back to the
+    /// page's pool after each call (browser: any policy on the page may use it next).
+    pub const KEPT: bool = cfg!(not(all(target_arch = "wasm32", target_feature = "atomics")));
 }
 
 impl Drop for Helper {
     fn drop(&mut self) {
-        self.team.state.store(SHUTDOWN, Ordering::Release);
-        if let Some(t) = self.thread.take() {
-            t.thread().unpark();
-            let _ = t.join();
+        #[cfg(all(target_arch = "wasm32", target_feature = "atomics"))]
+        pool::give_back(self.team.clone(), self.thread.clone());
+        #[cfg(not(all(target_arch = "wasm32", target_feature = "atomics")))]
+        {
+            self.team.state.store(SHUTDOWN, Ordering::Release);
+            self.thread.unpark();
+            if let Some(t) = self.join.take() {
+                let _ = t.join();
+            }
         }
+    }
+}
+
+/// Helpers a browser build with shared memory can use: Web Workers that called `serve_as_helper`.
+#[cfg(all(target_arch = "wasm32", target_feature = "atomics"))]
+mod pool {
+    use super::{Arc, Helper, Team, Thread};
+    use std::sync::{Mutex, TryLockError};
+
+    static FREE: Mutex<Vec<(Arc<Team>, Thread)>> = Mutex::new(Vec::new());
+
+    /// The pool under its lock, taken by spinning (a contended `lock` would wait with
+    /// `Atomics.wait`, which traps on a page's main thread).
+    fn with<R>(f: impl FnOnce(&mut Vec<(Arc<Team>, Thread)>) -> R) -> R {
+        loop {
+            match FREE.try_lock() {
+                Ok(mut p) => return f(&mut p),
+                Err(TryLockError::Poisoned(e)) => return f(&mut e.into_inner()),
+                Err(TryLockError::WouldBlock) => std::hint::spin_loop(),
+            }
+        }
+    }
+
+    pub fn take() -> Option<Helper> {
+        with(|p| p.pop()).map(|(team, thread)| Helper {
+            team,
+            thread,
+            join: None,
+        })
+    }
+
+    pub fn give_back(team: Arc<Team>, thread: Thread) {
+        with(|p| p.push((team, thread)))
+    }
+
+    pub fn free() -> usize {
+        with(|p| p.len())
+    }
+}
+
+/// Serves as a helper of the CPU path from the calling thread, for ever: a browser build with
+/// shared memory calls it from a Web Worker that shares the module's memory (the worker's event
+/// loop is blocked from then on; it parks between calls). Elsewhere it returns at once: native
+/// helpers are threads the executor starts itself.
+pub fn serve_as_helper() {
+    #[cfg(all(target_arch = "wasm32", target_feature = "atomics"))]
+    {
+        let team = Arc::new(Team::new(false));
+        pool::give_back(team.clone(), std::thread::current());
+        team.serve();
+    }
+}
+
+/// Helpers free in the page's pool (browser build with shared memory); 0 elsewhere.
+pub fn free_helpers() -> usize {
+    #[cfg(all(target_arch = "wasm32", target_feature = "atomics"))]
+    {
+        pool::free()
+    }
+    #[cfg(not(all(target_arch = "wasm32", target_feature = "atomics")))]
+    {
+        0
     }
 }
 

@@ -21,10 +21,41 @@ pub struct Snapshot<'a> {
     pub values: &'a [f32],
     /// The scratch E [T2][H] the embed kernel also writes (beside the state), else empty.
     pub extra: &'a [f32],
+    /// For the QKV snapshot: `values` is in blocks of `order.len()` in the head-minor order
+    /// (`head_minor`), position p holding the reference's index `order[p]` of its block.
+    pub order: Option<&'a [usize]>,
+}
+
+impl Snapshot<'_> {
+    /// `values` in the reference's order.
+    pub fn reference_values(&self) -> Vec<f32> {
+        let Some(order) = self.order else {
+            return self.values.to_vec();
+        };
+        let mut out = vec![0.0; self.values.len()];
+        for (src, dst) in self
+            .values
+            .chunks_exact(order.len())
+            .zip(out.chunks_exact_mut(order.len()))
+        {
+            for (&v, &o) in src.iter().zip(order) {
+                dst[o] = v;
+            }
+        }
+        out
+    }
 }
 
 /// Where a step's snapshots go (a no-op on the fast path).
 pub type Snap<'s> = &'s mut dyn FnMut(Snapshot<'_>);
+
+/// The head-minor order of an `h`-wide attention vector of `heads` heads: position d * heads + j
+/// holds the reference's h-index j * (h / heads) + d (feature d of head j). `order[p]` is the
+/// reference index at position p.
+pub(crate) fn head_minor(h: usize, heads: usize) -> Vec<usize> {
+    let hd = h / heads;
+    (0..h).map(|p| (p % heads) * hd + p / heads).collect()
+}
 
 struct SubCpu {
     n1: Norm,
@@ -44,6 +75,8 @@ pub(super) struct TransStep {
     shift3: Dense,
     h: usize,
     heads: usize,
+    /// `head_minor(h, heads)`: the layout of q, k, v and the attention's output.
+    order: Vec<usize>,
     d: usize,
     half_tokens: usize,
 }
@@ -56,15 +89,29 @@ impl TransStep {
         let subs = t
             .subblocks
             .iter()
-            .map(|sb| SubCpu {
-                n1: Norm::from(&sb.norm1),
-                qkv: Dense::from_rows(
-                    &sb.self_attn.in_proj_weight,
-                    Some(&sb.self_attn.in_proj_bias),
-                    3 * cfg.affine_dim,
-                    cfg.affine_dim,
-                ),
-                out: Dense::from_linear(&sb.self_attn.out_proj),
+            .map(|sb| {
+                let (h, order) = (cfg.affine_dim, head_minor(cfg.affine_dim, cfg.n_heads));
+                // q, k and v each in the head-minor order: output rows of in_proj permuted.
+                let (w, b) = (&sb.self_attn.in_proj_weight, &sb.self_attn.in_proj_bias);
+                let mut qkv_w = Vec::with_capacity(w.len());
+                let mut qkv_b = Vec::with_capacity(b.len());
+                for part in 0..3 {
+                    for &o in &order {
+                        let src = part * h + o;
+                        qkv_w.extend_from_slice(&w[src * h..(src + 1) * h]);
+                        qkv_b.push(b[src]);
+                    }
+                }
+                // out_proj reads the attention in the head-minor order: its input columns permuted.
+                let op = &sb.self_attn.out_proj;
+                let out_w: Vec<f32> = (0..op.out_dim)
+                    .flat_map(|r| order.iter().map(move |&c| op.weight[r * op.in_dim + c]))
+                    .collect();
+                SubCpu {
+                    n1: Norm::from(&sb.norm1),
+                    qkv: Dense::from_rows(&qkv_w, Some(&qkv_b), 3 * h, h),
+                    out: Dense::from_rows(&out_w, op.bias.as_deref(), op.out_dim, op.in_dim),
+                }
             })
             .collect();
         TransStep {
@@ -80,6 +127,7 @@ impl TransStep {
             shift3: Dense::from_linear(&t.ff_shift.l3),
             h: cfg.affine_dim,
             heads: cfg.n_heads,
+            order: head_minor(cfg.affine_dim, cfg.n_heads),
             d: cfg.action_dim,
             half_tokens: cfg.half_tokens(),
         }
@@ -94,7 +142,12 @@ impl TransStep {
             .fold(n * self.heads0.inp * self.heads0.ws, usize::max)
     }
 
-    /// Self-attention over each sample's `n` tokens: qkv [rows*n, 3h] -> att [rows*n, h].
+    /// Self-attention over each sample's `n` tokens: qkv [rows*n, 3h] -> att [rows*n, h], both in
+    /// the head-minor layout (`head_minor`: feature d of head j at d * heads + j), so every
+    /// step below runs across the heads in vector lanes. Per head the arithmetic is the scalar
+    /// reference's, in its order: each score a dot over d from 0, the softmax's max, exp and sum
+    /// over the keys in order, each output a sum over the keys from 0. (One head's 16-value dot as a
+    /// serial chain of scalar FMAs was 20% of the paper-size Transformer's batch-64 call.)
     #[inline(always)]
     fn attention<const FMA: bool>(
         &self,
@@ -103,40 +156,52 @@ impl TransStep {
         samples: usize,
         sc_scores: &mut [f32],
     ) {
-        let (h, n) = (self.h, self.half_tokens);
-        let hd = h / self.heads;
+        let (h, n, heads) = (self.h, self.half_tokens, self.heads);
+        let hd = h / heads;
         let scale = 1.0 / (hd as f32).sqrt();
+        let (scores, rest) = sc_scores.split_at_mut(n * heads);
+        let (mx, sum) = rest[..2 * heads].split_at_mut(heads);
         for r in 0..samples {
             let base = r * n;
-            for hh in 0..self.heads {
-                let off = hh * hd;
-                for i in 0..n {
-                    let q = &qkv[(base + i) * 3 * h + off..(base + i) * 3 * h + off + hd];
-                    let scores = &mut sc_scores[..n];
-                    let mut mx = f32::NEG_INFINITY;
-                    for (j, sj) in scores.iter_mut().enumerate() {
-                        let k =
-                            &qkv[(base + j) * 3 * h + h + off..(base + j) * 3 * h + h + off + hd];
-                        let dot: f32 = q
-                            .iter()
-                            .zip(k)
-                            .fold(0.0, |acc, (a, b)| madd::<FMA>(*a, *b, acc));
-                        *sj = dot * scale;
-                        mx = mx.max(*sj);
+            let key = |j: usize, part: usize, d: usize| {
+                let o = (base + j) * 3 * h + part * h + d * heads;
+                &qkv[o..o + heads]
+            };
+            for i in 0..n {
+                scores.fill(0.0);
+                for d in 0..hd {
+                    let q = key(i, 0, d);
+                    for (j, s) in scores.chunks_exact_mut(heads).enumerate() {
+                        for ((sv, &qv), &kv) in s.iter_mut().zip(q).zip(key(j, 1, d)) {
+                            *sv = madd::<FMA>(qv, kv, *sv);
+                        }
                     }
-                    let mut sum = 0.0;
-                    for sj in scores.iter_mut() {
-                        *sj = (*sj - mx).exp();
-                        sum += *sj;
+                }
+                mx.fill(f32::NEG_INFINITY);
+                for s in scores.chunks_exact_mut(heads) {
+                    for (sv, m) in s.iter_mut().zip(mx.iter_mut()) {
+                        *sv *= scale;
+                        *m = m.max(*sv);
                     }
-                    let o = &mut att[(base + i) * h + off..(base + i) * h + off + hd];
-                    o.fill(0.0);
-                    for (j, &p) in scores.iter().enumerate() {
-                        let v = &qkv[(base + j) * 3 * h + 2 * h + off
-                            ..(base + j) * 3 * h + 2 * h + off + hd];
-                        let w = p / sum;
-                        for (ov, vv) in o.iter_mut().zip(v) {
-                            *ov = madd::<FMA>(w, *vv, *ov);
+                }
+                sum.fill(0.0);
+                for s in scores.chunks_exact_mut(heads) {
+                    for ((sv, &m), t) in s.iter_mut().zip(mx.iter()).zip(sum.iter_mut()) {
+                        *sv = (*sv - m).exp();
+                        *t += *sv;
+                    }
+                }
+                for s in scores.chunks_exact_mut(heads) {
+                    for (sv, &t) in s.iter_mut().zip(sum.iter()) {
+                        *sv /= t;
+                    }
+                }
+                let o = &mut att[(base + i) * h..(base + i + 1) * h];
+                o.fill(0.0);
+                for (j, w) in scores.chunks_exact(heads).enumerate() {
+                    for (d, od) in o.chunks_exact_mut(heads).enumerate() {
+                        for ((ov, &wv), &vv) in od.iter_mut().zip(w).zip(key(j, 2, d)) {
+                            *ov = madd::<FMA>(wv, vv, *ov);
                         }
                     }
                 }
@@ -175,6 +240,7 @@ impl TransStep {
             sub: None,
             values: &x[..samples * fdim],
             extra: &sc.e[..m * h],
+            order: None,
         });
         for (j, sb) in self.subs.iter().enumerate() {
             sb.n1.apply_to(&sc.e, &mut sc.a, h, m);
@@ -184,6 +250,7 @@ impl TransStep {
                 sub: Some(j),
                 values: &sc.b[..m * 3 * h],
                 extra: &[],
+                order: Some(&self.order),
             });
             self.attention::<FMA>(&sc.b, &mut sc.a, samples, &mut sc.scores);
             // e += out_proj(att) + cross-attention bias, accumulated in place.
@@ -199,6 +266,7 @@ impl TransStep {
                 sub: Some(j),
                 values: &sc.e[..m * h],
                 extra: &[],
+                order: None,
             });
         }
         self.norm3.apply(&mut sc.e, h, m);
@@ -210,6 +278,7 @@ impl TransStep {
             sub: None,
             values: &sc.a[..m * 4 * h],
             extra: &[],
+            order: None,
         });
         self.mult3
             .apply_on::<FMA>(team, &sc.a, 4 * h, m, &mut sc.s, d);
@@ -231,7 +300,7 @@ impl TransStep {
         team: Option<&Team>,
         snap: Snap<'_>,
     ) {
-        ensure(&mut sc.scores, self.half_tokens);
+        ensure(&mut sc.scores, (self.half_tokens + 2) * self.heads);
         self.frame.inverse::<FMA>(x, fdim, rows, ld, sc, |x, sc| {
             self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, &mut *snap)
         });
@@ -240,6 +309,7 @@ impl TransStep {
             sub: None,
             values: &x[..rows * fdim],
             extra: &[],
+            order: None,
         });
     }
 
@@ -256,7 +326,7 @@ impl TransStep {
         team: Option<&Team>,
         snap: Snap<'_>,
     ) {
-        ensure(&mut sc.scores, self.half_tokens);
+        ensure(&mut sc.scores, (self.half_tokens + 2) * self.heads);
         self.frame.forward::<FMA>(x, fdim, rows, ld, sc, |x, sc| {
             self.conditioner::<FMA>(x, fdim, rows, ctx, sc, team, &mut *snap)
         });
@@ -265,6 +335,7 @@ impl TransStep {
             sub: None,
             values: &x[..rows * fdim],
             extra: &[],
+            order: None,
         });
     }
 }
