@@ -69,7 +69,8 @@ if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -
   "$NINA" sample --model models/lasa-mlp.safetensors --obs 0.5,-0.3 --task 13 --n 2 \
     --seed 7 --no-clamp --backend cpu --json "$parity" --model-url models/lasa-mlp.safetensors
   port=$("$PY" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-  "$PY" -m http.server "$port" --bind 127.0.0.1 --directory web/www > /dev/null 2>&1 &
+  # web/serve.py: cross-origin isolated, so the benchmark page's threads rows (shared memory) run.
+  "$PY" web/serve.py "$port" > /dev/null 2>&1 &
   srv=$!
   trap 'kill $srv 2> /dev/null || true' EXIT
   sleep 1

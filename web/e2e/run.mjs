@@ -698,9 +698,12 @@ async function benchAutorun(W, adapter, jsonPath) {
     // nina's paths, then onnxruntime-web's providers on the same weights (web/peers.sh serves them).
     // cpu-workers: the CPU path on the browser's cores in Web Workers (where it has more than one).
     const workers = file.machine.cores > 1 ? ['cpu-workers'] : [];
-    const paths = adapter ? ['wgsl', 'cpu', ...workers, ...PEERS] : ['cpu', ...workers, PEERS[0]];
+    // cpu-threads: the threads build (pkg-threads/) with one helper worker on shared memory; where
+    // web/build.sh could not build it (no pinned nightly), its rows must say skipped, naming why.
+    const threadsBuilt = fs.existsSync(path.join(REPO, 'web/www/pkg-threads/nina_web_bg.wasm'));
+    const paths = adapter ? ['wgsl', 'cpu', ...workers, 'cpu-threads', ...PEERS] : ['cpu', ...workers, 'cpu-threads', PEERS[0]];
     for (const m of BENCH_MODELS) for (const b of [1, 64]) for (const p of paths) want.push([m, p, b]);
-    const api = { wgsl: 'webgpu', cpu: 'wasm32', 'cpu-workers': 'wasm32', probe: 'webgpu', 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
+    const api = { wgsl: 'webgpu', cpu: 'wasm32', 'cpu-workers': 'wasm32', 'cpu-threads': 'wasm32', probe: 'webgpu', 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
     const bad = [], skipped = [];
     for (const [m, p, b] of want) {
       const rs = file.results.filter((r) => r.model === m && r.path === p && r.batch === b);
@@ -715,7 +718,11 @@ async function benchAutorun(W, adapter, jsonPath) {
       if (r.reference !== 'wasm32 cpu') bad.push(`${id}: reference ${r.reference}`);
       if (typeof r.max_abs_diff !== 'number' || !Number.isFinite(r.max_abs_diff)) bad.push(`${id}: max_abs_diff ${r.max_abs_diff}`);
       if (/^skipped: one call predicted/.test(r.status) && isSoftware(adapter) && api[p] === 'webgpu' && b > 1) { skipped.push(id); continue; }
+      if (p === 'cpu-threads' && !threadsBuilt && /^skipped: could not import \.\/pkg-threads\//.test(r.status)) { skipped.push(id); continue; }
       if (r.status !== 'ok') { bad.push(`${id}: status ${r.status} (max |diff| ${r.max_abs_diff})`); continue; }
+      // The helper computes whole output columns with the same tiles: the same bits as one thread.
+      if (p === 'cpu-threads' && r.max_abs_diff !== 0) bad.push(`${id}: differs from the one-thread CPU path by ${r.max_abs_diff}`);
+      if (p === 'cpu-threads' && !(r.threads === 2 && /threads/.test(r.adapter))) bad.push(`${id}: threads ${r.threads}, adapter ${r.adapter}`);
       if (!(r.runs >= 3 && r.samples_ms.length === r.runs && r.samples_ms.every((v) => Number.isFinite(v) && v >= 0))) bad.push(`${id}: ${r.runs} runs, ${r.samples_ms.length} samples`);
       if (!(r.p10_ms <= r.median_ms && r.median_ms <= r.p90_ms)) bad.push(`${id}: p10 ${r.p10_ms} median ${r.median_ms} p90 ${r.p90_ms}`);
       if (Math.abs(r.per_sample_us - r.median_ms * 1e3 / b) > 1e-6 * Math.max(1, r.per_sample_us)) bad.push(`${id}: per_sample_us ${r.per_sample_us}`);
@@ -723,7 +730,7 @@ async function benchAutorun(W, adapter, jsonPath) {
     }
     if (file.results.length !== want.length) bad.push(`${file.results.length} records, expected ${want.length}`);
     // Each runtime's download, as served: nina's package and ort's files for each provider.
-    for (const rt of ['nina', ...PEERS]) {
+    for (const rt of ['nina', ...(threadsBuilt ? ['nina-threads'] : []), ...PEERS]) {
       const d = file.downloads && file.downloads[rt];
       if (!(d && d.bytes > 0 && d.files.length >= 2)) bad.push(`downloads.${rt}: ${JSON.stringify(d)}`);
     }
@@ -735,8 +742,10 @@ async function benchAutorun(W, adapter, jsonPath) {
     const byKey = (m, p, b) => file.results.find((r) => r.model === m && r.path === p && r.batch === b);
     const line = (m, p, b) => { const r = byKey(m, p, b); return r ? `${m} ${p} b${b} ${r.median_ms.toFixed(2)} ms` : ''; };
     return `${ran} of ${want.length} records ok (max |diff| <= ${Math.max(...file.results.map((r) => r.max_abs_diff)).toExponential(1)})` +
-      `${skipped.length ? `, skipped on the software adapter as too slow: ${skipped.join(', ')}` : ''}; ` +
-      [line('nina-mlp', 'cpu', 1), line('nina-mlp', 'wgsl', 1), line('bare-round-trip', 'probe', 1)].filter(Boolean).join(', ') +
+      `${skipped.length ? `, skipped (too slow on the software adapter, or not built): ${skipped.join(', ')}` : ''}; ` +
+      [line('nina-mlp', 'cpu', 1), line('nina-mlp', 'wgsl', 1), line('bare-round-trip', 'probe', 1),
+        line('nina-transformer', 'cpu', 1), line('nina-transformer', 'cpu-threads', 1)].filter(Boolean).join(', ') +
+      `${threadsBuilt ? '' : ' (pkg-threads/ not built: its rows skipped)'}` +
       `${gpuRows.length ? '' : ' (no GPU rows)'}`;
   });
   return file;

@@ -10,6 +10,9 @@
 // batch of the same model to take over S seconds: a software adapter's NinA-Transformer at batch 64).
 // ?workers=N (default: the browser's logical cores, at most 8; 1 leaves the row out): the cpu-workers
 // rows run the CPU path in wasm on N Web Workers (workers.js), each call split by its samples.
+// The cpu-threads rows run the threads build (pkg-threads/, nina.js loadNinaThreads): the page's
+// thread and one helper Web Worker on shared memory split every large product of a call, batch 1
+// included; they need a cross-origin isolated page (web/serve.py) and say so as skipped elsewhere.
 // ?peers=onnxruntime-web-wasm,onnxruntime-web-webgpu (the default; ?peers= leaves them out) times
 // onnxruntime-web on the same weights: the graphs tools/onnx_export.py writes from the same files
 // (web/peers.sh puts them in onnx/ and ort's runtime in ort/, served from here, no CDN), its wasm
@@ -22,7 +25,7 @@
 // One module of about 600 lines because the page has no bundler (the same reason as app.js); the
 // workers are workers.js, ort's runtime and graphs are served files (web/peers.sh).
 
-import { PKG, loadNina } from './nina.js';
+import { PKG, loadNina, loadNinaThreads, threadsUnavailable } from './nina.js';
 import { NinaWorkers } from './workers.js';
 
 const params = new URLSearchParams(location.search);
@@ -33,7 +36,7 @@ const CFG = {
   seconds: Number(params.get('seconds')) > 0 ? Number(params.get('seconds')) : 1,
   runs: Number.isInteger(Number(params.get('runs'))) && Number(params.get('runs')) > 0 ? Number(params.get('runs')) : 0,
   models: list('models', ALL_MODELS.join(',')),
-  paths: list('paths', 'wgsl,cpu,cpu-workers'),
+  paths: list('paths', 'wgsl,cpu,cpu-workers,cpu-threads'),
   workers: Number.isInteger(Number(params.get('workers'))) && Number(params.get('workers')) > 0
     ? Number(params.get('workers')) : Math.min(8, navigator.hardwareConcurrency || 1),
   batch: list('batch', '1,64').map(Number),
@@ -51,11 +54,12 @@ const PROBE_FLOATS_PER_SAMPLE = 70;
 const LASA_OBS = { state: [0.5, -0.3], task: 13 };
 const REFERENCE = 'wasm32 cpu';
 const PEER_API = { 'onnxruntime-web-wasm': 'wasm32', 'onnxruntime-web-webgpu': 'webgpu' };
-const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', 'cpu-workers': 'wasm32', probe: 'webgpu', ...PEER_API };
-const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', 'cpu-workers': '#d62728', probe: '#8c8c8c', 'onnxruntime-web-wasm': '#2ca02c', 'onnxruntime-web-webgpu': '#9467bd' };
+const PATH_API = { wgsl: 'webgpu', cpu: 'wasm32', 'cpu-workers': 'wasm32', 'cpu-threads': 'wasm32', probe: 'webgpu', ...PEER_API };
+const COLORS = { wgsl: '#1f77b4', cpu: '#ff7f0e', 'cpu-workers': '#d62728', 'cpu-threads': '#e377c2', probe: '#8c8c8c', 'onnxruntime-web-wasm': '#2ca02c', 'onnxruntime-web-webgpu': '#9467bd' };
 // What each runtime downloads (the files the page fetches for it; the models' weights apart).
 const RUNTIME_FILES = {
   nina: [`${PKG}/nina_web.js`, `${PKG}/nina_web_bg.wasm`],
+  'nina-threads': ['pkg-threads/nina_web.js', 'pkg-threads/nina_web_bg.wasm', 'nina-helper.js'],
   'onnxruntime-web-wasm': ['ort/ort.wasm.min.mjs', 'ort/ort-wasm-simd-threaded.mjs', 'ort/ort-wasm-simd-threaded.wasm'],
   'onnxruntime-web-webgpu': ['ort/ort.webgpu.min.mjs', 'ort/ort-wasm-simd-threaded.asyncify.mjs', 'ort/ort-wasm-simd-threaded.asyncify.wasm'],
 };
@@ -167,6 +171,7 @@ function newRecord(model, path, batch) {
   const ort = `onnxruntime-web ${B.ortVersion || '?'}`;
   const simd = B.build && B.build.simd ? ` (${B.build.simd})` : '';
   const adapter = path === 'cpu' ? `cpu${simd}` : path === 'cpu-workers' ? `cpu${simd}, ${CFG.workers} workers`
+    : path === 'cpu-threads' ? 'cpu (relaxed-simd+threads), 1 helper thread'
     : path === 'onnxruntime-web-wasm' ? `${ort}, ${ortThreads()} thread${ortThreads() === 1 ? '' : 's'}`
       : path === 'onnxruntime-web-webgpu' ? `${ort} on ${gpuAdapterLabel()}` : gpuAdapterLabel();
   return {
@@ -174,7 +179,7 @@ function newRecord(model, path, batch) {
     machine: B.host, batch, setup_ms: 0, first_call_ms: 0, median_ms: 0, p10_ms: 0, p90_ms: 0,
     per_sample_us: 0, runs: 0, dispatches: 0, submissions: 0, max_abs_diff: 0, status: 'ok',
     samples_ms: [], reference: REFERENCE,
-    threads: path === 'cpu' ? 1 : path === 'cpu-workers' ? CFG.workers : path === 'onnxruntime-web-wasm' ? ortThreads() : 0,
+    threads: path === 'cpu' ? 1 : path === 'cpu-workers' ? CFG.workers : path === 'cpu-threads' ? 2 : path === 'onnxruntime-web-wasm' ? ortThreads() : 0,
   };
 }
 
@@ -194,7 +199,8 @@ async function subject(name) {
     const cfg = ref.config();
     const chunk = cfg.act_window_size * cfg.action_dim;
     return { name, ref, cfg, obs: normals(cfg.vlm_dim, CFG.seed + 1), task: 0,
-      workers: () => NinaWorkers.preset(name, CFG.seed, CFG.workers, chunk) };
+      workers: () => NinaWorkers.preset(name, CFG.seed, CFG.workers, chunk),
+      threaded: async () => (await threadsPackage()).NinaPolicy.preset(name, CFG.seed, 'cpu') };
   }
   const m = /^lasa-(mlp|transformer)$/.exec(name);
   if (!m) throw new Error(`unknown model \`${name}\` (${ALL_MODELS.join(', ')})`);
@@ -205,7 +211,8 @@ async function subject(name) {
   const ref = await N.load(bytes, 'cpu');
   const cfg = ref.config();
   return { name, ref, cfg, obs: Float32Array.from(LASA_OBS.state), task: LASA_OBS.task,
-    workers: () => NinaWorkers.load(bytes, CFG.workers, cfg.act_window_size * cfg.action_dim) };
+    workers: () => NinaWorkers.load(bytes, CFG.workers, cfg.act_window_size * cfg.action_dim),
+    threaded: async () => (await threadsPackage()).NinaPolicy.load(bytes, 'cpu') };
 }
 
 function plan() {
@@ -295,6 +302,34 @@ async function measureWorkers(rec, s, z, xRef, scale, say) {
   }
   rec.setup_ms = s.poolMs;
   await checkAndTime(rec, () => s.pool.sampleWithNoise(s.obs, s.task, z, false), (r) => r.actions, xRef, scale, say);
+}
+
+// The threads build with its helper, loaded once for the page (when the page may share memory).
+function threadsPackage() {
+  if (!B.threads) {
+    const why = threadsUnavailable();
+    B.threads = why ? Promise.reject(new Error(`skipped: ${why}`)) : loadNinaThreads(1).catch((e) => {
+      throw /could not import/.test(errText(e)) ? new Error(`skipped: ${errText(e)}`) : e;
+    });
+    B.threads.catch(() => {});
+  }
+  return B.threads;
+}
+
+// The CPU path of the threads build on the page's thread and one helper Web Worker (setup_ms: the
+// policy's build on that package; the package and its helper are loaded once per page).
+async function measureThreads(rec, s, z, xRef, scale, say) {
+  say('loading the threads build');
+  const t0 = performance.now();
+  const pol = await s.threaded();
+  try {
+    rec.setup_ms = performance.now() - t0;
+    const info = pol.backendInfo();
+    if (info.path !== 'cpu') throw new Error(`bound ${info.path}, not cpu: ${info.description}`);
+    await checkAndTime(rec, () => pol.sampleWithNoise(s.obs, s.task, z, false), (r) => r.actions, xRef, scale, say);
+  } finally {
+    pol.free();
+  }
 }
 
 // onnxruntime-web, loaded once per provider (its own bundle each; ort reads env.wasm before the first
@@ -441,11 +476,12 @@ async function run() {
             continue;
           }
           if (PATH_API[row.path] === 'webgpu' && !B.adapter.available) throw new Error(`no WebGPU adapter: ${B.adapter.reason}`);
-          if (!(row.path in PATH_API) || row.path === 'probe') throw new Error(`unknown path \`${row.path}\` (wgsl, cpu, cpu-workers, ${Object.keys(PEER_API).join(', ')})`);
+          if (!(row.path in PATH_API) || row.path === 'probe') throw new Error(`unknown path \`${row.path}\` (wgsl, cpu, cpu-workers, cpu-threads, ${Object.keys(PEER_API).join(', ')})`);
           if (row.path in PEER_API) await measurePeer(rec, s, z, xRef, scale, (w) => say(row, w));
           else if (row.path === 'cpu-workers') await measureWorkers(rec, s, z, xRef, scale, (w) => say(row, w));
+          else if (row.path === 'cpu-threads') await measureThreads(rec, s, z, xRef, scale, (w) => say(row, w));
           else await measurePolicy(rec, s, z, xRef, scale, (w) => say(row, w));
-        } catch (e) { rec.status = `failed: ${errText(e)}`; }
+        } catch (e) { rec.status = /^skipped: /.test(errText(e)) ? errText(e) : `failed: ${errText(e)}`; }
         results.push(rec); done++; render(results);
         await yieldNow();
       }
