@@ -339,3 +339,33 @@ impl TransStep {
         });
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{head_minor, Snapshot};
+
+    /// The head-minor order is a permutation (feature d of head j at d * heads + j), and a snapshot
+    /// in it reads back in the reference's order, block by block.
+    #[test]
+    fn head_minor_is_a_permutation_that_snapshots_undo() {
+        let (h, heads) = (12, 3);
+        let order = head_minor(h, heads);
+        let mut seen = order.clone();
+        seen.sort_unstable();
+        assert_eq!(seen, (0..h).collect::<Vec<_>>());
+        // Position 1 * 3 + 2 (feature 1 of head 2) holds the reference's 2 * 4 + 1.
+        assert_eq!(order[5], 9);
+        let reference: Vec<f32> = (0..2 * h).map(|v| v as f32).collect();
+        let minor: Vec<f32> = (0..2 * h)
+            .map(|p| reference[(p / h) * h + order[p % h]])
+            .collect();
+        let snap = Snapshot {
+            kernel: "trans_ln_linear.wgsl (qkv)",
+            sub: Some(0),
+            values: &minor,
+            extra: &[],
+            order: Some(&order),
+        };
+        assert_eq!(snap.reference_values(), reference);
+    }
+}
