@@ -227,6 +227,55 @@ mod avx2 {
         }
     }
 
+    /// Several rows, output columns `c0..end`: panels outer, rows inner. A panel (inp x 16 floats)
+    /// comes from memory once and every row tile reuses it from L1/L2 (rows outer re-read all of W
+    /// per row group: the paper Transformer at batch 64 was bandwidth-bound on that). 6-row tiles
+    /// while more than 6 rows remain, then one tile for the last 1..=6 (4-row tiles keep only 8 FMAs
+    /// in flight, at the FMA latency x throughput limit: slower on small products,
+    /// docs/performance.md). With several row tiles, the next panel's cache lines (one per input)
+    /// are prefetched a share before each, so it streams in while this panel's tiles run. Out of line with its own
+    /// target features, so that `run_cols` stays small where it is inlined (a bigger `run_cols`
+    /// once stopped the conditioners inlining into the AVX2/FMA entry point: libm `fmaf` calls).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn panels(g: &RawGemm, c0: usize, end: usize) {
+        let share = g.inp.div_ceil(g.rows.div_ceil(6));
+        let mut o0 = c0;
+        while o0 < end {
+            let next = g.w.add((o0 + 16) * g.inp);
+            // Only with several row tiles per panel: with one (batch 1's 5 rows) the burst of
+            // prefetches competes with the panel's own stream (NinA-Transformer b1 7.6-7.8 ->
+            // 8.3-8.6 ms when it ran there too).
+            let more = o0 + 16 < end && g.rows > 6;
+            let mut line = 0;
+            let mut prefetch = || {
+                if more {
+                    let to = (line + share).min(g.inp);
+                    for l in line..to {
+                        _mm_prefetch::<_MM_HINT_T0>(next.add(l * 16) as *const i8);
+                    }
+                    line = to;
+                }
+            };
+            let mut r0 = 0;
+            while g.rows - r0 > 6 {
+                prefetch();
+                tile::<6, 2>(g, r0, o0);
+                r0 += 6;
+            }
+            prefetch();
+            match g.rows - r0 {
+                0 => {}
+                1 => tile::<1, 2>(g, r0, o0),
+                2 => tile::<2, 2>(g, r0, o0),
+                3 => tile::<3, 2>(g, r0, o0),
+                4 => tile::<4, 2>(g, r0, o0),
+                5 => tile::<5, 2>(g, r0, o0),
+                _ => tile::<6, 2>(g, r0, o0),
+            }
+            o0 += 16;
+        }
+    }
+
     /// Rows r0..r0+R, outputs o0..o0+8*V (o0 a multiple of 16, V even; R * V <= 12 accumulator
     /// registers).
     #[target_feature(enable = "avx2,fma")]
@@ -304,29 +353,7 @@ pub(crate) unsafe fn run_cols<const FMA: bool>(g: &RawGemm, c0: usize, c1: usize
             }
             return;
         }
-        // Panels outer, rows inner: a panel (inp x 16 floats) comes from memory once and every row
-        // tile reuses it from L1/L2 (rows outer re-read all of W per row group: the paper
-        // Transformer at batch 64 was bandwidth-bound on that). 6-row tiles while more than 6 rows
-        // remain, then one tile for the last 1..=6 (4-row tiles keep only 8 FMAs in flight, at the
-        // FMA latency x throughput limit: slower on small products, docs/performance.md).
-        let mut o0 = c0;
-        while o0 < end {
-            let mut r0 = 0;
-            while g.rows - r0 > 6 {
-                avx2::tile::<6, 2>(g, r0, o0);
-                r0 += 6;
-            }
-            match g.rows - r0 {
-                0 => {}
-                1 => avx2::tile::<1, 2>(g, r0, o0),
-                2 => avx2::tile::<2, 2>(g, r0, o0),
-                3 => avx2::tile::<3, 2>(g, r0, o0),
-                4 => avx2::tile::<4, 2>(g, r0, o0),
-                5 => avx2::tile::<5, 2>(g, r0, o0),
-                _ => avx2::tile::<6, 2>(g, r0, o0),
-            }
-            o0 += 16;
-        }
+        avx2::panels(g, c0, end);
         return;
     }
     panels_portable::<FMA>(g, c0, c1)
