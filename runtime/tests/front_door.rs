@@ -98,6 +98,7 @@ const EXEC_ALLOWED: &[&str] = &[
     "nina_runtime::exec::cpu::default_threads",
     "nina_runtime::exec::cpu::serve_as_helper",
     "nina_runtime::exec::cpu::free_helpers",
+    "nina_runtime::exec::cpu::helper_jobs",
     "nina_runtime::exec::cpu::peak",
 ];
 

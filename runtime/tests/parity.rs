@@ -60,22 +60,29 @@ fn burn_ndarray_matches_reference_on_every_fixture() {
 }
 
 /// Each sample's chunk and log p are the same bits whether the CPU path runs the samples on one
-/// thread or splits them across two (different GEMM tiles over the same rows).
+/// thread or splits them across several (different GEMM tiles over the same rows), also where equal
+/// shares leave threads over: 25 samples on 6 threads (shares of 5: five parts, not six with one
+/// empty) and 29 on 7 (shares of 5: six parts; the seventh would start past the end).
 #[test]
 fn cpu_path_rows_do_not_depend_on_the_thread_split() {
     for name in cases() {
         let case = load_case(&name);
-        let (v, f, n) = (case.model.config.vlm_dim, case.model.config.flat_dim(), 37);
+        let (v, f) = (case.model.config.vlm_dim, case.model.config.flat_dim());
         let h = &case.h[..v];
-        let z: Vec<f32> = (0..n * f)
-            .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 2.0)
-            .collect();
-        let run = |threads: usize| {
+        let run = |threads: usize, n: usize| {
+            let z: Vec<f32> = (0..n * f)
+                .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 2.0)
+                .collect();
             let mut e = CpuExec::new(&case.model).with_threads(threads);
             let inv = e.inverse(h, 1, &z, n).unwrap();
             let fwd = e.forward(h, 1, &inv.actions, n).unwrap();
             (inv.actions, inv.log_prob, fwd.latent, fwd.log_prob)
         };
-        assert!(run(2) == run(1), "{name}: two threads changed the results");
+        for (threads, n) in [(2, 37), (6, 25), (7, 29)] {
+            assert!(
+                run(threads, n) == run(1, n),
+                "{name}: {threads} threads changed the results of {n} samples"
+            );
+        }
     }
 }

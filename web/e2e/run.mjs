@@ -738,6 +738,18 @@ async function benchAutorun(W, adapter, jsonPath) {
     assert(bad.length === 0, `bad records:\n    ${bad.join('\n    ')}`);
     const ran = want.length - skipped.length;
     assert(st.rows === want.length && st.plotBars === ran, `page shows ${st.rows} table rows and ${st.plotBars} bars for ${want.length} records (${ran} ran)`);
+    // The threads rows have the one-thread bits whether or not a helper took part: the package counts
+    // the halves its helpers ran (the paper-size heads have products above the split threshold), and
+    // its one helper is back in the pool.
+    let helpers = '';
+    if (threadsBuilt) {
+      const hs = await W.page.evaluate(async () => {
+        const m = await import(new URL('pkg-threads/nina_web.js', location.href).href);
+        return { jobs: m.helperJobs(), free: m.freeHelpers() };
+      });
+      assert(hs.jobs > 0 && hs.free === 1, `threads build: ${hs.jobs} helper jobs, ${hs.free} helpers free after the run (expected > 0 and 1)`);
+      helpers = `; threads build: ${hs.jobs} products' halves on the helper, ${hs.free} helper free after`;
+    }
     const gpuRows = file.results.filter((r) => r.path !== 'cpu');
     const byKey = (m, p, b) => file.results.find((r) => r.model === m && r.path === p && r.batch === b);
     const line = (m, p, b) => { const r = byKey(m, p, b); return r ? `${m} ${p} b${b} ${r.median_ms.toFixed(2)} ms` : ''; };
@@ -745,7 +757,7 @@ async function benchAutorun(W, adapter, jsonPath) {
       `${skipped.length ? `, skipped (too slow on the software adapter, or not built): ${skipped.join(', ')}` : ''}; ` +
       [line('nina-mlp', 'cpu', 1), line('nina-mlp', 'wgsl', 1), line('bare-round-trip', 'probe', 1),
         line('nina-transformer', 'cpu', 1), line('nina-transformer', 'cpu-threads', 1)].filter(Boolean).join(', ') +
-      `${threadsBuilt ? '' : ' (pkg-threads/ not built: its rows skipped)'}` +
+      `${threadsBuilt ? helpers : ' (pkg-threads/ not built: its rows skipped)'}` +
       `${gpuRows.length ? '' : ' (no GPU rows)'}`;
   });
   return file;

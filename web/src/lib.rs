@@ -64,6 +64,13 @@ pub fn serve_as_helper() {
     nina_runtime::exec::cpu::serve_as_helper();
 }
 
+/// Products' halves the page's helpers have run so far (0 in a build without shared memory): what
+/// shows a helper really took part, since a call run alone gives the same bits.
+#[wasm_bindgen(js_name = helperJobs)]
+pub fn helper_jobs() -> usize {
+    nina_runtime::exec::cpu::helper_jobs()
+}
+
 /// Helpers free for the next call (0 in a build without shared memory).
 #[wasm_bindgen(js_name = freeHelpers)]
 pub fn free_helpers() -> usize {

@@ -46,15 +46,24 @@ export function threadsUnavailable() {
   return null;
 }
 
-const helperWorkers = [];
+let threadsPackage = null;
 
 /**
  * Imports and initialises pkg-threads/ and starts `helpers` Web Workers on the same module and memory,
  * each serving as the CPU path's helper thread (it takes half of every large product of a call, so
- * even one sample runs on two cores). Resolves once they are all serving. A second call returns the
- * same package (its helpers already running).
+ * even one sample runs on two cores). Resolves once they are all serving. Later calls return the same
+ * package (its helpers already running); a failed load terminates the workers it started and may be
+ * retried.
  */
-export async function loadNinaThreads(helpers = 1) {
+export function loadNinaThreads(helpers = 1) {
+  if (!threadsPackage) {
+    threadsPackage = startThreads(helpers);
+    threadsPackage.catch(() => { threadsPackage = null; });
+  }
+  return threadsPackage;
+}
+
+async function startThreads(helpers) {
   const why = threadsUnavailable();
   if (why) throw new Error(`the threads build cannot run here: ${why}`);
   const glue = new URL('./pkg-threads/nina_web.js', import.meta.url).href;
@@ -64,25 +73,32 @@ export async function loadNinaThreads(helpers = 1) {
   } catch (e) {
     throw new Error(`could not import ./pkg-threads/nina_web.js (build it: bash web/build.sh): ${e && e.message ? e.message : e}`);
   }
-  if (helperWorkers.length) return mod;
   const wasmUrl = new URL('./pkg-threads/nina_web_bg.wasm', import.meta.url);
-  const module = await WebAssembly.compile(await (await fetch(wasmUrl)).arrayBuffer());
+  const resp = await fetch(wasmUrl);
+  if (!resp.ok) throw new Error(`could not fetch ./pkg-threads/nina_web_bg.wasm: HTTP ${resp.status}`);
+  const module = await WebAssembly.compile(await resp.arrayBuffer());
   const wasm = await mod.default({ module_or_path: module });
   if (!mod.sharedMemory()) throw new Error('pkg-threads/ was built without shared memory (web/build.sh)');
-  for (let i = 0; i < helpers; i++) {
-    const w = new Worker(new URL('./nina-helper.js', import.meta.url), { type: 'module' });
-    await new Promise((ok, fail) => {
-      w.onmessage = ({ data }) => (data.error ? fail(new Error(`nina helper ${i}: ${data.error}`)) : ok());
-      w.onerror = (e) => fail(new Error(`nina helper ${i} failed to start: ${e.message || e}`));
-      w.postMessage({ glue, module, memory: wasm.memory });
-    });
-    helperWorkers.push(w);
-  }
-  // Each helper joins the pool as it enters serveAsHelper, just after its message.
-  const t0 = performance.now();
-  while (mod.freeHelpers() < helpers) {
-    if (performance.now() - t0 > 10000) throw new Error(`only ${mod.freeHelpers()} of ${helpers} helpers joined within 10 s`);
-    await new Promise((r) => setTimeout(r, 1));
+  const started = [];
+  try {
+    for (let i = 0; i < helpers; i++) {
+      const w = new Worker(new URL('./nina-helper.js', import.meta.url), { type: 'module' });
+      started.push(w);
+      await new Promise((ok, fail) => {
+        w.onmessage = ({ data }) => (data.error ? fail(new Error(`nina helper ${i}: ${data.error}`)) : ok());
+        w.onerror = (e) => fail(new Error(`nina helper ${i} failed to start: ${e.message || e}`));
+        w.postMessage({ glue, module, memory: wasm.memory });
+      });
+    }
+    // Each helper joins the pool as it enters serveAsHelper, just after its message.
+    const t0 = performance.now();
+    while (mod.freeHelpers() < helpers) {
+      if (performance.now() - t0 > 10000) throw new Error(`only ${mod.freeHelpers()} of ${helpers} helpers joined within 10 s`);
+      await new Promise((r) => setTimeout(r, 1));
+    }
+  } catch (e) {
+    for (const w of started) w.terminate();
+    throw e;
   }
   return mod;
 }

@@ -13,7 +13,7 @@ mod step;
 mod team;
 mod trans;
 
-pub use team::{free_helpers, serve_as_helper};
+pub use team::{free_helpers, helper_jobs, serve_as_helper};
 pub use trans::Snapshot;
 
 use super::pack::ContextPack;
@@ -321,10 +321,13 @@ impl CpuExec {
         let f = self.plan.cfg.flat_dim();
         let v = self.plan.cfg.vlm_dim;
         let rows = n_samples;
+        // Equal shares of `chunk` rows, as many parts as that needs: with more threads than that
+        // (29 samples on 7 threads: chunks of 5) the last parts would start past the end.
+        let chunk = rows.div_ceil(parts.max(1)).max(1);
+        let parts = rows.div_ceil(chunk).max(1);
         if self.workers.len() < parts {
             self.workers.resize_with(parts, Worker::default);
         }
-        let chunk = rows.div_ceil(parts);
         let mut out = vec![0.0f32; n_obs * rows * f];
         let mut lp = vec![0.0f32; n_obs * rows];
         for o in 0..n_obs {

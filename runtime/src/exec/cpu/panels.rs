@@ -238,6 +238,9 @@ mod avx2 {
     /// once stopped the conditioners inlining into the AVX2/FMA entry point: libm `fmaf` calls).
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn panels(g: &RawGemm, c0: usize, end: usize) {
+        if g.rows == 0 {
+            return;
+        }
         let share = g.inp.div_ceil(g.rows.div_ceil(6));
         let mut o0 = c0;
         while o0 < end {

@@ -103,6 +103,7 @@ impl Team {
                     unsafe { run(&g, c0, c1, self.fma) };
                 }
                 self.done.store(p, Ordering::Release);
+                JOBS.fetch_add(1, Ordering::Relaxed);
             }
             // Else the caller took the job back (we were late) or a newer one is posted.
         }
@@ -254,6 +255,15 @@ pub fn serve_as_helper() {
         pool::give_back(team.clone(), std::thread::current());
         team.serve();
     }
+}
+
+/// Products' halves the helper threads of this process (or page) have run, over all executors: what
+/// shows a helper really took part (a call run alone gives the same bits).
+static JOBS: AtomicUsize = AtomicUsize::new(0);
+
+/// `JOBS` (see there).
+pub fn helper_jobs() -> usize {
+    JOBS.load(Ordering::Relaxed)
 }
 
 /// Helpers free in the page's pool (browser build with shared memory); 0 elsewhere.
