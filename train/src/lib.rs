@@ -12,8 +12,10 @@ pub use data::Dataset;
 pub use models::{Arch, Kind, Policy, Size};
 pub use trainer::{Hyper, Reschedule, Trainer};
 
-/// The CPU training backend (CI): burn-ndarray under Autodiff.
-pub type CpuBackend = burn::backend::Autodiff<burn::backend::NdArray<f32>>;
+/// The CPU training backend: burn's flex backend (pure Rust, SIMD) under Autodiff.
+pub type CpuBackend = burn::backend::Autodiff<burn::backend::Flex>;
+/// burn-ndarray under Autodiff (the CPU backend before flex: docs/performance.md compares them).
+pub type NdarrayBackend = burn::backend::Autodiff<burn::backend::NdArray<f32>>;
 /// Any wgpu adapter.
 pub type WgpuBackend = burn::backend::Autodiff<burn::backend::Wgpu<f32>>;
 /// NVIDIA GPUs through burn-cuda (feature `cuda`).

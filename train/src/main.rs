@@ -26,8 +26,10 @@ struct Cli {
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Device {
-    /// burn-ndarray (CPU).
+    /// burn-flex on the CPU (the default).
     Cpu,
+    /// burn-ndarray on the CPU (the backend before flex).
+    Ndarray,
     /// burn-wgpu on the default adapter.
     Wgpu,
     /// burn-cuda (build with --features cuda).
@@ -125,6 +127,11 @@ struct TrainArgs {
     /// Steps between checkpoints, in [0, 100000000] (0: none before the end).
     #[arg(long, default_value_t = 1000, allow_negative_numbers = true, value_parser = flags::count(0, MAX_STEPS))]
     checkpoint_every: usize,
+    /// Data-parallel threads: each step's batch is cut into this many shards whose losses and
+    /// gradients run on their own threads, then averaged into one optimiser step (docs/training.md).
+    /// Default: the cores this process may use (at most 8). A resumed run keeps its own. In [1, 256].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::count(1, 256))]
+    threads: Option<usize>,
     #[arg(long, value_enum, default_value = "cpu")]
     device: Device,
     /// Where to write the exported model (default OUT/model.safetensors).
@@ -174,8 +181,35 @@ struct ThroughputArgs {
     /// Steps timed (the first is a warm-up), in [2, 1000000].
     #[arg(long, default_value_t = 20, allow_negative_numbers = true, value_parser = flags::count(2, 1_000_000))]
     steps: usize,
+    /// Data-parallel threads: each step's batch is cut into this many shards whose losses and
+    /// gradients run on their own threads, then averaged into one optimiser step (docs/training.md).
+    /// Default: the cores this process may use (at most 8). A resumed run keeps its own. In [1, 256].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::count(1, 256))]
+    threads: Option<usize>,
     #[arg(long, value_enum, default_value = "cpu")]
     device: Device,
+    /// Train on this dataset with `nina-train train`'s default shapes for it (chunk 10, vlm_dim 64,
+    /// task embedding 16, encoder hidden 128) instead of random data at the paper's encoder size.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// NinA-Transformer conditioner dropout, in [0, 1).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_parser = flags::fraction())]
+    dropout: f64,
+    /// Write one JSON record (kind, shapes, parameters, samples/s, first and last loss, backend).
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// `--threads`' default: on a CPU device the cores this process may use (at most 8); 1 on a GPU
+/// (one device, one stream) and for a NinA-Transformer with conditioner dropout (whose shards
+/// could not share one dropout stream reproducibly).
+fn threads_for(kind: Kind, dropout: f64, device: Device) -> usize {
+    if (kind == Kind::NinaTransformer && dropout > 0.0)
+        || matches!(device, Device::Wgpu | Device::Cuda)
+    {
+        return 1;
+    }
+    std::thread::available_parallelism().map_or(1, |n| n.get().min(8))
 }
 
 /// The most steps a run (or `--extend-to`, `--cooldown`, `--checkpoint-every`) may give.
@@ -191,12 +225,14 @@ fn main() -> Result<()> {
     match cli.cmd {
         Cmd::Train(a) => match a.device {
             Device::Cpu => train::<nina_train::CpuBackend>(a, Default::default()),
+            Device::Ndarray => train::<nina_train::NdarrayBackend>(a, Default::default()),
             Device::Wgpu => train::<nina_train::WgpuBackend>(a, Default::default()),
             Device::Cuda => cuda(|| train::<cuda_backend::B>(a, Default::default())),
         },
         Cmd::Eval(a) => evaluate(a),
         Cmd::Throughput(a) => match a.device {
             Device::Cpu => throughput::<nina_train::CpuBackend>(a, Default::default()),
+            Device::Ndarray => throughput::<nina_train::NdarrayBackend>(a, Default::default()),
             Device::Wgpu => throughput::<nina_train::WgpuBackend>(a, Default::default()),
             Device::Cuda => cuda(|| throughput::<cuda_backend::B>(a, Default::default())),
         },
@@ -274,6 +310,12 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             sigma: a.sigma,
         };
         let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), change)?;
+        if let Some(n) = a.threads.filter(|&n| n != t.state.hyper.threads) {
+            bail!(
+                "--threads {n}: a resumed run keeps its own shard count ({}), so that it stays the same run",
+                t.state.hyper.threads
+            );
+        }
         eprintln!(
             "resumed {} at step {}/{}{}{}{} (action noise sigma {}, learning rate now {:.3e})",
             ckpt.display(),
@@ -309,6 +351,9 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             dropout: a.dropout,
             cooldown: a.cooldown.unwrap_or(0),
             noise_clamp: !a.no_noise_clamp,
+            threads: a
+                .threads
+                .unwrap_or_else(|| threads_for(a.kind, a.dropout, a.device)),
         };
         let data_path = a.data.display().to_string();
         match &a.init {
@@ -453,40 +498,81 @@ fn evaluate(a: EvalArgs) -> Result<()> {
 }
 
 fn throughput<B: AutodiffBackend>(a: ThroughputArgs, device: B::Device) -> Result<()> {
-    let data = Arc::new(nina_train::data::synthetic(1024, 7, 10, 400, 1));
-    let arch = Arch {
-        kind: a.kind,
-        size: a.size,
-        horizon: 10,
-        action_dim: 7,
-        encoder: nina_train::encoder_for(&data, 16, 1024),
-        vlm_dim: 1024,
-        flow_steps: None,
+    let (data, arch, label) = match &a.data {
+        Some(p) => {
+            let data = Dataset::open(p)?;
+            let arch = Arch {
+                kind: a.kind,
+                size: a.size,
+                horizon: 10,
+                action_dim: data.action_dim,
+                encoder: nina_train::encoder_for(&data, 16, 128),
+                vlm_dim: 64,
+                flow_steps: None,
+            };
+            (data, arch, p.display().to_string())
+        }
+        None => {
+            let data = nina_train::data::synthetic(1024, 7, 10, 400, 1);
+            let arch = Arch {
+                kind: a.kind,
+                size: a.size,
+                horizon: 10,
+                action_dim: 7,
+                encoder: nina_train::encoder_for(&data, 16, 1024),
+                vlm_dim: 1024,
+                flow_steps: None,
+            };
+            (
+                data,
+                arch,
+                "synthetic (a 1024->1024->1024 encoder)".to_string(),
+            )
+        }
     };
     let hyper = Hyper {
         steps: a.steps,
         batch: a.batch,
-        lr: 2e-5,
+        lr: 1e-3,
+        dropout: a.dropout,
         checkpoint_every: 0,
+        threads: a
+            .threads
+            .unwrap_or_else(|| threads_for(a.kind, a.dropout, a.device)),
         ..Hyper::default()
     };
-    let mut t = Trainer::<B>::new(arch, hyper, data, "synthetic", device)?;
-    t.step();
+    let mut t = Trainer::<B>::new(arch.clone(), hyper, Arc::new(data), &label, device)?;
+    let first = t.step();
     let t0 = Instant::now();
+    let mut last = first;
     for _ in 1..a.steps {
-        t.step();
+        last = t.step();
     }
-    let sps = ((a.steps - 1) * a.batch) as f64 / t0.elapsed().as_secs_f64();
-    let (params, _) = export::nina_model(&t.valid(), serde_json::json!({}), None)
-        .map_or((0, 0), |m| m.param_counts());
+    let wall = t0.elapsed().as_secs_f64();
+    let sps = ((a.steps - 1) * a.batch) as f64 / wall;
+    let params = burn::module::Module::num_params(&t.valid());
+    let backend = std::any::type_name::<B>();
     println!(
-        "{} ({:?}, {params} params incl. a 1024->1024->1024 encoder), batch {}: {:.1} samples/s ({:.1} ms/step) on {}",
+        "{} ({:?}, {params} parameters, data {label}), batch {}: {:.1} samples/s ({:.2} ms/step) on {backend}; loss {first:.4} -> {last:.4} over {} steps",
         a.kind.as_str(),
         a.size,
         a.batch,
         sps,
         a.batch as f64 / sps * 1e3,
-        std::any::type_name::<B>()
+        a.steps
     );
+    anyhow::ensure!(
+        first.is_finite() && last.is_finite(),
+        "the loss is not finite ({first} -> {last})"
+    );
+    if let Some(p) = &a.json {
+        let rec = serde_json::json!({
+            "kind": a.kind.as_str(), "size": a.size, "data": label, "batch": a.batch,
+            "steps": a.steps, "params": params, "samples_per_s": sps, "ms_per_step": a.batch as f64 / sps * 1e3,
+            "loss_first": first, "loss_last": last, "backend": backend,
+            "threads": t.state.hyper.threads,
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&rec)?)?;
+    }
     Ok(())
 }

@@ -6,7 +6,7 @@ use crate::data::{Dataset, Sample};
 use crate::models::{Arch, Batch, Policy};
 use crate::optim::{groups, Ema, TriStage};
 use anyhow::{Context, Result};
-use burn::module::{AutodiffModule, Module, ParamId};
+use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::adaptor::OptimizerAdaptor;
 use burn::optim::{AdamW, AdamWConfig, GradientsParams, Optimizer};
 use burn::prelude::*;
@@ -45,6 +45,20 @@ pub struct Hyper {
     /// Runs saved before this field clamped.
     #[serde(default = "clamp_by_default")]
     pub noise_clamp: bool,
+    /// Data-parallel shards per step: each step's batch is cut into this many contiguous row
+    /// ranges, each shard's loss and gradients run on its own thread (on its own copy of the
+    /// graph's leaves), and the gradients are averaged, weighted by rows, before one optimiser
+    /// step. The same batch, noise and loss as one shard, up to the rounding of that average; a
+    /// resumed run keeps its own count, so it stays the same run. Runs saved before this field: 1.
+    #[serde(default = "one_shard")]
+    pub threads: usize,
+}
+
+/// The most data-parallel shards a step may use.
+pub const MAX_THREADS: usize = 256;
+
+fn one_shard() -> usize {
+    1
 }
 
 fn clamp_by_default() -> bool {
@@ -68,6 +82,7 @@ impl Default for Hyper {
             dropout: reference_dropout(),
             cooldown: 0,
             noise_clamp: true,
+            threads: 1,
         }
     }
 }
@@ -193,6 +208,19 @@ impl<B: AutodiffBackend> Trainer<B> {
             hyper.steps
         );
         anyhow::ensure!(
+            (1..=MAX_THREADS).contains(&hyper.threads),
+            "threads must be in [1, {MAX_THREADS}], got {}",
+            hyper.threads
+        );
+        anyhow::ensure!(
+            hyper.threads == 1
+                || !(arch.kind == crate::Kind::NinaTransformer && hyper.dropout > 0.0),
+            "--threads {} needs a NinA-Transformer without conditioner dropout (--dropout 0): the \
+             shards' dropout masks would come from one shared generator in whatever order the \
+             threads reach it, and the run could not be repeated or resumed exactly",
+            hyper.threads
+        );
+        anyhow::ensure!(
             hyper.sigma.is_finite() && hyper.sigma >= 0.0,
             "the action noise sigma must be a finite number >= 0, got {}",
             hyper.sigma
@@ -223,6 +251,12 @@ impl<B: AutodiffBackend> Trainer<B> {
 
     /// The seeded batch of step `k`.
     pub fn batch(&self, k: usize) -> Batch<B> {
+        let host = self.host_batch(k);
+        host.rows(0..host.n, &self.device)
+    }
+
+    /// The seeded batch of step `k`, on the host.
+    fn host_batch(&self, k: usize) -> HostBatch {
         let (a, h) = (&self.state.arch, &self.state.hyper);
         let mut rng = ChaCha8Rng::seed_from_u64(h.seed);
         rng.set_stream(k as u64 + 1);
@@ -246,41 +280,95 @@ impl<B: AutodiffBackend> Trainer<B> {
         let t: Vec<f32> = (0..n)
             .map(|b| (u + b as f32 / n as f32) % (1.0 - 1e-5))
             .collect();
-        let d = &self.device;
-        Batch {
-            states: Tensor::from_data(TensorData::new(states, [n, sd]), d),
-            tasks: Tensor::from_data(TensorData::new(tasks, [n]), d),
-            chunks: Tensor::from_data(TensorData::new(chunks, [n, f]), d),
-            noise: Tensor::from_data(TensorData::new(noise, [n, f]), d),
-            t: Tensor::from_data(TensorData::new(t, [n]), d),
+        HostBatch {
+            n,
+            sd,
+            f,
+            states,
+            tasks,
+            chunks,
+            noise,
+            t,
         }
     }
 
     /// One optimiser step; returns the loss.
     pub fn step(&mut self) -> f64 {
         let k = self.state.step;
+        let h = &self.state.hyper;
         B::seed(
             &self.device,
-            self.state.hyper.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+            h.seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
         );
-        let batch = self.batch(k);
-        let loss = self
-            .model
-            .loss(&batch, self.state.hyper.sigma, self.state.hyper.noise_clamp);
-        let value = loss
-            .clone()
-            .into_data()
-            .convert::<f64>()
-            .into_vec::<f64>()
-            .map_or(f64::NAN, |v| v[0]);
-        let mut grads = loss.backward();
-        let gd = GradientsParams::from_params(&mut grads, &self.model, &self.decay_ids);
-        let gn = GradientsParams::from_params(&mut grads, &self.model, &self.nodecay_ids);
+        let prof = std::env::var_os("NINA_TRAIN_PROFILE").is_some();
+        let t0 = Instant::now();
+        let host = self.host_batch(k);
+        let (sigma, clamp) = (h.sigma, h.noise_clamp);
+        let shards = shard_ranges(host.n, h.threads);
+        let (value, mut gd, mut gn) = if shards.len() == 1 {
+            let batch = host.rows(0..host.n, &self.device);
+            let loss = self.model.loss(&batch, sigma, clamp);
+            let value = scalar(&loss);
+            let mut grads = loss.backward();
+            let gd = GradientsParams::from_params(&mut grads, &self.model, &self.decay_ids);
+            let gn = GradientsParams::from_params(&mut grads, &self.model, &self.nodecay_ids);
+            (value, gd, gn)
+        } else {
+            // Shard 0 on this thread with the model itself; the others each on a thread with a
+            // copy whose parameters are fresh graph leaves (same ids, same values, no copy of
+            // the data), so the shards' graphs never merge and their passes run apart.
+            let (model, device) = (&self.model, &self.device);
+            let (decay_ids, nodecay_ids) = (&self.decay_ids, &self.nodecay_ids);
+            let run = |m: &Policy<B>, r: std::ops::Range<usize>| {
+                let rows = r.len() as f64;
+                let loss = m.loss(&host.rows(r, device), sigma, clamp);
+                let value = scalar(&loss);
+                let mut grads = loss.backward();
+                let gd = GradientsParams::from_params(&mut grads, m, decay_ids);
+                let gn = GradientsParams::from_params(&mut grads, m, nodecay_ids);
+                (rows, value, gd, gn)
+            };
+            let parts: Vec<_> = std::thread::scope(|scope| {
+                let handles: Vec<_> = shards[1..]
+                    .iter()
+                    .cloned()
+                    .map(|r| {
+                        scope.spawn(move || {
+                            // The copy's leaves are made on the thread that backpropagates them
+                            // (each thread keeps its own graphs: vendor/burn-autodiff).
+                            let replica = model.clone().map(&mut FreshLeaves);
+                            run(&replica, r)
+                        })
+                    })
+                    .collect();
+                let first = run(model, shards[0].clone());
+                std::iter::once(first)
+                    .chain(
+                        handles
+                            .into_iter()
+                            .map(|h| h.join().expect("a shard's thread")),
+                    )
+                    .collect()
+            });
+            average_shards(parts, host.n as f64, model)
+        };
+        let t1 = Instant::now();
         let lr = self.sched.lr(k);
-        let m = self.opt_decay.step(lr, self.model.clone(), gd);
-        self.model = self.opt_nodecay.step(lr, m, gn);
+        let m = self
+            .opt_decay
+            .step(lr, self.model.clone(), std::mem::take(&mut gd));
+        self.model = self.opt_nodecay.step(lr, m, std::mem::take(&mut gn));
+        let t2 = Instant::now();
         self.state.step += 1;
         self.ema.update(&self.model, self.state.step);
+        if prof {
+            eprintln!(
+                "profile grads {:.3} optim {:.3} ema {:.3} ms",
+                (t1 - t0).as_secs_f64() * 1e3,
+                (t2 - t1).as_secs_f64() * 1e3,
+                t2.elapsed().as_secs_f64() * 1e3
+            );
+        }
         value
     }
 
@@ -461,6 +549,124 @@ pub struct Reschedule {
     /// Replace the run's `Hyper::sigma` from the saved step on (a noise-amplitude ablation over a
     /// fine-tune or a cooldown).
     pub sigma: Option<f64>,
+}
+
+/// A step's batch on the host, before it is cut into shards and uploaded.
+struct HostBatch {
+    n: usize,
+    sd: usize,
+    f: usize,
+    states: Vec<f32>,
+    tasks: Vec<i64>,
+    chunks: Vec<f32>,
+    noise: Vec<f32>,
+    t: Vec<f32>,
+}
+
+impl HostBatch {
+    /// Rows `r` of the batch, on the device.
+    fn rows<B: Backend>(&self, r: std::ops::Range<usize>, d: &B::Device) -> Batch<B> {
+        let (n, sd, f) = (r.len(), self.sd, self.f);
+        let rows = |v: &[f32], w: usize| v[r.start * w..r.end * w].to_vec();
+        Batch {
+            states: Tensor::from_data(TensorData::new(rows(&self.states, sd), [n, sd]), d),
+            tasks: Tensor::from_data(TensorData::new(self.tasks[r.clone()].to_vec(), [n]), d),
+            chunks: Tensor::from_data(TensorData::new(rows(&self.chunks, f), [n, f]), d),
+            noise: Tensor::from_data(TensorData::new(rows(&self.noise, f), [n, f]), d),
+            t: Tensor::from_data(TensorData::new(self.t[r].to_vec(), [n]), d),
+        }
+    }
+}
+
+/// `n` rows cut into at most `parts` contiguous, non-empty ranges whose sizes differ by at most one.
+pub fn shard_ranges(n: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let parts = parts.clamp(1, n.max(1));
+    let (base, extra) = (n / parts, n % parts);
+    let mut start = 0;
+    (0..parts)
+        .map(|i| {
+            let len = base + usize::from(i < extra);
+            let r = start..start + len;
+            start += len;
+            r
+        })
+        .collect()
+}
+
+fn scalar<B: Backend>(loss: &Tensor<B, 1>) -> f64 {
+    loss.clone()
+        .into_data()
+        .convert::<f64>()
+        .into_vec::<f64>()
+        .map_or(f64::NAN, |v| v[0])
+}
+
+/// A module's parameters as new graph leaves: the same ids and values (no copy), so a shard's
+/// graph shares no node with another's.
+struct FreshLeaves;
+
+impl<B: AutodiffBackend> ModuleMapper<B> for FreshLeaves {
+    fn map_float<const D: usize>(&mut self, p: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let (id, value, mapper) = p.consume();
+        let leaf = if value.is_require_grad() {
+            value.detach().require_grad()
+        } else {
+            value.detach()
+        };
+        Param::from_mapped_value(id, leaf, mapper)
+    }
+}
+
+/// (loss, decay grads, no-decay grads) of the whole batch from its shards': each shard's mean
+/// weighted by its rows.
+fn average_shards<B: AutodiffBackend>(
+    parts: Vec<(f64, f64, GradientsParams, GradientsParams)>,
+    n: f64,
+    model: &Policy<B>,
+) -> (f64, GradientsParams, GradientsParams) {
+    let value = parts.iter().map(|(r, v, _, _)| r * v).sum::<f64>() / n;
+    let (mut decay, mut nodecay): (Vec<_>, Vec<_>) = (Vec::new(), Vec::new());
+    for (rows, _, gd, gn) in parts {
+        decay.push((rows / n, gd));
+        nodecay.push((rows / n, gn));
+    }
+    let mut sum = WeightedSum::<B> {
+        parts: decay,
+        out: GradientsParams::new(),
+        _b: std::marker::PhantomData,
+    };
+    model.visit(&mut sum);
+    let gd = std::mem::take(&mut sum.out);
+    sum.parts = nodecay;
+    model.visit(&mut sum);
+    (value, gd, sum.out)
+}
+
+/// Visits a module's float parameters, registering in `out` the weighted sum of each one's
+/// gradient over `parts` (the parameters that have one in every part).
+struct WeightedSum<B: AutodiffBackend> {
+    parts: Vec<(f64, GradientsParams)>,
+    out: GradientsParams,
+    _b: std::marker::PhantomData<B>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for WeightedSum<B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let mut acc: Option<Tensor<B::InnerBackend, D>> = None;
+        for (w, g) in self.parts.iter_mut() {
+            let Some(t) = g.remove::<B::InnerBackend, D>(param.id) else {
+                return;
+            };
+            let t = t * *w;
+            acc = Some(match acc {
+                Some(a) => a + t,
+                None => t,
+            });
+        }
+        if let Some(a) = acc {
+            self.out.register::<B::InnerBackend, D>(param.id, a);
+        }
+    }
 }
 
 /// The directory layout of a run.

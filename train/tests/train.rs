@@ -405,7 +405,8 @@ fn baselines_train_export_and_load() {
         let ema = t.valid_ema();
         export::save(&ema, &t.state.arch, serde_json::json!({}), None, &path).unwrap();
         let (back, a2, nina) =
-            export::load::<burn::backend::NdArray<f32>>(&path, &Default::default()).unwrap();
+            export::load::<<Cpu as AutodiffBackend>::InnerBackend>(&path, &Default::default())
+                .unwrap();
         assert!(nina.is_none() && a2.as_ref() == Some(&t.state.arch));
         let s = data.samples(true)[0];
         let mut x = BurnSampler {
@@ -676,5 +677,75 @@ fn a_run_starts_from_an_exported_policy() {
     assert!(
         Trainer::<Cpu>::from_export(&junk, hyper(5), data.clone(), "lasa", Default::default())
             .is_err()
+    );
+}
+
+/// `Hyper::threads`: a step cut into shards on their own threads is the one-shard step up to the
+/// rounding of the gradients' average (the same batch and noise), a sharded run resumes bit for
+/// bit, and a Transformer with dropout refuses shards (its masks would race on one generator).
+#[test]
+fn data_parallel_shards_train_the_same_run() {
+    let _guard = serial();
+    let data = lasa();
+    for kind in [Kind::NinaMlp, Kind::NinaTransformer, Kind::Mse] {
+        let h = |threads| Hyper {
+            threads,
+            dropout: 0.0,
+            ..hyper(6)
+        };
+        let mut one = trainer(arch(kind, &data), h(1), &data);
+        let mut three = trainer(arch(kind, &data), h(3), &data);
+        let (a, b): (Vec<f64>, Vec<f64>) = (0..6).map(|_| (one.step(), three.step())).unzip();
+        let rel = |x: f64, y: f64| (x - y).abs() / x.abs().max(1.0);
+        println!("{}: 1 shard {a:.5?}, 3 shards {b:.5?}", kind.as_str());
+        assert!(
+            rel(a[0], b[0]) < 1e-5,
+            "{}: the first step's loss differs: {} against {}",
+            kind.as_str(),
+            a[0],
+            b[0]
+        );
+        for (x, y) in a.iter().zip(&b) {
+            assert!(
+                rel(*x, *y) < 1e-3,
+                "{}: losses {a:?} against {b:?}",
+                kind.as_str()
+            );
+        }
+        // A sharded run resumes exactly.
+        let dir = tmp(&format!("shards-{}", kind.as_str()));
+        let mut first = trainer(arch(kind, &data), h(3), &data);
+        for _ in 0..3 {
+            first.step();
+        }
+        first.save(&dir).unwrap();
+        let mut resumed = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
+        assert_eq!(resumed.state.hyper.threads, 3);
+        for _ in 0..3 {
+            resumed.step();
+        }
+        assert_eq!(
+            param_values(&three.model.valid()),
+            param_values(&resumed.model.valid()),
+            "{}: a resumed sharded run diverged",
+            kind.as_str()
+        );
+    }
+    let err = Trainer::<Cpu>::new(
+        arch(Kind::NinaTransformer, &data),
+        Hyper {
+            threads: 2,
+            dropout: 0.1,
+            ..hyper(6)
+        },
+        data.clone(),
+        "lasa",
+        Default::default(),
+    )
+    .err()
+    .expect("shards with dropout are refused");
+    assert!(
+        err.to_string().contains("--dropout 0"),
+        "unexpected error: {err}"
     );
 }
