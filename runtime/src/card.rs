@@ -352,6 +352,41 @@ fn data_section(s: &mut String, data: &Value) {
     }
 }
 
+/// The held-out loss curve (`heldout_losses`: [step, loss] pairs, as nina-train records them):
+/// at most 12 points evenly spaced over the run, the best and the last always among them.
+fn heldout_curve(s: &mut String, card: &Value) {
+    let Some(points) = card.get("heldout_losses").and_then(Value::as_array) else {
+        return;
+    };
+    let curve: Vec<(u64, f64)> = points
+        .iter()
+        .filter_map(|p| Some((p.get(0)?.as_u64()?, p.get(1)?.as_f64()?)))
+        .collect();
+    if curve.is_empty() {
+        return;
+    }
+    let best = (0..curve.len())
+        .min_by(|&a, &b| curve[a].1.total_cmp(&curve[b].1))
+        .unwrap_or(0);
+    let step = curve.len().div_ceil(12).max(1);
+    let mut shown: Vec<usize> = (0..curve.len()).step_by(step).collect();
+    shown.extend([best, curve.len() - 1]);
+    shown.sort_unstable();
+    shown.dedup();
+    let _ = writeln!(
+        s,
+        "Held-out loss of the EMA weights during training ({} evaluations; the best marked):\n",
+        curve.len()
+    );
+    let _ = writeln!(s, "| step | held-out loss |\n|---:|---:|");
+    for i in shown {
+        let (k, l) = curve[i];
+        let mark = if i == best { " (best)" } else { "" };
+        let _ = writeln!(s, "| {k} | {l:.4}{mark} |");
+    }
+    let _ = writeln!(s);
+}
+
 fn training_section(s: &mut String, training: &Value, card: &Value) {
     match training {
         Value::Object(t) => {
@@ -370,6 +405,7 @@ fn training_section(s: &mut String, training: &Value, card: &Value) {
                 let _ = writeln!(s, "| final loss | {l} |");
             }
             let _ = writeln!(s);
+            heldout_curve(s, card);
         }
         Value::String(t) => {
             let _ = writeln!(s, "## Training\n\n{}\n", md_text(t));

@@ -1,7 +1,7 @@
 //! `nina-train`: train, evaluate and export NinA policies and the baselines.
 
-// The bounded flag parsers of `nina` (one file, no dependency on the CLI crate).
-#[path = "../../native/src/flags.rs"]
+// The bounded flag parsers of `nina` (one file, no dependency on the CLI crate: src/flags.rs is a
+// link to native/src/flags.rs, which cargo packages as a file).
 mod flags;
 
 use anyhow::{bail, Context, Result};
@@ -127,6 +127,16 @@ struct TrainArgs {
     /// Steps between checkpoints, in [0, 100000000] (0: none before the end).
     #[arg(long, default_value_t = 1000, allow_negative_numbers = true, value_parser = flags::count(0, MAX_STEPS))]
     checkpoint_every: usize,
+    /// Every N steps, score the EMA weights on the held-out episodes and record the held-out loss
+    /// (the model card's curve; 0: never). With --resume, given, it replaces the run's own. In [0,
+    /// 100000000].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::count(0, MAX_STEPS))]
+    eval_every: Option<usize>,
+    /// Stop when the held-out loss has not improved on its best for N evaluations in a row (0:
+    /// run every step; needs --eval-every). With --resume, given, it replaces the run's own. In
+    /// [0, 100000].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::count(0, 100_000))]
+    patience: Option<usize>,
     /// Data-parallel threads: each step's batch is cut into this many shards whose losses and
     /// gradients run on their own threads, then averaged into one optimiser step (docs/training.md).
     /// Default: the cores this process may use (at most 8). A resumed run keeps its own. In [1, 256].
@@ -291,7 +301,12 @@ fn card(
             "dropout": if arch.kind == Kind::NinaTransformer { Some(h.dropout) } else { None },
             "ema": "decay 1 - (1 + k)^(-2/3), max 0.9999 (exported weights)", "seed": h.seed,
             "samples_per_s": state.samples_per_s, "wall_s": wall_s, "backend": backend,
+            "threads": h.threads, "train_wall_s": state.wall_s,
+            "epochs": state.step as f64 * h.batch as f64 / data.samples(false).len().max(1) as f64,
+            "samples_seen": state.step * h.batch,
+            "eval_every": h.eval_every, "patience": h.patience, "stopped_early_at": state.stopped_early,
         },
+        "heldout_losses": state.heldout,
         "final_loss": state.losses.last().map(|l| l.1),
         "losses": state.losses,
         "metrics": metrics,
@@ -310,6 +325,13 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             sigma: a.sigma,
         };
         let t = Trainer::<B>::resume_with(&ckpt, data.clone(), device.clone(), change)?;
+        let mut t = t;
+        if let Some(n) = a.eval_every {
+            t.state.hyper.eval_every = n;
+        }
+        if let Some(n) = a.patience {
+            t.state.hyper.patience = n;
+        }
         if let Some(n) = a.threads.filter(|&n| n != t.state.hyper.threads) {
             bail!(
                 "--threads {n}: a resumed run keeps its own shard count ({}), so that it stays the same run",
@@ -354,6 +376,8 @@ fn train<B: AutodiffBackend>(a: TrainArgs, device: B::Device) -> Result<()> {
             threads: a
                 .threads
                 .unwrap_or_else(|| threads_for(a.kind, a.dropout, a.device)),
+            eval_every: a.eval_every.unwrap_or(0),
+            patience: a.patience.unwrap_or(0),
         };
         let data_path = a.data.display().to_string();
         match &a.init {

@@ -52,6 +52,14 @@ pub struct Hyper {
     /// resumed run keeps its own count, so it stays the same run. Runs saved before this field: 1.
     #[serde(default = "one_shard")]
     pub threads: usize,
+    /// Every this many steps, score the EMA weights (what is exported) on the held-out episodes
+    /// (`Trainer::heldout_loss`) and record it in `State::heldout` (0: never).
+    #[serde(default)]
+    pub eval_every: usize,
+    /// Stop when the held-out loss has not improved on its best for this many evaluations in a
+    /// row (0: run every step). Needs `eval_every`.
+    #[serde(default)]
+    pub patience: usize,
 }
 
 /// The most data-parallel shards a step may use.
@@ -83,6 +91,8 @@ impl Default for Hyper {
             cooldown: 0,
             noise_clamp: true,
             threads: 1,
+            eval_every: 0,
+            patience: 0,
         }
     }
 }
@@ -106,6 +116,15 @@ pub struct State {
     /// model card says it is; `None` for a run from fresh weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<serde_json::Value>,
+    /// (step, held-out loss of the EMA weights) at every `Hyper::eval_every` steps.
+    #[serde(default)]
+    pub heldout: Vec<(usize, f64)>,
+    /// The step at which `Hyper::patience` stopped the run, if it did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopped_early: Option<usize>,
+    /// Training wall time over every sitting of the run, in seconds (runs saved before it: 0).
+    #[serde(default)]
+    pub wall_s: f64,
 }
 
 type Opt<B> = OptimizerAdaptor<AdamW, Policy<B>, B>;
@@ -239,6 +258,9 @@ impl<B: AutodiffBackend> Trainer<B> {
                 samples_per_s: 0.0,
                 reschedules: Vec::new(),
                 init: None,
+                heldout: Vec::new(),
+                stopped_early: None,
+                wall_s: 0.0,
             },
             model,
             decay_ids,
@@ -290,6 +312,49 @@ impl<B: AutodiffBackend> Trainer<B> {
             noise,
             t,
         }
+    }
+
+    /// The training loss of the EMA weights (the exported ones) on the held-out episodes: at most
+    /// `HELDOUT_SAMPLES` of their steps, evenly spaced, each with noise from one fixed stream, so
+    /// every evaluation of a run scores the same chunks with the same noise; `None` when the
+    /// dataset holds none out.
+    pub fn heldout_loss(&self) -> Option<f64> {
+        let all = self.data.samples(true);
+        if all.is_empty() {
+            return None;
+        }
+        let stride = all.len().div_ceil(HELDOUT_SAMPLES);
+        let picked: Vec<Sample> = all.into_iter().step_by(stride).collect();
+        let (a, h) = (&self.state.arch, &self.state.hyper);
+        let f = a.horizon * a.action_dim;
+        let mut rng = ChaCha8Rng::seed_from_u64(h.seed ^ 0x4e1d_0a7e);
+        let model = &self.ema.model;
+        let device = &self.device;
+        let (mut total, mut rows) = (0.0, 0usize);
+        for part in picked.chunks(256) {
+            let n = part.len();
+            let mut host = HostBatch {
+                n,
+                sd: self.data.state_dim,
+                f,
+                states: Vec::with_capacity(n * self.data.state_dim),
+                tasks: Vec::with_capacity(n),
+                chunks: Vec::with_capacity(n * f),
+                noise: (0..n * f)
+                    .map(|_| StandardNormal.sample(&mut rng))
+                    .collect(),
+                t: (0..n).map(|_| rng.random::<f32>() * (1.0 - 1e-5)).collect(),
+            };
+            for &s in part {
+                host.states.extend_from_slice(self.data.state(s));
+                host.tasks.push(self.data.episodes[s.episode].task as i64);
+                self.data.chunk(s, a.horizon, &mut host.chunks);
+            }
+            let batch = host.rows::<B::InnerBackend>(0..n, device);
+            total += scalar(&model.loss(&batch, h.sigma, h.noise_clamp)) * n as f64;
+            rows += n;
+        }
+        Some(total / rows as f64)
     }
 
     /// One optimiser step; returns the loss.
@@ -373,8 +438,17 @@ impl<B: AutodiffBackend> Trainer<B> {
     }
 
     /// Runs to `hyper.steps`, with a progress bar and checkpoints in `dir`.
+    /// A run stopped early by `Hyper::patience` (`State::stopped_early`) returns at once.
     pub fn run(&mut self, dir: &Path, quiet: bool) -> Result<()> {
         let h = self.state.hyper.clone();
+        anyhow::ensure!(
+            h.patience == 0 || h.eval_every > 0,
+            "--patience {} needs --eval-every: the held-out loss it watches is measured there",
+            h.patience
+        );
+        if self.state.stopped_early.is_some() {
+            return self.save(dir);
+        }
         let bar = if quiet {
             ProgressBar::hidden()
         } else {
@@ -387,6 +461,8 @@ impl<B: AutodiffBackend> Trainer<B> {
         bar.set_position(self.state.step as u64);
         let (mut acc, mut n, mut t0, mut done) = (0.0, 0usize, Instant::now(), 0usize);
         let window = (h.steps / 50).clamp(1, 200);
+        let mut sitting = Instant::now();
+        let mut heldout = String::new();
         while self.state.step < h.steps {
             let l = self.step();
             anyhow::ensure!(
@@ -397,26 +473,43 @@ impl<B: AutodiffBackend> Trainer<B> {
             acc += l;
             n += 1;
             done += 1;
-            if self.state.step % window == 0 || self.state.step == h.steps {
+            let at = self.state.step;
+            if h.eval_every > 0 && (at % h.eval_every == 0 || at == h.steps) {
+                if let Some(v) = self.heldout_loss() {
+                    self.state.heldout.push((at, v));
+                    heldout = format!("  held-out {v:.4}");
+                    if stalled(&self.state.heldout, h.patience) {
+                        self.state.stopped_early = Some(at);
+                        self.state.wall_s += sitting.elapsed().as_secs_f64();
+                        sitting = Instant::now();
+                        bar.println(format!(
+                            "step {at}: the held-out loss has not improved on its best for {} evaluations: stopping",
+                            h.patience
+                        ));
+                        break;
+                    }
+                }
+            }
+            if at % window == 0 || at == h.steps {
                 let sps = (done * h.batch) as f64 / t0.elapsed().as_secs_f64();
                 self.state.samples_per_s = sps;
-                self.state.losses.push((self.state.step, acc / n as f64));
+                self.state.losses.push((at, acc / n as f64));
                 bar.set_message(format!(
-                    "loss {:.4}  {:.0} samples/s  lr {:.2e}",
+                    "loss {:.4}{heldout}  {:.0} samples/s  lr {:.2e}",
                     acc / n as f64,
                     sps,
-                    self.sched.lr(self.state.step)
+                    self.sched.lr(at)
                 ));
                 (acc, n, t0, done) = (0.0, 0, Instant::now(), 0);
             }
-            bar.set_position(self.state.step as u64);
-            if h.checkpoint_every > 0
-                && self.state.step % h.checkpoint_every == 0
-                && self.state.step < h.steps
-            {
+            bar.set_position(at as u64);
+            if h.checkpoint_every > 0 && at % h.checkpoint_every == 0 && at < h.steps {
+                self.state.wall_s += sitting.elapsed().as_secs_f64();
+                sitting = Instant::now();
                 self.save(dir)?;
             }
         }
+        self.state.wall_s += sitting.elapsed().as_secs_f64();
         bar.finish_and_clear();
         self.save(dir)
     }
@@ -549,6 +642,21 @@ pub struct Reschedule {
     /// Replace the run's `Hyper::sigma` from the saved step on (a noise-amplitude ablation over a
     /// fine-tune or a cooldown).
     pub sigma: Option<f64>,
+}
+
+/// The most held-out samples `Trainer::heldout_loss` scores.
+pub const HELDOUT_SAMPLES: usize = 4096;
+
+/// Whether the last `patience` evaluations all failed to improve on the best before them by more
+/// than rounding (a relative 1e-6) (`patience` 0: never).
+pub fn stalled(curve: &[(usize, f64)], patience: usize) -> bool {
+    if patience == 0 || curve.len() <= patience {
+        return false;
+    }
+    let (before, recent) = curve.split_at(curve.len() - patience);
+    let best = before.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+    let margin = 1e-6 * best.abs().max(1.0);
+    recent.iter().all(|p| p.1 > best - margin)
 }
 
 /// A step's batch on the host, before it is cut into shards and uploaded.

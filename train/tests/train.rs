@@ -749,3 +749,58 @@ fn data_parallel_shards_train_the_same_run() {
         "unexpected error: {err}"
     );
 }
+
+/// `--eval-every` records the held-out loss of the EMA weights (the same chunks and noise each
+/// time), `--patience` stops a run whose held-out loss stopped improving, and a stopped run
+/// resumes as stopped.
+#[test]
+fn heldout_loss_is_recorded_and_patience_stops_a_stalled_run() {
+    let _guard = serial();
+    let data = lasa();
+    // lr 0: the weights never move, so the held-out loss never improves on its first value.
+    let h = Hyper {
+        lr: 0.0,
+        eval_every: 2,
+        patience: 2,
+        ..hyper(20)
+    };
+    let dir = tmp("patience");
+    let mut t = trainer(arch(Kind::NinaMlp, &data), h, &data);
+    t.run(&dir, true).unwrap();
+    assert_eq!(t.state.stopped_early, Some(6), "{:?}", t.state.heldout);
+    assert_eq!(t.state.step, 6);
+    let curve: Vec<f64> = t.state.heldout.iter().map(|p| p.1).collect();
+    assert_eq!(curve.len(), 3);
+    assert!(
+        curve
+            .iter()
+            .all(|&v| (v - curve[0]).abs() < 1e-5 * curve[0].abs().max(1.0)),
+        "{curve:?}"
+    );
+    let mut again = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
+    again.run(&dir, true).unwrap();
+    assert_eq!(again.state.step, 6, "a stopped run stays stopped");
+    // With learning, the held-out loss falls and no stop comes.
+    let mut learning = trainer(
+        arch(Kind::NinaMlp, &data),
+        Hyper {
+            eval_every: 10,
+            patience: 3,
+            ..hyper(40)
+        },
+        &data,
+    );
+    learning.run(&tmp("patience-learning"), true).unwrap();
+    let c = &learning.state.heldout;
+    assert_eq!((learning.state.step, c.len()), (40, 4), "{c:?}");
+    assert!(c[3].1 < c[0].1, "held-out loss did not fall: {c:?}");
+    assert!(nina_train::trainer::stalled(
+        &[(1, 1.0), (2, 1.0), (3, 1.5)],
+        2
+    ));
+    assert!(!nina_train::trainer::stalled(
+        &[(1, 1.0), (2, 1.0), (3, 0.5)],
+        2
+    ));
+    assert!(!nina_train::trainer::stalled(&[(1, 1.0), (2, 2.0)], 0));
+}

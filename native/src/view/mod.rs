@@ -61,7 +61,7 @@ use rollout::{Params, Rollout};
 const PLOT_EXTENT: f64 = 1.0;
 
 /// The held-out demonstrations the page draws (web/tools/export_demos.py), built in.
-const LASA_DEMOS: &str = include_str!("../../../web/www/lasa_demos.json");
+const LASA_DEMOS: &str = include_str!("lasa_demos.json");
 
 /// A LASA shape's held-out demonstration.
 struct Shape {

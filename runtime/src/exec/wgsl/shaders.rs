@@ -5,16 +5,16 @@
 
 use crate::error::{NinaError, Result};
 
-pub const COMMON: &str = include_str!("../../../../shaders/common.wgsl");
+pub const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 /// The Transformer kernels' second prelude: their uniform `Params` and bindings 0 and 1.
-pub const TRANS_COMMON: &str = include_str!("../../../../shaders/trans_common.wgsl");
-pub const CONTEXT: &str = include_str!("../../../../shaders/context.wgsl");
-pub const MLP_FLOW: &str = include_str!("../../../../shaders/mlp_flow.wgsl");
-pub const TRANS_EMBED: &str = include_str!("../../../../shaders/trans_embed.wgsl");
-pub const TRANS_LN_LINEAR: &str = include_str!("../../../../shaders/trans_ln_linear.wgsl");
-pub const TRANS_ATTN: &str = include_str!("../../../../shaders/trans_attn.wgsl");
-pub const TRANS_OUT: &str = include_str!("../../../../shaders/trans_out.wgsl");
-pub const PROBE: &str = include_str!("../../../../shaders/probe.wgsl");
+pub const TRANS_COMMON: &str = include_str!("../../../shaders/trans_common.wgsl");
+pub const CONTEXT: &str = include_str!("../../../shaders/context.wgsl");
+pub const MLP_FLOW: &str = include_str!("../../../shaders/mlp_flow.wgsl");
+pub const TRANS_EMBED: &str = include_str!("../../../shaders/trans_embed.wgsl");
+pub const TRANS_LN_LINEAR: &str = include_str!("../../../shaders/trans_ln_linear.wgsl");
+pub const TRANS_ATTN: &str = include_str!("../../../shaders/trans_attn.wgsl");
+pub const TRANS_OUT: &str = include_str!("../../../shaders/trans_out.wgsl");
+pub const PROBE: &str = include_str!("../../../shaders/probe.wgsl");
 
 /// Every kernel file (name, source); `common.wgsl` is the prelude prepended to each of them, and
 /// `trans_common.wgsl` the second one of each `trans_*` kernel ([`prelude`]).

@@ -1,0 +1,1 @@
+../../native/src/flags.rs
