@@ -35,6 +35,7 @@ T="${CARGO_TARGET_DIR:-target}"
 [ -x "$T/debug/nina" ] || { echo "missing $T/debug/nina after cargo test"; exit 1; }
 cp "$T/debug/nina" "$T/debug/nina-full"
 NINA="$T/debug/nina-full"
+ROOT_NINA=$(realpath "$NINA")
 
 step "the lean CLI (the README's first command: no burn) builds and runs"
 cargo build -p nina-cli --locked
@@ -51,8 +52,22 @@ step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backe
 cargo check -p nina-train --features cuda --locked
 
 if [ -x .venv/bin/python ]; then
-  step "Python package: pip install ./python into .venv (the README's way), then pytest python/tests"
-  .venv/bin/python -m pip install -q ./python
+  step "Python package: one abi3 wheel (maturin build --release), installed into a clean venv with no Rust toolchain on PATH, and into .venv; pytest python/tests against the installed wheel"
+  wheels=$(realpath -m "$T/wheels")
+  rm -rf "$wheels"
+  (cd python && ../.venv/bin/maturin build --release --locked --out "$wheels")
+  wheel=$(ls "$wheels"/nina-*-cp39-abi3-*.whl)
+  echo "built $wheel ($(du -h "$wheel" | cut -f1))"
+  clean=$(mktemp -d)
+  python3 -m venv "$clean/venv"
+  # No cargo, rustc or maturin on PATH: the wheel must install and import without a toolchain.
+  nocargo=$(echo "$PATH" | tr ':' '\n' | grep -v -e '\.cargo' -e '\.venv' | paste -sd: -)
+  PATH="$nocargo" "$clean/venv/bin/python" -m pip install -q "$wheel" pytest
+  ! PATH="$nocargo" command -v cargo > /dev/null || { echo "cargo is still on PATH"; exit 1; }
+  (cd "$clean" && PATH="$nocargo" NINA="$ROOT_NINA" "$clean/venv/bin/python" -m pytest -q -rs -p no:cacheprovider \
+    "$OLDPWD/python/tests/test_api.py" "$OLDPWD/python/tests/test_parity.py" "$OLDPWD/python/tests/test_errors.py")
+  rm -rf "$clean"
+  .venv/bin/python -m pip install -q --force-reinstall --no-deps "$wheel"
   NINA="$NINA" .venv/bin/python -m pytest -q -rs python/tests
   step "ONNX export: tools/onnx_export.py's graphs in ONNX Runtime and tract against nina sample --json and the reference fixtures (tools/test_onnx_export.py)"
   NINA="$NINA" .venv/bin/python -m pytest -q -rs tools/test_onnx_export.py
