@@ -51,6 +51,19 @@ echo "$lean" | grep -q 'features burn' || { echo "the lean serve did not say how
 step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backend compiles kernels with NVRTC at run time)"
 cargo check -p nina-train --features cuda --locked
 
+# macOS (Metal) and Windows (DX12, Vulkan): type-checked here; linking and running there are not
+# (README, "What it runs on").
+for target in aarch64-apple-darwin x86_64-pc-windows-gnu; do
+  if rustup target list --installed 2> /dev/null | grep -qx "$target"; then
+    step "cargo check for $target: nina-runtime and nina-cli (window, burn), the Python extension (abi3)"
+    cargo check --locked --target "$target" -p nina-runtime -p nina-cli --features nina-cli/burn
+    PYO3_CROSS_PYTHON_VERSION=3.9 cargo check --locked --target "$target" -p nina-python
+  else
+    echo; echo "== cargo check for $target skipped: rustup target add $target (run .ci/run)"
+    [ -z "${CI:-}" ] || exit 1
+  fi
+done
+
 if [ -x .venv/bin/python ]; then
   step "Python package: one abi3 wheel (maturin build --release), installed into a clean venv with no Rust toolchain on PATH, and into .venv; pytest python/tests against the installed wheel"
   wheels=$(realpath -m "$T/wheels")
