@@ -76,6 +76,28 @@ def nina_row(exe, backend, head, data, batch, steps, threads, dropout):
     return rec
 
 
+def before_row(exe, head, data, batch, steps, threads, dropout):
+    """An older nina-train that has no `throughput --data`: `train` on the same data for a few steps
+    and for `steps` more, the difference of the two wall times over the difference of the steps (so
+    start-up, data loading and export cancel out)."""
+    walls = []
+    for n in (10, 10 + steps):
+        with tempfile.TemporaryDirectory() as d:
+            cmd = [exe, "train", "--data", data, "--kind", head, "--steps", str(n), "--batch", str(batch),
+                   "--checkpoint-every", "0", "--out", d, "--quiet", "--seed", "42"]
+            if head == "nina-transformer":
+                cmd += ["--dropout", str(dropout)]
+            _, cpu, wall = run_child(cmd, dict(os.environ, RAYON_NUM_THREADS=str(threads)))
+            st = json.load(open(os.path.join(d, "checkpoint", "state.json")))
+            walls.append((wall, cpu, st["losses"]))
+    (w0, c0, _), (w1, c1, losses) = walls
+    sps = steps * batch / (w1 - w0)
+    return {"kind": head, "batch": batch, "steps": steps, "params": None, "samples_per_s": sps,
+            "ms_per_step": batch / sps * 1e3, "loss_first": losses[0][1], "loss_last": losses[-1][1],
+            "backend": f"{exe} (train, wall-time difference)", "side": "nina-train before",
+            "backend_flag": "before", "threads": threads, "cores_busy": (c1 - c0) / (w1 - w0)}
+
+
 def torch_row(head, data, batch, steps, threads, dropout, sigma):
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "r.json")
@@ -318,6 +340,7 @@ def main():
     ap.add_argument("--dropout", type=float, default=0.0, help="NinA-Transformer conditioner dropout (the MT recipe: 0)")
     ap.add_argument("--sigma", type=float, default=0.03)
     ap.add_argument("--no-torch", action="store_true")
+    ap.add_argument("--before", help="an older nina-train binary (no `throughput --data`): rows timed through `train`")
     ap.add_argument("--json")
     # The PyTorch measurement's own process.
     ap.add_argument("--torch-worker", action="store_true", help=argparse.SUPPRESS)
@@ -353,6 +376,11 @@ def main():
                 print(f"  {h:17} {t} thr  nina-train {b:5} {r['samples_per_s']:8.1f} samples/s "
                       f"{r['ms_per_step']:7.2f} ms/step  cores busy {r['cores_busy']:.2f}  "
                       f"loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}  ({r['params']} params)", flush=True)
+            if a.before:
+                r = before_row(a.before, h, a.data, a.batch, a.steps, t, a.dropout)
+                rows.append(r)
+                print(f"  {h:17} {t} thr  nina-train before {r['samples_per_s']:7.1f} samples/s "
+                      f"{r['ms_per_step']:7.2f} ms/step  cores busy {r['cores_busy']:.2f}", flush=True)
             if have_torch and h.startswith("nina"):
                 r = torch_row(h, a.data, a.batch, a.steps, t, a.dropout, a.sigma)
                 rows.append(r)
@@ -362,27 +390,30 @@ def main():
     cond["load_after"] = os.getloadavg()
     problems = []
     for r in rows:
+        if r["side"] == "nina-train before":
+            continue  # its losses are window means, not first and last steps
         if not (math.isfinite(r["loss_first"]) and math.isfinite(r["loss_last"])):
             problems.append(f"{r['side']} {r['kind']}: loss not finite")
         elif r["loss_last"] >= r["loss_first"]:
             problems.append(f"{r['side']} {r['kind']} ({r['threads']} threads): loss did not fall "
                             f"({r['loss_first']:.3f} -> {r['loss_last']:.3f})")
     for h in heads:
-        counts = {r["params"] for r in rows if r["kind"] == h}
+        counts = {r["params"] for r in rows if r["kind"] == h and r["params"] is not None}
         if len(counts) > 1:
             problems.append(f"{h}: the two sides train different parameter counts {sorted(counts)}")
+    cols = [b for b in a.backends.split(",") if b] + (["before"] if a.before else [])
     print("\n| head | threads | " + " | ".join(
-        [f"nina-train {b} samples/s" for b in a.backends.split(",")]) + " | PyTorch eager samples/s | best nina / PyTorch |")
-    print("|---|---:|" + "---:|" * (len(a.backends.split(",")) + 2))
+        [f"nina-train {b} samples/s" for b in cols]) + " | PyTorch eager samples/s | best nina / PyTorch |")
+    print("|---|---:|" + "---:|" * (len(cols) + 2))
     for h in heads:
         for t in threads:
             mine = {r["backend_flag"]: r["samples_per_s"] for r in rows
-                    if r["side"] == "nina-train" and r["kind"] == h and r["threads"] == t}
+                    if r["side"].startswith("nina-train") and r["kind"] == h and r["threads"] == t}
             pt = [r["samples_per_s"] for r in rows if r["side"] == "pytorch-eager" and r["kind"] == h and r["threads"] == t]
-            ratio = f"{max(mine.values()) / pt[0]:.2f}x" if pt and mine else "-"
-            print(f"| {h} | {t} | " + " | ".join(f"{mine.get(b, float('nan')):.0f}" for b in a.backends.split(","))
-                  + f" | {pt[0]:.0f} | {ratio} |" if pt else
-                  f"| {h} | {t} | " + " | ".join(f"{mine.get(b, float('nan')):.0f}" for b in a.backends.split(",")) + " | - | - |")
+            now = [v for k, v in mine.items() if k != "before"]
+            ratio = f"{max(now) / pt[0]:.2f}x" if pt and now else "-"
+            cells = " | ".join(f"{mine[b]:.0f}" if b in mine else "-" for b in cols)
+            print(f"| {h} | {t} | {cells} | " + (f"{pt[0]:.0f} | {ratio} |" if pt else "- | - |"))
     print(f"load average after: {cond['load_after'][0]:.2f}")
     if a.json:
         json.dump({"conditions": cond, "rows": rows}, open(a.json, "w"), indent=1)
