@@ -51,6 +51,16 @@ echo "$lean" | grep -q 'features burn' || { echo "the lean serve did not say how
 step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backend compiles kernels with NVRTC at run time)"
 cargo check -p nina-train --features cuda --locked
 
+step "cargo package: nina-runtime, nina-cli and nina-train each build from their packaged files alone"
+# The kernels, nina view's demonstrations and the shared flag parsers reach the packages through links
+# (runtime/shaders, native/src/view/lasa_demos.json, train/src/flags.rs); nina-web and nina-python are
+# published as the npm and Python packages, not as crates.
+cargo package --allow-dirty -p nina-runtime -p nina-cli -p nina-train
+VERSION=$(sed -n '/^\[workspace.package\]/,/^\[/s/^version = "\(.*\)"/\1/p' Cargo.toml)
+for c in nina-runtime-$VERSION/shaders/mlp_flow.wgsl nina-cli-$VERSION/src/view/lasa_demos.json nina-train-$VERSION/src/flags.rs; do
+  [ -f "$T/package/$c" ] || { echo "$c is not in its package"; exit 1; }
+done
+
 # macOS (Metal) and Windows (DX12, Vulkan): type-checked here; linking and running there are not
 # (README, "What it runs on").
 for target in aarch64-apple-darwin x86_64-pc-windows-gnu; do
@@ -81,6 +91,14 @@ if [ -x .venv/bin/python ]; then
     "$OLDPWD/python/tests/test_api.py" "$OLDPWD/python/tests/test_parity.py" "$OLDPWD/python/tests/test_errors.py")
   rm -rf "$clean"
   .venv/bin/python -m pip install -q --force-reinstall --no-deps "$wheel"
+  # One version everywhere: the workspace's, the CLI's, the wheel's, the Python package's, CHANGELOG.md's.
+  v_cli=$("$NINA" --version | awk '{print $2}')
+  v_py=$(cd /tmp && "$OLDPWD/.venv/bin/python" -c 'import nina; print(nina.__version__)')
+  v_log=$(sed -n 's/^## \([0-9][0-9.]*\).*/\1/p' CHANGELOG.md | head -1)
+  case "$wheel" in *"/nina-$VERSION-"*) ;; *) echo "the wheel $wheel is not version $VERSION"; exit 1 ;; esac
+  [ "$v_cli" = "$VERSION" ] && [ "$v_py" = "$VERSION" ] && [ "$v_log" = "$VERSION" ] || {
+    echo "versions differ: workspace $VERSION, nina --version $v_cli, nina.__version__ $v_py, CHANGELOG.md $v_log"; exit 1; }
+  echo "version $VERSION: the workspace, nina --version, the wheel, nina.__version__ and CHANGELOG.md agree"
   NINA="$NINA" .venv/bin/python -m pytest -q -rs python/tests
   step "ONNX export: tools/onnx_export.py's graphs in ONNX Runtime and tract against nina sample --json and the reference fixtures (tools/test_onnx_export.py)"
   NINA="$NINA" .venv/bin/python -m pytest -q -rs tools/test_onnx_export.py
