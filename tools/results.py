@@ -393,6 +393,10 @@ MT50_ROWS = [
     ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json",
      "mt50-flower-burn-ndarray-latency.json"),
     ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json", "mt50-mse-cpu-latency.json"),
+    # The same architecture as mt50-mlp (its latency report applies), trained 100 epochs (2026-12-24).
+    ("`mt50-mlp-100ep`: NinA-MLP (small), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json",
+     "mt50-mlp-cpu-latency.json"),
+    ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
 ]
 
 
@@ -456,7 +460,10 @@ def mt50_diff():
                      ("NinA-MLP (T=0, picked on training seeds) minus FLOWER", "mt50-mlp-T0.0-eval.json"),
                      ("NinA-Transformer (T=1) minus FLOWER", "mt50-transformer-eval.json"),
                      ("NinA-Transformer (T=0.5, picked on training seeds) minus FLOWER", "mt50-transformer-T0.5-eval.json"),
-                     ("MSE head minus FLOWER", "mt50-mse-eval.json")]:
+                     ("MSE head minus FLOWER", "mt50-mse-eval.json"),
+                     ("NinA-MLP 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-mlp-100ep-eval.json"),
+                     ("NinA-MLP 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
+                      "mt50-mlp-100ep-T0.0-eval.json")]:
         m, lo, hi, tally, n = paired(load(f), flower)
         out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
     return table(head, out) + ["", "Each episode (task, seed) was run by every policy; the difference of their "
@@ -466,7 +473,8 @@ def mt50_diff():
 
 def mt50_sweep():
     return sweep_table([(f"{name} (`mt50-{m}`)", {t: f"mt50-{m}-trainseeds5-T{t}.json" for t in (1.0, 0.5, 0.0)})
-                        for name, m in (("NinA-MLP", "mlp"), ("NinA-Transformer", "transformer"))]) + [
+                        for name, m in (("NinA-MLP", "mlp"), ("NinA-Transformer", "transformer"),
+                                        ("NinA-MLP, 100 epochs", "mlp-100ep"))]) + [
         "", "Success in percent on the training seeds 0..4 (5 episodes of every task; the demonstrations were "
         "recorded from seeds 0..19), at each temperature; the pick is the highest mean, ties to the higher "
         "temperature, and only then are the held-out seeds run at it."]
@@ -508,7 +516,8 @@ def first_ten_equal(full, part):
 def mt50_tasks():
     reports = [load(x[1]) for x in MT50_ROWS]
     tasks = list(reports[0]["tasks"])
-    names = [("NinA-MLP" if "mlp" in x[1] else "NinA-Transformer" if "transformer" in x[1] else
+    names = [("NinA-MLP 100 epochs" if "mlp-100ep" in x[1] else "NinA-MLP" if "mlp" in x[1] else
+              "NinA-Transformer" if "transformer" in x[1] else
               "FLOWER" if "flower" in x[1] else "MSE") + (f", T={t_of(r)}" if is_nina(r) else "")
              for x, r in zip(MT50_ROWS, reports)]
     out = [[t] + [rate(r, t) for r in reports] for t in tasks]
