@@ -477,3 +477,32 @@ fn how_to_run(s: &mut String, f: &Facts<'_>, encoder: Option<&Value>) {
         md_code(&format!("nina card models/{file_name}"))
     );
 }
+
+#[cfg(test)]
+mod tests {
+    use super::heldout_curve;
+    use serde_json::json;
+
+    /// The held-out curve shows at most 12 points plus the best and the last, and marks the best.
+    #[test]
+    fn heldout_curve_shows_a_dozen_points_and_marks_the_best() {
+        let curve: Vec<(u64, f64)> = (1..=40u64)
+            .map(|k| (k * 100, if k == 23 { -9.0 } else { -(k as f64) / 10.0 }))
+            .collect();
+        let mut s = String::new();
+        heldout_curve(&mut s, &json!({ "heldout_losses": curve }));
+        let rows: Vec<&str> = s
+            .lines()
+            .filter(|l| l.starts_with("| ") && !l.starts_with("| step"))
+            .collect();
+        assert!(rows.len() <= 14, "{s}");
+        assert!(s.contains("40 evaluations"), "{s}");
+        assert!(rows.contains(&"| 2300 | -9.0000 (best) |"), "{s}");
+        assert_eq!(rows.last(), Some(&"| 4000 | -4.0000 |"), "{s}");
+        assert_eq!(rows.first(), Some(&"| 100 | -0.1000 |"), "{s}");
+        let mut none = String::new();
+        heldout_curve(&mut none, &json!({ "heldout_losses": [] }));
+        heldout_curve(&mut none, &json!({}));
+        assert!(none.is_empty());
+    }
+}

@@ -784,7 +784,24 @@ pub fn run_dir(out: &Path) -> PathBuf {
 
 #[cfg(test)]
 mod tests {
-    use super::Hyper;
+    use super::{shard_ranges, Hyper};
+
+    /// Shards cover every row once, in order, none empty, sizes within one of each other.
+    #[test]
+    fn shards_cover_the_batch_in_order() {
+        for (n, parts) in [(80, 2), (80, 3), (7, 7), (5, 8), (1, 1), (29, 4)] {
+            let r = shard_ranges(n, parts);
+            assert_eq!(r.len(), parts.min(n), "{n} rows in {parts}");
+            assert_eq!(r.first().unwrap().start, 0);
+            assert_eq!(r.last().unwrap().end, n);
+            assert!(r.windows(2).all(|w| w[0].end == w[1].start));
+            let (lo, hi) = (
+                r.iter().map(|x| x.len()).min().unwrap(),
+                r.iter().map(|x| x.len()).max().unwrap(),
+            );
+            assert!(lo >= 1 && hi - lo <= 1, "{r:?}");
+        }
+    }
 
     /// A run saved before `dropout` existed resumes with the reference's dropout, which it trained
     /// with; a new one keeps what it was given.
