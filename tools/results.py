@@ -397,6 +397,9 @@ MT50_ROWS = [
     ("`mt50-mlp-100ep`: NinA-MLP (small), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json",
      "mt50-mlp-cpu-latency.json"),
     ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
+    # The same architecture as mt50-mse (its latency report applies), trained 100 epochs (2026-12-24).
+    ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json",
+     "mt50-mse-cpu-latency.json"),
 ]
 
 
@@ -463,7 +466,8 @@ def mt50_diff():
                      ("MSE head minus FLOWER", "mt50-mse-eval.json"),
                      ("NinA-MLP 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-mlp-100ep-eval.json"),
                      ("NinA-MLP 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
-                      "mt50-mlp-100ep-T0.0-eval.json")]:
+                      "mt50-mlp-100ep-T0.0-eval.json"),
+                     ("MSE head 100 epochs minus FLOWER 12000 steps", "mt50-mse-100ep-eval.json")]:
         m, lo, hi, tally, n = paired(load(f), flower)
         out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
     return table(head, out) + ["", "Each episode (task, seed) was run by every policy; the difference of their "
@@ -516,7 +520,8 @@ def first_ten_equal(full, part):
 def mt50_tasks():
     reports = [load(x[1]) for x in MT50_ROWS]
     tasks = list(reports[0]["tasks"])
-    names = [("NinA-MLP 100 epochs" if "mlp-100ep" in x[1] else "NinA-MLP" if "mlp" in x[1] else
+    names = [("NinA-MLP 100 epochs" if "mlp-100ep" in x[1] else "MSE 100 epochs" if "mse-100ep" in x[1] else
+              "NinA-MLP" if "mlp" in x[1] else
               "NinA-Transformer" if "transformer" in x[1] else
               "FLOWER" if "flower" in x[1] else "MSE") + (f", T={t_of(r)}" if is_nina(r) else "")
              for x, r in zip(MT50_ROWS, reports)]
