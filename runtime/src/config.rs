@@ -16,6 +16,7 @@ pub enum Backbone {
 }
 
 impl Backbone {
+    /// Parses a backbone name: `mlp`, or `trans` / `transformer`; anything else is a `backbone` config error.
     pub fn parse(s: &str) -> Result<Self> {
         match s {
             "mlp" => Ok(Backbone::Mlp),
@@ -27,6 +28,7 @@ impl Backbone {
         }
     }
 
+    /// The reference's name for the backbone: `"mlp"` or `"trans"`.
     pub fn as_str(self) -> &'static str {
         match self {
             Backbone::Mlp => "mlp",
@@ -44,6 +46,7 @@ impl fmt::Display for Backbone {
 /// Hyperparameters of one NinA head (`cond_proj` + RealNVP).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct FlowConfig {
+    /// Which conditioner the couplings use (MLP or Transformer).
     pub backbone: Backbone,
     /// K, the number of (Permutation, coupling, PLU) steps.
     pub n_layers: usize,
@@ -53,6 +56,7 @@ pub struct FlowConfig {
     pub block_depth: usize,
     /// Attention heads (Transformer only).
     pub n_heads: usize,
+    /// Whether each flow step ends with an `InvertiblePLU` layer over the flat F-vector.
     pub use_plu: bool,
     /// T, the chunk length.
     pub act_window_size: usize,
@@ -159,6 +163,7 @@ impl FlowConfig {
         Ok(cfg)
     }
 
+    /// The config as the compact JSON stored in `nina.config` metadata.
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("FlowConfig serialises")
     }
@@ -282,6 +287,7 @@ impl FlowConfig {
         self.act_window_size / 2
     }
 
+    /// Transformer: width of one attention head, `affine_dim / n_heads`.
     pub fn head_dim(&self) -> usize {
         self.affine_dim / self.n_heads.max(1)
     }

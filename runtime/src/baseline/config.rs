@@ -3,21 +3,28 @@
 use crate::error::{NinaError, Result};
 use serde::{Deserialize, Serialize};
 
+/// Hyperparameters of one FLOWER action expert (the `nina.flower_config` metadata).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FlowerConfig {
     /// d, the DiT width.
     pub dit_dim: usize,
+    /// Number of DiT `FlowBlock`s.
     pub n_layers: usize,
+    /// Attention heads per block (`dit_dim / n_heads` must be even, for RoPE).
     pub n_heads: usize,
+    /// T, the chunk length.
     pub act_window_size: usize,
+    /// D, the action dimension.
     pub action_dim: usize,
     /// Florence hidden size (the width of the context tokens).
     pub vlm_dim: usize,
     /// SwiGLU hidden width: round-up-to-256 of floor(2 * 4d / 3).
     pub mlp_hidden: usize,
+    /// RoPE base (the reference: 32).
     pub rope_theta: f64,
     /// Rows of the RoPE tables (`query_seq_len`).
     pub rope_max_len: usize,
+    /// Euler steps of the rectified-flow sampler (the reference: 4).
     pub num_sampling_steps: usize,
     /// Context tokens used by benchmarks and random inputs (the VLM's sequence length).
     #[serde(default = "default_context")]
@@ -29,6 +36,8 @@ fn default_context() -> usize {
 }
 
 impl FlowerConfig {
+    /// A config of width `dit_dim`, `n_layers` blocks and `n_heads` heads, the rest as the reference
+    /// (T 10, D 7, vlm 1024, SwiGLU hidden from the width, RoPE theta 32 over 100 rows, 4 steps, 80 context tokens).
     pub fn new(dit_dim: usize, n_layers: usize, n_heads: usize) -> Self {
         let h = 2 * 4 * dit_dim / 3;
         FlowerConfig {
@@ -56,6 +65,7 @@ impl FlowerConfig {
         Self::new(512, 4, 8)
     }
 
+    /// A preset by name (`flower-330m`, `flower-31m`); `None` for any other name.
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "flower-330m" => Some(Self::flower_330m()),
@@ -64,10 +74,12 @@ impl FlowerConfig {
         }
     }
 
+    /// Width of one attention head, `dit_dim / n_heads`.
     pub fn head_dim(&self) -> usize {
         self.dit_dim / self.n_heads
     }
 
+    /// Parses and validates a JSON FLOWER config (`context_len` defaults to 80).
     pub fn from_json(text: &str) -> Result<Self> {
         let c: FlowerConfig = serde_json::from_str(text).map_err(|e| {
             NinaError::config(
@@ -79,6 +91,9 @@ impl FlowerConfig {
         Ok(c)
     }
 
+    /// Rejects sizes past the docs/formats.md bounds, a non-positive or non-finite `rope_theta`, heads
+    /// that do not divide `dit_dim` or give an odd head width, a chunk longer than the RoPE table and
+    /// zero sampling steps; errors name the field.
     pub fn validate(&self) -> Result<()> {
         // Bounds far above the paper's presets (width 1024, 18 blocks, 16 heads, 4 steps, RoPE 100),
         // checked before any of them sizes a table, a loop or an allocation (docs/formats.md).

@@ -55,7 +55,9 @@ fn time_freqs(scale: f32, base: f32) -> Vec<f32> {
 /// Linear -> SiLU -> Linear (timm-style `mlp.0` / `mlp.2`).
 #[derive(Module, Debug)]
 pub struct Embedder<B: Backend> {
+    /// `mlp.0`: `Linear(256 -> d)` on the sinusoidal embedding.
     pub l0: Linear<B>,
+    /// `mlp.2`: `Linear(d -> d)`.
     pub l2: Linear<B>,
 }
 
@@ -65,59 +67,94 @@ impl<B: Backend> Embedder<B> {
     }
 }
 
+/// A block's causal self-attention with RoPE and per-head RMSNorm on q and k.
 #[derive(Module, Debug)]
 pub struct SelfAttention<B: Backend> {
+    /// `Linear(d -> 3d)`, no bias: q, k, v in that order.
     pub qkv: Linear<B>,
+    /// Output projection `Linear(d -> d)`, no bias.
     pub proj: Linear<B>,
+    /// RMSNorm weight on each head's queries, `[hd]`.
     pub q_norm: Tensor<B, 1>,
+    /// RMSNorm weight on each head's keys, `[hd]`.
     pub k_norm: Tensor<B, 1>,
     /// RoPE tables [rope_max_len, hd/2].
     pub cos: Tensor<B, 2>,
+    /// The sine RoPE table, `[rope_max_len, hd/2]`.
     pub sin: Tensor<B, 2>,
 }
 
+/// A block's cross-attention onto the context tokens (no RoPE, no mask), per-head RMSNorm on q and k.
 #[derive(Module, Debug)]
 pub struct CrossAttention<B: Backend> {
+    /// Query projection `Linear(d -> d)` of the block's state, no bias.
     pub q_proj: Linear<B>,
+    /// Key projection `Linear(d -> d)` of the context, no bias.
     pub k_proj: Linear<B>,
+    /// Value projection `Linear(d -> d)` of the context, no bias.
     pub v_proj: Linear<B>,
+    /// Output projection `Linear(d -> d)`, no bias.
     pub proj: Linear<B>,
+    /// RMSNorm weight on each head's queries, `[hd]`.
     pub q_norm: Tensor<B, 1>,
+    /// RMSNorm weight on each head's keys, `[hd]`.
     pub k_norm: Tensor<B, 1>,
 }
 
+/// SwiGLU feed-forward, `proj(SiLU(fc1 a) * fc2 a)`, all without bias.
 #[derive(Module, Debug)]
 pub struct SwiGlu<B: Backend> {
+    /// Gate branch `Linear(d -> mlp_hidden)`.
     pub fc1: Linear<B>,
+    /// Value branch `Linear(d -> mlp_hidden)`.
     pub fc2: Linear<B>,
+    /// `Linear(mlp_hidden -> d)` back to the block width.
     pub proj: Linear<B>,
 }
 
+/// One DiT `FlowBlock`: adaLN-modulated self-attention, plain cross-attention, modulated SwiGLU.
 #[derive(Module, Debug)]
 pub struct FlowBlock<B: Backend> {
+    /// RMSNorm weight before the self-attention, `[d]`.
     pub norm1: Tensor<B, 1>,
+    /// RMSNorm weight before the cross-attention, `[d]`.
     pub norm2: Tensor<B, 1>,
+    /// RMSNorm weight before the SwiGLU, `[d]`.
     pub norm3: Tensor<B, 1>,
+    /// Causal RoPE self-attention over the T action tokens.
     pub self_attn: SelfAttention<B>,
+    /// Cross-attention onto the VLM context tokens.
     pub cross_attn: CrossAttention<B>,
+    /// The block's SwiGLU.
     pub mlp: SwiGlu<B>,
+    /// `adaLN_modulation.1`: `Linear(d -> 256)` on SiLU(g).
     pub mod1: Linear<B>,
+    /// `adaLN_modulation.2`: `Linear(256 -> 6d)`, the six shift/scale/gate chunks.
     pub mod2: Linear<B>,
 }
 
+/// FLOWER's action expert (the eef-delta path only) as burn modules.
 #[derive(Module, Debug)]
 pub struct Flower<B: Backend> {
+    /// RMSNorm weight on the VLM features, `[vlm_dim]`.
     pub cond_norm: Tensor<B, 1>,
+    /// `Linear(vlm_dim -> d)`, no bias: the context tokens.
     pub cond_linear: Linear<B>,
+    /// The time embedder on the sinusoid of t.
     pub t_embedder: Embedder<B>,
     /// The frequency embedder, fed the constant 3 (its output is computed once per call, in the context).
     pub fe: Embedder<B>,
+    /// Action encoder `action_encoders.eef_delta.fc1`: `Linear(D -> d)`.
     pub enc_fc1: Linear<B>,
+    /// Action encoder `action_encoders.eef_delta.fc2`: `Linear(d -> d)`.
     pub enc_fc2: Linear<B>,
+    /// Action decoder `action_decoders.eef_delta`: `Linear(d -> D)`, the velocity (no final norm).
     pub decoder: Linear<B>,
     /// The global AdaLN controller, Linear(d, 9d) without bias (chunks 0..6 used).
     pub adaln: Linear<B>,
+    /// The `n_layers` DiT blocks, in order.
     pub blocks: Vec<FlowBlock<B>>,
+    /// The hyperparameters the model was built with (not a module parameter).
     #[module(skip)]
     pub config: FlowerConfig,
 }
@@ -125,6 +162,7 @@ pub struct Flower<B: Backend> {
 /// Everything computed once per call from the VLM features: each block's cross-attention keys and
 /// values, [rows, heads, S, hd] (already repeated for the samples of each observation).
 pub struct FlowerContext<B: Backend> {
+    /// Per block, the RMS-normalised keys and the values of its cross-attention.
     pub kv: Vec<(Tensor<B, 4>, Tensor<B, 4>)>,
     /// SN(frequency_embedder(3)), [1, d]: the same for every step and sample.
     pub freq: Tensor<B, 2>,
@@ -160,6 +198,7 @@ fn lin<B: Backend>(
 }
 
 impl<B: Backend> Flower<B> {
+    /// Uploads the weights to `device`; a missing tensor is an error naming it.
     pub fn new(w: &FlowerWeights, device: &B::Device) -> Result<Self> {
         let c = &w.config;
         let v1 = |n: &str| -> Result<Tensor<B, 1>> { Ok(tensor1(w.get(n)?, device)) };
@@ -282,7 +321,7 @@ impl<B: Backend> Flower<B> {
         )
     }
 
-    /// The predicted velocity v(z, t) [rows, T, A] for noise z [rows, T, A] at times t [rows].
+    /// The predicted velocity v(z, t) `[rows, T, A]` for noise z `[rows, T, A]` at times t `[rows]`.
     pub fn velocity(
         &self,
         z: Tensor<B, 3>,
@@ -369,11 +408,14 @@ impl<B: Backend> Flower<B> {
 /// The baseline as an executable unit for the benchmark and the tests: weights on a device, sampling
 /// from host arrays.
 pub struct FlowerRunner<B: Backend> {
+    /// The model on `device`.
     pub model: Flower<B>,
+    /// The device inputs are uploaded to.
     pub device: B::Device,
 }
 
 impl<B: Backend> FlowerRunner<B> {
+    /// Builds the model from `w` on `device`.
     pub fn new(w: &FlowerWeights, device: B::Device) -> Result<Self> {
         Ok(FlowerRunner {
             model: Flower::new(w, &device)?,

@@ -25,17 +25,22 @@ use std::path::Path;
 /// Metadata key naming the policy kind (absent or `nina` for NinA models).
 pub const KIND: &str = meta::KIND;
 
+/// Which comparison baseline a file holds (`nina.kind`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BaselineKind {
+    /// FLOWER's diffusion action expert, sampled with Euler steps from the caller's noise.
     Flower,
+    /// The MSE regression head: one deterministic chunk, noise ignored.
     Mse,
 }
 
 impl BaselineKind {
+    /// The kind's `nina.kind` value (`"flower"` or `"mse"`).
     pub fn as_str(self) -> &'static str {
         self.policy_kind().as_str()
     }
 
+    /// The same kind as a [`PolicyKind`].
     pub fn policy_kind(self) -> PolicyKind {
         match self {
             BaselineKind::Flower => PolicyKind::Flower,
@@ -51,11 +56,15 @@ enum Weights {
 
 /// A trained baseline file, loaded on the host.
 pub struct BaselineFile {
+    /// FLOWER or the MSE head.
     pub kind: BaselineKind,
     /// The chunk shape and conditioning width (the flow fields are unused).
     pub shape: FlowConfig,
+    /// The observation encoder in front of the head (`nina.encoder`), if the file has one.
     pub encoder: Option<ObsEncoder>,
+    /// The `nina.model_card` JSON, if any.
     pub model_card: Option<serde_json::Value>,
+    /// The raw `nina.action_stats` JSON, if any.
     pub action_stats: Option<serde_json::Value>,
     weights: Weights,
 }
@@ -88,6 +97,8 @@ impl BaselineFile {
         Self::from_file(&f)
     }
 
+    /// [`BaselineFile::open`] for an already opened file: `Ok(None)` for a NinA model; missing or
+    /// inconsistent `nina.arch` / `nina.flower_config` metadata is a [`NinaError::Model`].
     pub fn from_file(f: &TensorFile) -> Result<Option<Self>> {
         let Some(kind) = kind(f)? else {
             return Ok(None);
@@ -194,6 +205,7 @@ impl BaselineFile {
         }
     }
 
+    /// Parameters of the observation encoder (0 without one).
     pub fn encoder_params(&self) -> usize {
         self.encoder.as_ref().map_or(0, ObsEncoder::n_params)
     }

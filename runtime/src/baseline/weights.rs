@@ -112,7 +112,9 @@ fn rope(c: &FlowerConfig, sin: bool) -> Vec<f32> {
 /// Named f32 tensors of one FLOWER action expert.
 #[derive(Clone, Debug)]
 pub struct FlowerWeights {
+    /// The hyperparameters every shape follows.
     pub config: FlowerConfig,
+    /// Reference name to (shape, row-major f32 values), for every tensor the forward pass reads.
     pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
     /// Tensors in the file the forward pass does not read.
     pub unused: Vec<String>,
@@ -169,6 +171,7 @@ impl FlowerWeights {
         })
     }
 
+    /// The values of tensor `name`; a [`NinaError::MissingTensor`] if there is none.
     pub fn get(&self, name: &str) -> Result<&[f32]> {
         self.tensors
             .get(name)

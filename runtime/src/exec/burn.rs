@@ -9,9 +9,12 @@ use crate::flow::{InverseCache, NinaHead};
 use crate::model::NinaModel;
 use burn::prelude::*;
 
+/// burn's CPU backend (ndarray), f32.
 pub type NdArray = burn::backend::NdArray<f32>;
+/// burn's wgpu backend, f32.
 pub type Wgpu = burn::backend::Wgpu<f32>;
 
+/// An [`Executor`] running the head's burn Modules op by op on backend `B`, with the PLU inverses cached.
 pub struct BurnExec<B: Backend> {
     head: NinaHead<B>,
     cache: InverseCache<B>,
@@ -21,6 +24,7 @@ pub struct BurnExec<B: Backend> {
 }
 
 impl<B: Backend> BurnExec<B> {
+    /// Builds the burn head from `model` on `device`; `info` is what [`Executor::info`] reports.
     pub fn new(model: &NinaModel, device: B::Device, info: BackendInfo) -> Self {
         let head = NinaHead::new(model, &device);
         let cache = head.nf.inverse_cache();
@@ -33,6 +37,7 @@ impl<B: Backend> BurnExec<B> {
         }
     }
 
+    /// The burn head this executor runs.
     pub fn head(&self) -> &NinaHead<B> {
         &self.head
     }
@@ -57,6 +62,7 @@ impl<B: Backend> BurnExec<B> {
 }
 
 impl BurnExec<NdArray> {
+    /// The burn path on burn-ndarray (the CPU), on its default device.
     pub fn ndarray(model: &NinaModel) -> Self {
         let info = BackendInfo {
             path: PathKind::BurnNdarray,

@@ -34,6 +34,7 @@ pub enum PathKind {
 }
 
 impl PathKind {
+    /// The path's name as the backend parser and reports spell it (`cpu`, `wgsl`, `burn-ndarray`, `burn-wgpu`).
     pub fn as_str(self) -> &'static str {
         match self {
             PathKind::Cpu => "cpu",
@@ -53,11 +54,13 @@ impl fmt::Display for PathKind {
 /// A GPU adapter as wgpu reports it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AdapterInfo {
+    /// The adapter's name as the driver reports it (e.g. the GPU model).
     pub name: String,
     /// Vulkan, Metal, Dx12, Gl, BrowserWebGpu.
     pub backend: String,
     /// DiscreteGpu, IntegratedGpu, VirtualGpu, Cpu, Other.
     pub device_type: String,
+    /// The driver name and version, empty where wgpu does not report one.
     pub driver: String,
 }
 
@@ -74,13 +77,16 @@ impl fmt::Display for AdapterInfo {
 /// What ran a result, said in plain words: the path, the adapter if any, and why a fallback happened.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct BackendInfo {
+    /// The execution path that ran.
     pub path: PathKind,
+    /// The GPU adapter it ran on; `None` for the CPU paths.
     pub adapter: Option<AdapterInfo>,
     /// Set when this path was chosen because a preferred one was unavailable.
     pub fallback_reason: Option<String>,
 }
 
 impl BackendInfo {
+    /// The CPU fast path, with no adapter and no fallback reason.
     pub fn cpu() -> Self {
         BackendInfo {
             path: PathKind::Cpu,
@@ -135,6 +141,7 @@ pub struct InverseOut {
 pub struct ForwardOut {
     /// [rows, T, D] row-major.
     pub latent: Vec<f32>,
+    /// log p(x | h) in nats, one per row (log N(z) plus the summed log-dets).
     pub log_prob: Vec<f32>,
 }
 
@@ -143,7 +150,9 @@ pub struct ForwardOut {
 /// (`Rules::prepare` has checked every length and value): an executor asserts the lengths
 /// ([`assert_prepared`]) and does not check them again.
 pub trait Executor: MaybeSend {
+    /// Which path and adapter this executor runs on.
     fn info(&self) -> &BackendInfo;
+    /// The config of the model it was built from.
     fn config(&self) -> &FlowConfig;
     /// x = flow^-1(z | h) for `n_obs` observations and `n_samples` noise rows each.
     fn inverse(
@@ -194,6 +203,7 @@ pub trait Executor: MaybeSend {
 pub trait MaybeSend: Send {}
 #[cfg(not(target_arch = "wasm32"))]
 impl<T: Send> MaybeSend for T {}
+/// Nothing in the browser (wasm32), whose WebGPU handles are not `Send`.
 #[cfg(target_arch = "wasm32")]
 pub trait MaybeSend {}
 #[cfg(target_arch = "wasm32")]

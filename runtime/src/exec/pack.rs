@@ -34,18 +34,22 @@ fn linear_vec(l: &Linear, x: &[f32]) -> Vec<f32> {
 ///   (single-key attention is exactly this affine map).
 #[derive(Clone, Debug)]
 pub struct ContextPack {
+    /// V, the observation embedding width (`vlm_dim`).
     pub v: usize,
+    /// C, the conditioning width (`cond_dim`).
     pub c: usize,
     /// Per-step context width (2h or N*h).
     pub per_step: usize,
+    /// NCTX, the total context width: `per_step` x K.
     pub nctx: usize,
-    /// cond_proj^T [V][C] followed by its bias [C].
+    /// cond_proj^T `[V][C]` followed by its bias `[C]`.
     pub wp: Vec<f32>,
-    /// M [C][NCTX] followed by the bias [NCTX].
+    /// M `[C][NCTX]` followed by the bias `[NCTX]`.
     pub m: Vec<f32>,
 }
 
 impl ContextPack {
+    /// Folds `cond_proj` and every coupling's conditioning term of `model` into `wp` and `m`.
     pub fn new(model: &NinaModel) -> Self {
         let cfg = &model.config;
         let (v, c, h) = (cfg.vlm_dim, cfg.cond_dim, cfg.affine_dim);
@@ -109,26 +113,39 @@ impl ContextPack {
     }
 }
 
-/// Offsets (in f32) of one NinA-MLP coupling block for `mlp_flow.wgsl`; every matrix is [in][out].
+/// Offsets (in f32) of one NinA-MLP coupling block for `mlp_flow.wgsl`; every matrix is `[in][out]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MlpLayout {
+    /// First layers' x1 columns of both nets, `[half][2h]` (scale net in columns `0..h`, shift net in `h..2h`).
     pub wx: usize,
+    /// LN1 weights of both nets, `[2h]`.
     pub n1g: usize,
+    /// LN1 biases of both nets, `[2h]`.
     pub n1b: usize,
+    /// Second Linear of both nets, `[2][h][h]`.
     pub w3: usize,
+    /// Second Linear biases of both nets, `[2h]`.
     pub b3: usize,
+    /// LN4 weights of both nets, `[2h]`.
     pub n4g: usize,
+    /// LN4 biases of both nets, `[2h]`.
     pub n4b: usize,
+    /// Last Linear of both nets, `[2][h][half]`.
     pub w6: usize,
+    /// Last Linear biases of both nets, `[2][half]` (F values).
     pub b6: usize,
+    /// The PLU's W^-1, `[F][F]` (absent, zero length, without PLU).
     pub winv: usize,
+    /// The PLU's W, `[F][F]` (absent, zero length, without PLU).
     pub wfwd: usize,
+    /// Length of one coupling block, the stride from coupling k to k + 1.
     pub blk: usize,
     /// Start of the K PLU log-dets after the K blocks.
     pub pld: usize,
 }
 
 impl MlpLayout {
+    /// The offsets for `cfg`'s sizes (h, F, `use_plu`, K).
     pub fn new(cfg: &FlowConfig) -> Self {
         let (h, half, f) = (cfg.affine_dim, cfg.half_dim(), cfg.flat_dim());
         let wx = 0;
@@ -163,14 +180,18 @@ impl MlpLayout {
 }
 
 /// The NinA-MLP weights for `mlp_flow.wgsl`: K blocks then the PLU log-dets; and the index table
-/// (inv_perm [K][F] then perm [K][F]).
+/// (inv_perm `[K][F]` then perm `[K][F]`).
 pub struct MlpPack {
+    /// Where each block and matrix starts in `w`.
     pub layout: MlpLayout,
+    /// The K coupling blocks followed by K PLU log-dets (0 without PLU).
     pub w: Vec<f32>,
+    /// `inv_perm` `[K][F]` then `perm` `[K][F]`.
     pub idx: Vec<u32>,
 }
 
 impl MlpPack {
+    /// Packs an MLP-backbone model; panics if `model` is a Transformer.
     pub fn new(model: &NinaModel) -> Self {
         let cfg = &model.config;
         assert_eq!(cfg.backbone, Backbone::Mlp);
@@ -230,43 +251,58 @@ impl MlpPack {
 }
 
 /// Offsets (in f32) of the NinA-Transformer kernels' weight blocks and per-row scratch
-/// (`trans_*.wgsl`); every matrix is [in][out].
+/// (`trans_*.wgsl`); every matrix is `[in][out]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TransLayout {
-    /// trans_embed: per coupling, WIN [D][H] | BIN [H] | WINV [F][F] (PLU only).
+    /// trans_embed: per coupling, WIN `[D][H]` | BIN `[H]` | WINV `[F][F]` (PLU only).
     pub eblk: usize,
+    /// Offset of WIN (`input_proj^T`) in an embed block.
     pub e_win: usize,
+    /// Offset of BIN (`input_proj` bias) in an embed block.
     pub e_bin: usize,
+    /// Offset of WINV (the PLU's W^-1) in an embed block.
     pub e_winv: usize,
-    /// trans_ln_linear (qkv): per (coupling, sub-block), LN1G | LN1B | WQKV [H][3H] | BQKV [3H].
+    /// trans_ln_linear (qkv): per (coupling, sub-block), LN1G | LN1B | WQKV `[H][3H]` | BQKV `[3H]`.
     pub qblk: usize,
-    /// trans_attn: per (coupling, sub-block), WOUT [H][H] | BOUT [H].
+    /// trans_attn: per (coupling, sub-block), WOUT `[H][H]` | BOUT `[H]`.
     pub ablk: usize,
+    /// Offset of WOUT (self-attention `out_proj^T`) in an attention block.
     pub a_w: usize,
+    /// Offset of BOUT (its bias) in an attention block.
     pub a_b: usize,
-    /// trans_ln_linear (ffn): per coupling, LN3G | LN3B | W0 [H][4H] | B0 [4H].
+    /// trans_ln_linear (ffn): per coupling, LN3G | LN3B | W0 `[H][4H]` | B0 `[4H]`.
     pub fblk: usize,
-    /// trans_out: per coupling, WM [2H][D] | BM [D] | WS [2H][D] | BS [D] | WFWD [F][F] (PLU only);
+    /// trans_out: per coupling, WM `[2H][D]` | BM `[D]` | WS `[2H][D]` | BS `[D]` | WFWD `[F][F]` (PLU only);
     /// then the K PLU log-dets at `o_pld`.
     pub oblk: usize,
+    /// Offset of WM (`ff_mult.3^T`, `[2H][D]`) in an out block.
     pub o_wm: usize,
+    /// Offset of BM (`ff_mult.3` bias) in an out block.
     pub o_bm: usize,
+    /// Offset of WS (`ff_shift.3^T`, `[2H][D]`) in an out block.
     pub o_ws: usize,
+    /// Offset of BS (`ff_shift.3` bias) in an out block.
     pub o_bs: usize,
+    /// Offset of WFWD (the PLU's W) in an out block.
     pub o_wfwd: usize,
+    /// Start of the K PLU log-dets in the out buffer, after the K out blocks.
     pub o_pld: usize,
-    /// Scratch per row: E [T2][H] at 0, QKV [T2][3H] at s_qkv, G [T2][4H] at s_g.
+    /// Scratch per row: E `[T2][H]` at 0, QKV `[T2][3H]` at s_qkv, G `[T2][4H]` at s_g.
     pub scr: usize,
+    /// Offset of QKV `[T2][3H]` in a row's scratch.
     pub s_qkv: usize,
+    /// Offset of G `[T2][4H]` (the heads' hidden layer) in a row's scratch.
     pub s_g: usize,
 }
 
-/// Offsets of an LN + Linear block (LNG [H] | LNB [H] | W [H][out] | BIAS [out]).
+/// Offsets of an LN + Linear block (LNG `[H]` | LNB `[H]` | W `[H][out]` | BIAS `[out]`), and the block's
+/// total length as the fifth value.
 pub fn ln_linear_offsets(h: usize, out: usize) -> (usize, usize, usize, usize, usize) {
     (0, h, 2 * h, 2 * h + h * out, 2 * h + h * out + out)
 }
 
 impl TransLayout {
+    /// The offsets for `cfg`'s sizes (h, D, F, T/2, `use_plu`, K).
     pub fn new(cfg: &FlowConfig) -> Self {
         let (h, d, f, t2) = (
             cfg.affine_dim,
@@ -308,13 +344,19 @@ impl TransLayout {
 
 /// The NinA-Transformer weights for the `trans_*.wgsl` kernels, one buffer per kernel.
 pub struct TransPack {
+    /// Where each block and matrix starts in the buffers.
     pub layout: TransLayout,
+    /// `trans_embed`'s K blocks of `eblk`.
     pub embed: Vec<f32>,
+    /// The qkv `trans_ln_linear`'s K x N blocks of `qblk`.
     pub qkv: Vec<f32>,
+    /// `trans_attn`'s K x N blocks of `ablk`.
     pub attn: Vec<f32>,
+    /// The ffn `trans_ln_linear`'s K blocks of `fblk`.
     pub ffn: Vec<f32>,
+    /// `trans_out`'s K blocks of `oblk`, then the K PLU log-dets.
     pub out: Vec<f32>,
-    /// inv_perm [K][T] then perm [K][T].
+    /// inv_perm `[K][T]` then perm `[K][T]`.
     pub idx: Vec<u32>,
 }
 
@@ -334,6 +376,7 @@ fn ln_linear_block(
 }
 
 impl TransPack {
+    /// Packs a Transformer-backbone model; panics if `model` is an MLP.
     pub fn new(model: &NinaModel) -> Self {
         let cfg = &model.config;
         assert_eq!(cfg.backbone, Backbone::Trans);

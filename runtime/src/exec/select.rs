@@ -13,6 +13,7 @@ use std::str::FromStr;
 pub enum BackendChoice {
     /// A GPU adapter through the fused WGSL kernels if there is one, else the CPU path (with the reason).
     Auto,
+    /// Exactly this path; failing to build it is an error, not a fallback.
     Path(PathKind),
 }
 

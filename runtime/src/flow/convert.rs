@@ -6,10 +6,12 @@ use burn::module::Param;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::prelude::*;
 
+/// A 1-D float tensor `[len]` from host values.
 pub fn tensor1<B: Backend>(v: &[f32], device: &B::Device) -> Tensor<B, 1> {
     Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), device)
 }
 
+/// A 2-D float tensor `[rows, cols]` from row-major host values (`rows * cols` of them).
 pub fn tensor2<B: Backend>(
     v: &[f32],
     rows: usize,
@@ -19,6 +21,7 @@ pub fn tensor2<B: Backend>(
     Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
 }
 
+/// A 1-D int tensor `[len]` from host indices (stored as i64).
 pub fn int1<B: Backend>(v: &[usize], device: &B::Device) -> Tensor<B, 1, Int> {
     let data: Vec<i64> = v.iter().map(|&x| x as i64).collect();
     Tensor::from_data(TensorData::new(data, [v.len()]), device)
@@ -32,6 +35,7 @@ pub fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
         .expect("converted to f32")
 }
 
+/// A burn `Linear` holding `l`'s weights (transposed to burn's `[in, out]`) and bias.
 pub fn linear<B: Backend>(l: &model::Linear, device: &B::Device) -> Linear<B> {
     // Built directly rather than through LinearConfig::init, whose random initialisation would draw
     // from the backend's global RNG (and make seeded dropout depend on how many layers were built).
@@ -46,6 +50,7 @@ pub fn linear<B: Backend>(l: &model::Linear, device: &B::Device) -> Linear<B> {
     }
 }
 
+/// A burn `Linear` back to the reference's `[out, in]` layout.
 pub fn linear_back<B: Backend>(l: &Linear<B>) -> model::Linear {
     let w = l.weight.val();
     let [inp, out] = w.dims();
@@ -57,6 +62,7 @@ pub fn linear_back<B: Backend>(l: &Linear<B>) -> model::Linear {
     }
 }
 
+/// A burn `LayerNorm` (eps [`model::LN_EPS`]) holding `n`'s weight and bias.
 pub fn layer_norm<B: Backend>(n: &model::LayerNorm, device: &B::Device) -> LayerNorm<B> {
     let mut out = LayerNormConfig::new(n.weight.len())
         .with_epsilon(model::LN_EPS as f64)
@@ -66,6 +72,7 @@ pub fn layer_norm<B: Backend>(n: &model::LayerNorm, device: &B::Device) -> Layer
     out
 }
 
+/// A burn `LayerNorm` back to plain weights (a missing beta becomes zeros).
 pub fn layer_norm_back<B: Backend>(n: &LayerNorm<B>) -> model::LayerNorm {
     let weight = to_vec(n.gamma.val());
     let bias = n

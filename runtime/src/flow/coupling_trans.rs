@@ -15,15 +15,22 @@ use burn::tensor::activation::softmax;
 /// `nn.MultiheadAttention(h, heads, batch_first=True)` with q, k, v split out of `in_proj_weight`.
 #[derive(Module, Debug)]
 pub struct Attention<B: Backend> {
+    /// Query projection `Linear(h -> h)` (rows `0..h` of `in_proj_weight`).
     pub q: Linear<B>,
+    /// Key projection `Linear(h -> h)` (rows `h..2h`).
     pub k: Linear<B>,
+    /// Value projection `Linear(h -> h)` (rows `2h..3h`).
     pub v: Linear<B>,
+    /// Output projection `Linear(h -> h)` over the concatenated heads.
     pub out_proj: Linear<B>,
+    /// Number of heads; each takes `h / heads` contiguous features.
     pub heads: usize,
+    /// Dropout on the attention weights (the reference's `attn_pdrop`; active only in training).
     pub dropout: Dropout,
 }
 
 impl<B: Backend> Attention<B> {
+    /// Uploads a plain attention layer with `heads` heads and attention dropout probability `dropout`.
     pub fn new(m: &model::Mha, heads: usize, dropout: f64, device: &B::Device) -> Self {
         Attention {
             q: linear(&m.projection(0), device),
@@ -35,6 +42,7 @@ impl<B: Backend> Attention<B> {
         }
     }
 
+    /// The weights back as a plain [`model::Mha`] (q, k, v joined into `in_proj_weight`).
     pub fn to_model(&self) -> model::Mha {
         let (q, k, v) = (
             linear_back(&self.q),
@@ -76,20 +84,29 @@ impl<B: Backend> Attention<B> {
     }
 }
 
+/// One pre-LN sub-block ([`model::SubBlock`]) as burn modules.
 #[derive(Module, Debug)]
 pub struct SubBlock<B: Backend> {
+    /// Self-attention over the x1 tokens.
     pub self_attn: Attention<B>,
+    /// Cross-attention onto the single projected condition token.
     pub cross_attn: Attention<B>,
+    /// Pre-LN before the self-attention.
     pub norm1: LayerNorm<B>,
+    /// Pre-LN before the cross-attention.
     pub norm2: LayerNorm<B>,
+    /// `Linear(cond_dim -> h)`: c to the key/value token.
     pub cond_proj: Linear<B>,
+    /// Dropout on both attention outputs before the residual add (`resid_pdrop`).
     pub resid_dropout: Dropout,
 }
 
 /// `Linear(h, 2h) -> GELU -> Dropout -> Linear(2h, D)`.
 #[derive(Module, Debug)]
 pub struct Head<B: Backend> {
+    /// Index 0: `Linear(h -> 2h)`.
     pub l0: Linear<B>,
+    /// Index 3: `Linear(2h -> D)`.
     pub l3: Linear<B>,
 }
 
@@ -99,40 +116,58 @@ impl<B: Backend> Head<B> {
     }
 }
 
+/// The reference's `TransformerBlock`: the conditioner network of one Transformer coupling.
 #[derive(Module, Debug)]
 pub struct TransformerNet<B: Backend> {
+    /// Per-token `Linear(D -> h)`.
     pub input_proj: Linear<B>,
+    /// The N sub-blocks, in order.
     pub subblocks: Vec<SubBlock<B>>,
+    /// LayerNorm(h) before the two heads.
     pub norm3: LayerNorm<B>,
+    /// Head giving raw s (tanh applied after).
     pub ff_mult: Head<B>,
+    /// Head giving t.
     pub ff_shift: Head<B>,
     /// `TransformerBlock.cond_proj`: unused by the reference's forward, kept for round trips.
+    /// Its weight is `[h, cond_dim]` (the reference's `[out, in]` layout, not burn's).
     pub unused_cond_proj: Param<Tensor<B, 2>>,
+    /// The unused `cond_proj`'s bias, `[h]`.
     pub unused_cond_proj_bias: Param<Tensor<B, 1>>,
+    /// The heads' dropout between GELU and the second Linear, shared by both (`mlp_pdrop`).
     pub mlp_dropout: Dropout,
 }
 
+/// The Transformer-conditioned affine coupling ([`model::TransCoupling`]) as a burn module.
 #[derive(Module, Debug)]
 pub struct TransCoupling<B: Backend> {
+    /// The conditioner network.
     pub net: TransformerNet<B>,
+    /// T/2: x1 is the first `half_tokens` tokens, x2 the rest.
     pub half_tokens: usize,
+    /// D, the values per token.
     pub action_dim: usize,
 }
 
 /// Dropout probabilities of the Transformer conditioner (reference: 0.1 each while training).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TransDropout {
+    /// Probability on the attention weights (`attn_pdrop`).
     pub attn: f64,
+    /// Probability on the attention outputs before each residual add (`resid_pdrop`).
     pub resid: f64,
+    /// Probability inside the two output heads (`mlp_pdrop`).
     pub mlp: f64,
 }
 
 impl TransDropout {
+    /// No dropout (inference).
     pub const NONE: Self = TransDropout {
         attn: 0.0,
         resid: 0.0,
         mlp: 0.0,
     };
+    /// The reference's training dropouts: 0.1 each.
     pub const REFERENCE: Self = TransDropout {
         attn: 0.1,
         resid: 0.1,
@@ -141,6 +176,7 @@ impl TransDropout {
 }
 
 impl<B: Backend> TransCoupling<B> {
+    /// Uploads a plain Transformer coupling for `cfg`'s heads and halves, with dropouts `dropout`.
     pub fn new(
         m: &model::TransCoupling,
         cfg: &crate::FlowConfig,
@@ -186,6 +222,7 @@ impl<B: Backend> TransCoupling<B> {
         }
     }
 
+    /// The weights back as a plain [`model::TransCoupling`].
     pub fn to_model(&self) -> model::TransCoupling {
         let n = &self.net;
         let w = n.unused_cond_proj.val();
@@ -254,7 +291,7 @@ impl<B: Backend> TransCoupling<B> {
         Tensor::cat(vec![a, b], 1).reshape([n as i64, -1])
     }
 
-    /// (y, log-det [B]) on flat chunks x [B, F].
+    /// (y, log-det `[B]`) on flat chunks x `[B, F]`.
     pub fn forward(&self, x: Tensor<B, 2>, c: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
         let (x1, x2) = self.split(x);
         let (s, t) = self.st(x1.clone(), c);
@@ -263,6 +300,7 @@ impl<B: Backend> TransCoupling<B> {
         (Self::join(x1, y2), ld)
     }
 
+    /// (x, log-det of the forward map at x `[B]`) for flat chunks y `[B, F]`.
     pub fn inverse(&self, y: Tensor<B, 2>, c: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
         let (y1, y2) = self.split(y);
         let (s, t) = self.st(y1.clone(), c);

@@ -7,17 +7,24 @@ use burn::module::Param;
 use burn::nn::Linear;
 use burn::prelude::*;
 
+/// The observation encoder ([`ObsEncoder`]) as a burn module.
 #[derive(Module, Debug)]
 pub struct Encoder<B: Backend> {
+    /// `[num_tasks, task_dim]` trainable embedding table; `None` for single-task encoders.
     pub task_embedding: Option<Param<Tensor<B, 2>>>,
+    /// The Linear layers, exact GELU between them.
     pub layers: Vec<Linear<B>>,
+    /// `[state_dim]` state mean subtracted before the network (constant).
     pub mean: Tensor<B, 1>,
+    /// `[state_dim]` state std divided by before the network (constant).
     pub std: Tensor<B, 1>,
+    /// The shape and normalisation it was built from (not a module parameter).
     #[module(skip)]
     pub config: EncoderConfig,
 }
 
 impl<B: Backend> Encoder<B> {
+    /// Uploads a plain encoder's weights and normalisation to `device`.
     pub fn new(e: &ObsEncoder, device: &B::Device) -> Self {
         let c = &e.config;
         Encoder {
@@ -32,6 +39,7 @@ impl<B: Backend> Encoder<B> {
         }
     }
 
+    /// The weights back as a plain [`ObsEncoder`].
     pub fn to_model(&self) -> ObsEncoder {
         ObsEncoder {
             config: self.config.clone(),
@@ -40,7 +48,7 @@ impl<B: Backend> Encoder<B> {
         }
     }
 
-    /// states [B, state_dim], tasks [B] -> h [B, vlm_dim].
+    /// states `[B, state_dim]`, tasks `[B]` -> h `[B, vlm_dim]`.
     pub fn forward(&self, states: Tensor<B, 2>, tasks: Tensor<B, 1, Int>) -> Tensor<B, 2> {
         let x = (states - self.mean.clone().unsqueeze_dim(0)) / self.std.clone().unsqueeze_dim(0);
         let mut x = match &self.task_embedding {

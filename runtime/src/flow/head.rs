@@ -10,11 +10,16 @@ use crate::model::{self, NinaModel};
 use burn::nn::Linear;
 use burn::prelude::*;
 
+/// A complete NinA head as burn modules (the counterpart of [`NinaModel`]).
 #[derive(Module, Debug)]
 pub struct NinaHead<B: Backend> {
+    /// `Linear(vlm_dim -> cond_dim)`: h to the conditioning c.
     pub cond_proj: Linear<B>,
+    /// The RealNVP flow conditioned on c.
     pub nf: RealNvp<B>,
+    /// The observation encoder in front of `cond_proj`, for our own trained models.
     pub encoder: Option<Encoder<B>>,
+    /// The hyperparameters the head was built with (not a module parameter).
     #[module(skip)]
     pub config: FlowConfig,
 }
@@ -46,11 +51,12 @@ impl<B: Backend> NinaHead<B> {
         }
     }
 
+    /// c = cond_proj(h): `[B, vlm_dim]` to `[B, cond_dim]`.
     pub fn condition(&self, h: Tensor<B, 2>) -> Tensor<B, 2> {
         self.cond_proj.forward(h)
     }
 
-    /// (latent [B, F], log p(x | h) [B]) for flat chunks x [B, F] and embeddings h [B, vlm_dim].
+    /// (latent `[B, F]`, log p(x | h) `[B]`) for flat chunks x `[B, F]` and embeddings h `[B, vlm_dim]`.
     pub fn forward(&self, x: Tensor<B, 2>, h: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
         let c = self.condition(h);
         let (z, ld) = self.nf.forward(x, c);
@@ -58,11 +64,12 @@ impl<B: Backend> NinaHead<B> {
         (z, lp)
     }
 
+    /// log p(x | h) `[B]` in nats for flat chunks x `[B, F]` (the forward pass without the latent).
     pub fn log_prob(&self, x: Tensor<B, 2>, h: Tensor<B, 2>) -> Tensor<B, 1> {
         self.forward(x, h).1
     }
 
-    /// (x [B, F] unclamped, log p(x | h) [B]) for base noise z [B, F].
+    /// (x `[B, F]` unclamped, log p(x | h) `[B]`) for base noise z `[B, F]`.
     pub fn inverse(
         &self,
         z: Tensor<B, 2>,

@@ -5,18 +5,25 @@
 use super::convert::int1;
 use burn::prelude::*;
 
+/// A stored permutation over groups of `group` scalars (never trained).
 #[derive(Module, Debug)]
 pub struct Permutation<B: Backend> {
+    /// Forward gather indices on the device, `[F / group]`.
     pub perm: Tensor<B, 1, Int>,
+    /// Inverse gather indices on the device, `[F / group]`.
     pub inv_perm: Tensor<B, 1, Int>,
+    /// `perm` kept on the host, for exporting back to a plain model.
     #[module(skip)]
     pub perm_host: Vec<usize>,
+    /// `inv_perm` kept on the host, for exporting back to a plain model.
     #[module(skip)]
     pub inv_perm_host: Vec<usize>,
+    /// Scalars moved together per index: 1 (MLP, flat) or D (Transformer, tokens).
     pub group: usize,
 }
 
 impl<B: Backend> Permutation<B> {
+    /// Uploads `perm` and `inv_perm` (each a permutation of `0..F / group`) to `device`.
     pub fn new(perm: &[usize], inv_perm: &[usize], group: usize, device: &B::Device) -> Self {
         Permutation {
             perm: int1(perm, device),
@@ -43,6 +50,7 @@ impl<B: Backend> Permutation<B> {
         self.apply(x, self.perm.clone())
     }
 
+    /// x: `[B, F]` flat chunks, gathered by `inv_perm` (undoes [`Permutation::forward`]).
     pub fn inverse(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
         self.apply(x, self.inv_perm.clone())
     }

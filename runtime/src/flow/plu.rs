@@ -7,16 +7,23 @@ use crate::model;
 use burn::module::Param;
 use burn::prelude::*;
 
+/// The PLU layer ([`model::Plu`]) as a burn module: s, L, U trainable, P and P_inv constant.
 #[derive(Module, Debug)]
 pub struct Plu<B: Backend> {
+    /// `[F]` diagonal of the upper factor (trainable).
     pub s: Param<Tensor<B, 1>>,
+    /// `[F, F]` lower factor; only the strict lower triangle is used (trainable).
     pub l: Param<Tensor<B, 2>>,
+    /// `[F, F]` upper factor; only the strict upper triangle is used (trainable).
     pub u: Param<Tensor<B, 2>>,
+    /// `[F, F]` permutation matrix (constant).
     pub p: Tensor<B, 2>,
+    /// `[F, F]` inverse permutation matrix (constant).
     pub p_inv: Tensor<B, 2>,
 }
 
 impl<B: Backend> Plu<B> {
+    /// Uploads a plain PLU layer's tensors to `device`.
     pub fn new(m: &model::Plu, device: &B::Device) -> Self {
         let n = m.dim;
         Plu {
@@ -28,6 +35,7 @@ impl<B: Backend> Plu<B> {
         }
     }
 
+    /// The tensors back as a plain [`model::Plu`].
     pub fn to_model(&self) -> model::Plu {
         let n = self.s.val().dims()[0];
         model::Plu {
@@ -51,12 +59,12 @@ impl<B: Backend> Plu<B> {
         self.p.clone().matmul(lower.matmul(upper))
     }
 
-    /// sum log|s| (a scalar tensor, [1]).
+    /// sum log|s| (a scalar tensor, `[1]`).
     pub fn log_det(&self) -> Tensor<B, 1> {
         self.s.val().abs().log().sum()
     }
 
-    /// (x W, log-det [1]); x: [B, F].
+    /// (x W, log-det `[1]`); x: `[B, F]`.
     pub fn forward(&self, x: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
         (x.matmul(self.weight()), self.log_det())
     }

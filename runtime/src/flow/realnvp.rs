@@ -9,19 +9,24 @@ use crate::config::Backbone;
 use crate::model;
 use burn::prelude::*;
 
+/// A flow step's affine coupling as a burn module, by backbone.
 #[derive(Module, Debug)]
 pub enum Coupling<B: Backend> {
+    /// MLP conditioner on the flat chunk.
     Mlp(MlpCoupling<B>),
+    /// Transformer conditioner on the tokens.
     Trans(TransCoupling<B>),
 }
 
 impl<B: Backend> Coupling<B> {
+    /// (y, log-det `[B]`) for x `[B, F]` under condition c `[B, cond_dim]`.
     pub fn forward(&self, x: Tensor<B, 2>, c: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
         match self {
             Coupling::Mlp(m) => m.forward(x, c),
             Coupling::Trans(t) => t.forward(x, c),
         }
     }
+    /// (x, log-det of the forward map at x `[B]`) for y `[B, F]`.
     pub fn inverse(&self, y: Tensor<B, 2>, c: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
         match self {
             Coupling::Mlp(m) => m.inverse(y, c),
@@ -30,24 +35,32 @@ impl<B: Backend> Coupling<B> {
     }
 }
 
+/// One flow step as burn modules: Permutation, coupling, optional PLU.
 #[derive(Module, Debug)]
 pub struct FlowStep<B: Backend> {
+    /// The step's stored permutation.
     pub perm: Permutation<B>,
+    /// The step's affine coupling.
     pub coupling: Coupling<B>,
+    /// The step's PLU layer, `None` without `use_plu`.
     pub plu: Option<Plu<B>>,
 }
 
+/// The whole flow: K steps in density order.
 #[derive(Module, Debug)]
 pub struct RealNvp<B: Backend> {
+    /// The K steps, forward order (sampling runs them in reverse).
     pub steps: Vec<FlowStep<B>>,
 }
 
 /// W^-1 of every PLU, computed once for repeated sampling with fixed weights.
 pub struct InverseCache<B: Backend> {
+    /// Per step, the PLU's W^-1 `[F, F]` (`None` for a step without PLU).
     pub w_inv: Vec<Option<Tensor<B, 2>>>,
 }
 
 impl<B: Backend> RealNvp<B> {
+    /// Uploads `m`'s flow steps to `device`, with the Transformer dropouts `dropout` (ignored by the MLP).
     pub fn new(m: &model::NinaModel, dropout: TransDropout, device: &B::Device) -> Self {
         let cfg = &m.config;
         let group = match cfg.backbone {
@@ -73,6 +86,7 @@ impl<B: Backend> RealNvp<B> {
         RealNvp { steps }
     }
 
+    /// The steps back as plain [`model::FlowStep`]s.
     pub fn to_steps(&self) -> Vec<model::FlowStep> {
         self.steps
             .iter()
@@ -88,7 +102,7 @@ impl<B: Backend> RealNvp<B> {
             .collect()
     }
 
-    /// (z, sum of log-dets [B]) for x [B, F] under condition c [B, cond_dim].
+    /// (z, sum of log-dets `[B]`) for x `[B, F]` under condition c `[B, cond_dim]`.
     pub fn forward(&self, x: Tensor<B, 2>, c: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 1>) {
         let b = x.dims()[0];
         let mut ld = Tensor::<B, 1>::zeros([b], &x.device());
@@ -107,6 +121,7 @@ impl<B: Backend> RealNvp<B> {
         (x, ld)
     }
 
+    /// Computes every PLU's W^-1 once (on the host, f64), for repeated sampling with these weights.
     pub fn inverse_cache(&self) -> InverseCache<B> {
         InverseCache {
             w_inv: self
@@ -117,7 +132,7 @@ impl<B: Backend> RealNvp<B> {
         }
     }
 
-    /// (x, sum of the forward log-dets at x [B]) for z [B, F]; W^-1 from `cache`, or recomputed
+    /// (x, sum of the forward log-dets at x `[B]`) for z `[B, F]`; W^-1 from `cache`, or recomputed
     /// per call like the reference when `cache` is None.
     pub fn inverse(
         &self,

@@ -24,6 +24,7 @@ impl serde::Serialize for PolicyKind {
 }
 
 impl PolicyKind {
+    /// The kind's `nina.kind` metadata value: `"nina"`, `"flower"` or `"mse"`.
     pub fn as_str(self) -> &'static str {
         match self {
             PolicyKind::Nina => "nina",

@@ -73,10 +73,12 @@ impl TensorFile {
         })
     }
 
+    /// How errors name this file: its path, or the label given to [`TensorFile::from_bytes`].
     pub fn label(&self) -> &str {
         &self.label
     }
 
+    /// The header's `__metadata__` string map (empty if the file has none).
     pub fn metadata(&self) -> &HashMap<String, String> {
         &self.metadata
     }
@@ -88,10 +90,12 @@ impl TensorFile {
         v
     }
 
+    /// Whether the file holds a tensor named `name`.
     pub fn contains(&self, name: &str) -> bool {
         self.index.contains_key(name)
     }
 
+    /// The stored shape of tensor `name`, or `None` if absent (does not mark it used).
     pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
         self.index.get(name).map(|e| e.shape.clone())
     }
@@ -223,12 +227,16 @@ impl TensorFile {
 
 /// An owned tensor to be written.
 pub struct OutTensor {
+    /// The element type written to the header.
     pub dtype: Dtype,
+    /// The tensor's shape.
     pub shape: Vec<usize>,
+    /// The raw little-endian element bytes, row-major.
     pub data: Vec<u8>,
 }
 
 impl OutTensor {
+    /// An f32 tensor of `shape` from row-major `values` (whose length must be the shape's product).
     pub fn f32(shape: &[usize], values: &[f32]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), values.len());
         OutTensor {
@@ -238,6 +246,7 @@ impl OutTensor {
         }
     }
 
+    /// An i64 tensor (e.g. a `perm` buffer) of `shape` from row-major `values`.
     pub fn i64(shape: &[usize], values: &[i64]) -> Self {
         OutTensor {
             dtype: Dtype::I64,

@@ -6,6 +6,7 @@
 
 use crate::error::{NinaError, Result};
 
+/// A parsed `nina.action_stats`: per action dimension, `task = low + (a + 1) * scale` for a flow action `a`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ActionStats {
     /// The task's value of each action dimension at -1.

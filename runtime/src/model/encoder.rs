@@ -12,26 +12,35 @@ use crate::model::walk::{Counter, Init, Initializer, Loader, Saver, Walker};
 use crate::model::Linear;
 use serde::{Deserialize, Serialize};
 
+/// The `nina.encoder` metadata: the encoder's input widths, hidden layers and state normalisation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EncoderConfig {
+    /// Width of one raw observation state.
     pub state_dim: usize,
     /// 0 for single-task data (no embedding table).
     pub num_tasks: usize,
+    /// Width of one task embedding, appended to the normalised state (ignored when `num_tasks` is 0).
     pub task_dim: usize,
     /// Hidden widths; the output width is the head's `vlm_dim`.
     pub hidden: Vec<usize>,
     /// Per-dimension normalisation applied before the network: (state - mean) / std.
     pub state_mean: Vec<f32>,
+    /// The per-dimension divisor of that normalisation (`state_dim` positive, finite entries).
     pub state_std: Vec<f32>,
 }
 
+/// The encoder's weights: an optional task-embedding table and an MLP (Linear, exact GELU between).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ObsEncoder {
+    /// The shape and normalisation this encoder was built from.
     pub config: EncoderConfig,
+    /// `[num_tasks, task_dim]` row-major embedding table; `None` for single-task encoders.
     pub task_embedding: Option<Vec<f32>>,
+    /// The Linear layers in order (`encoder.net.{2i}`), the last one producing `vlm_dim` outputs.
     pub layers: Vec<Linear>,
 }
 
+/// The tensor-name prefix of every encoder weight (`encoder`).
 pub const PREFIX: &str = names::ENCODER;
 
 impl EncoderConfig {
@@ -46,6 +55,8 @@ impl EncoderConfig {
         dims
     }
 
+    /// Checks the sizes against the docs/formats.md bounds, a positive `state_dim`, and
+    /// `state_mean`/`state_std` of `state_dim` entries with positive, finite stds; errors name the field.
     pub fn validate(&self) -> Result<()> {
         let bounds = [
             ("encoder.state_dim", self.state_dim, 65536),
@@ -137,12 +148,14 @@ impl ObsEncoder {
         Ok(e)
     }
 
+    /// Reads the encoder's `encoder.*` tensors from `f` for `config`, the last layer `out_dim` wide.
     pub fn load(f: &TensorFile, config: EncoderConfig, out_dim: usize) -> Result<Self> {
         let mut e = Self::new(config, out_dim)?;
         e.walk(&mut Loader { file: f })?;
         Ok(e)
     }
 
+    /// Appends every encoder tensor, under its `encoder.*` name, to `out` (for saving).
     pub fn push(&self, out: &mut Vec<(String, OutTensor)>) {
         let mut saver = Saver::default();
         self.clone()
@@ -151,6 +164,7 @@ impl ObsEncoder {
         out.extend(saver.out);
     }
 
+    /// Number of float parameters (embedding table and all Linear weights and biases).
     pub fn n_params(&self) -> usize {
         let mut c = Counter::default();
         let _ = self.skeleton().walk(&mut c);

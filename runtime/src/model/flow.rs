@@ -13,14 +13,20 @@ use rand::RngExt;
 /// The MLP conditioner net: Linear -> LayerNorm -> GELU -> Linear -> LayerNorm -> GELU -> Linear.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MlpNet {
+    /// `net.0`: `Linear(half + cond_dim -> h)`, input concat(x1, c).
     pub l0: Linear,
+    /// `net.1`: LayerNorm(h) after the first Linear.
     pub n1: LayerNorm,
+    /// `net.3`: `Linear(h -> h)`.
     pub l3: Linear,
+    /// `net.4`: LayerNorm(h) after the second Linear.
     pub n4: LayerNorm,
+    /// `net.6`: `Linear(h -> half)`, the raw scale or shift for x2.
     pub l6: Linear,
 }
 
 impl MlpNet {
+    /// The net's shape (`inp` inputs, hidden width `h`, `out` outputs), its values filled by a walk.
     pub fn new(inp: usize, h: usize, out: usize) -> Self {
         MlpNet {
             l0: Linear::new(h, inp, true),
@@ -31,6 +37,7 @@ impl MlpNet {
         }
     }
 
+    /// `{prefix}.net.{0,1,3,4,6}` in order.
     pub fn walk(&mut self, w: &mut dyn Walker, prefix: &str) -> Result<()> {
         let [a, b, c] = names::MLP_LINEAR_IDX;
         let [n1, n4] = names::MLP_NORM_IDX;
@@ -42,24 +49,32 @@ impl MlpNet {
     }
 }
 
+/// The MLP backbone's affine coupling: two separate nets on concat(x1, c), s = tanh(scale_net), t = shift_net.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MlpCoupling {
+    /// Produces the raw log-scale for x2 (tanh-bounded to (-1, 1) when applied).
     pub scale_net: MlpNet,
+    /// Produces the shift t for x2.
     pub shift_net: MlpNet,
 }
 
 /// One pre-LN Transformer sub-block: self-attention, then cross-attention onto the projected condition.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SubBlock {
+    /// Self-attention over the x1 tokens (no mask, no positional information).
     pub self_attn: Mha,
+    /// Cross-attention from the tokens to the single projected condition token.
     pub cross_attn: Mha,
+    /// Pre-LN before the self-attention.
     pub norm1: LayerNorm,
+    /// Pre-LN before the cross-attention.
     pub norm2: LayerNorm,
     /// Linear(cond_dim -> h): the single key/value token.
     pub cond_proj: Linear,
 }
 
 impl SubBlock {
+    /// The sub-block's shape for width `h` and conditioning width `c`, its values filled by a walk.
     pub fn new(h: usize, c: usize) -> Self {
         SubBlock {
             self_attn: Mha::new(h),
@@ -70,6 +85,7 @@ impl SubBlock {
         }
     }
 
+    /// `self_attn`, `cross_attn`, `norm1`, `norm2`, `cond_proj` under `prefix`, in that order.
     pub fn walk(&mut self, w: &mut dyn Walker, prefix: &str) -> Result<()> {
         self.self_attn.walk(w, &join(prefix, names::SELF_ATTN))?;
         self.cross_attn.walk(w, &join(prefix, names::CROSS_ATTN))?;
@@ -82,11 +98,14 @@ impl SubBlock {
 /// `Linear(h, 2h) -> GELU -> Dropout -> Linear(2h, D)` (`ff_mult` / `ff_shift`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct TransHead {
+    /// Index 0: `Linear(h -> 2h)`.
     pub l0: Linear,
+    /// Index 3: `Linear(2h -> D)`, one value per action dimension of each x2 token.
     pub l3: Linear,
 }
 
 impl TransHead {
+    /// The head's shape for width `h` and action dimension `d`, its values filled by a walk.
     pub fn new(h: usize, d: usize) -> Self {
         TransHead {
             l0: Linear::new(2 * h, h, true),
@@ -94,6 +113,7 @@ impl TransHead {
         }
     }
 
+    /// `{prefix}.0` and `{prefix}.3`.
     pub fn walk(&mut self, w: &mut dyn Walker, prefix: &str) -> Result<()> {
         let [a, b] = names::TRANS_HEAD_LINEAR_IDX;
         self.l0.walk(w, &format!("{prefix}.{a}"))?;
@@ -101,18 +121,25 @@ impl TransHead {
     }
 }
 
+/// The Transformer backbone's affine coupling (`TransformerBlock`): the T/2 x1 tokens drive the T/2 x2 tokens.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TransCoupling {
+    /// Per-token `Linear(D -> h)`.
     pub input_proj: Linear,
+    /// The N sub-blocks (`block_depth`), in order.
     pub subblocks: Vec<SubBlock>,
+    /// LayerNorm(h) before the two heads.
     pub norm3: LayerNorm,
+    /// Head giving the raw log-scale s (tanh-bounded when applied), `[T/2, D]`.
     pub ff_mult: TransHead,
+    /// Head giving the shift t, `[T/2, D]`.
     pub ff_shift: TransHead,
     /// `TransformerBlock.cond_proj`: constructed by the reference, never used; kept for round trips.
     pub unused_cond_proj: Linear,
 }
 
 impl TransCoupling {
+    /// The coupling's shape from `cfg` (h, c, D, N), its values filled by a walk.
     pub fn new(cfg: &FlowConfig) -> Self {
         let (h, c, d) = (cfg.affine_dim, cfg.cond_dim, cfg.action_dim);
         TransCoupling {
@@ -141,24 +168,34 @@ impl TransCoupling {
     }
 }
 
+/// A flow step's affine coupling, by backbone.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Coupling {
+    /// MLP conditioner on the flat F-vector (`backbone = mlp`).
     Mlp(MlpCoupling),
+    /// Transformer conditioner on the T tokens (`backbone = trans`).
     Trans(TransCoupling),
 }
 
 /// `InvertiblePLU(F)`: W = P (strict_lower(L) + I) (strict_upper(U) + diag(s)), F x F row-major.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plu {
+    /// `[F]` diagonal of the upper factor (raw, nonzero; log-det = sum log|s|).
     pub s: Vec<f32>,
+    /// `[F, F]` lower factor as stored; only the strict lower triangle is used.
     pub l: Vec<f32>,
+    /// `[F, F]` upper factor as stored; only the strict upper triangle is used.
     pub u: Vec<f32>,
+    /// `[F, F]` frozen permutation matrix P.
     pub p: Vec<f32>,
+    /// `[F, F]` frozen inverse permutation matrix (checked to equal P transposed on load).
     pub p_inv: Vec<f32>,
+    /// F, the side of the square matrices.
     pub dim: usize,
 }
 
 impl Plu {
+    /// The layer's shape for F = `dim`, its values filled by a walk.
     pub fn new(dim: usize) -> Self {
         Plu {
             s: Vec::new(),
@@ -327,15 +364,21 @@ fn gaussian(rng: &mut rand_chacha::ChaCha8Rng) -> f64 {
     (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
 }
 
+/// One flow step in density order: Permutation, affine coupling, then (with `use_plu`) PLU.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FlowStep {
+    /// Forward gather indices (`x <- x[perm]`), length `perm_dim` (F for MLP, T tokens for Transformer).
     pub perm: Vec<usize>,
+    /// The inverse permutation (`argsort(perm)`), used when sampling.
     pub inv_perm: Vec<usize>,
+    /// The step's affine coupling.
     pub coupling: Coupling,
+    /// The step's PLU layer, `None` without `use_plu`.
     pub plu: Option<Plu>,
 }
 
 impl FlowStep {
+    /// The step's shape from `cfg`, its values filled by a walk.
     pub fn new(cfg: &FlowConfig) -> Self {
         let (h, c, half) = (cfg.affine_dim, cfg.cond_dim, cfg.half_dim());
         FlowStep {

@@ -14,9 +14,13 @@ pub fn gelu(x: f32) -> f32 {
 /// `nn.Linear`: y = x W^T + b, `weight` is [out, in] row-major.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Linear {
+    /// `[out_dim, in_dim]` row-major weights.
     pub weight: Vec<f32>,
+    /// `[out_dim]` bias, or `None` for a bias-free layer.
     pub bias: Option<Vec<f32>>,
+    /// Number of outputs (rows of `weight`).
     pub out_dim: usize,
+    /// Number of inputs (columns of `weight`).
     pub in_dim: usize,
 }
 
@@ -104,6 +108,7 @@ impl Linear {
             .collect()
     }
 
+    /// Number of stored floats: weight plus bias.
     pub fn n_params(&self) -> usize {
         self.weight.len() + self.bias.as_ref().map_or(0, Vec::len)
     }
@@ -125,10 +130,13 @@ impl Linear {
 /// `nn.LayerNorm(dim)` with affine weight and bias, eps 1e-5.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LayerNorm {
+    /// `[dim]` elementwise scale (gamma).
     pub weight: Vec<f32>,
+    /// `[dim]` elementwise shift (beta).
     pub bias: Vec<f32>,
 }
 
+/// The epsilon added to the variance in every NinA LayerNorm (PyTorch's default, 1e-5).
 pub const LN_EPS: f32 = 1e-5;
 
 impl LayerNorm {
@@ -140,6 +148,7 @@ impl LayerNorm {
         }
     }
 
+    /// `prefix.weight` (init ones) and `prefix.bias` (init zeros), both `[dim]`.
     pub fn walk(&mut self, w: &mut dyn Walker, prefix: &str) -> Result<()> {
         let d = [self.weight.len()];
         w.floats(&join(prefix, "weight"), &d, Init::Ones, &mut self.weight)?;
@@ -150,13 +159,18 @@ impl LayerNorm {
 /// `nn.MultiheadAttention(h, heads, batch_first=True)`: `in_proj_weight` rows are [W_q; W_k; W_v].
 #[derive(Clone, Debug, PartialEq)]
 pub struct Mha {
+    /// `[3h, h]` row-major: rows `0..h` are W_q, `h..2h` W_k, `2h..3h` W_v.
     pub in_proj_weight: Vec<f32>,
+    /// `[3h]`: the q, k and v biases in that order.
     pub in_proj_bias: Vec<f32>,
+    /// `Linear(h -> h)` applied to the concatenated heads.
     pub out_proj: Linear,
+    /// The embedding width h (all heads together).
     pub dim: usize,
 }
 
 impl Mha {
+    /// The layer's shape for width `h`, its values filled by a walk.
     pub fn new(h: usize) -> Self {
         Mha {
             in_proj_weight: Vec::new(),

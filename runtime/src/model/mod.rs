@@ -40,6 +40,7 @@ pub enum ModelFormat {
 }
 
 impl ModelFormat {
+    /// A human-readable name of the format (`"nina/1"`, `"reference state_dict + config.json"`, `"in memory"`).
     pub fn as_str(self) -> &'static str {
         match self {
             ModelFormat::Nina => "nina/1",
@@ -52,12 +53,17 @@ impl ModelFormat {
 /// Everything in a model file besides the flow weights.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelMeta {
+    /// Which format the model was read from (or that it was built in memory).
     pub format: ModelFormat,
+    /// The raw `nina.action_stats` JSON, if the file has it (parse with [`ActionStats::from_json`]).
     pub action_stats: Option<serde_json::Value>,
+    /// The `nina.model_card` JSON, if the file has it.
     pub model_card: Option<serde_json::Value>,
+    /// The `nina.source` text (for presets: the seed the random weights came from).
     pub source: Option<String>,
     /// Tensors in the file that no part of the model reads (e.g. `vlm.*` of a full checkpoint).
     pub unused_tensors: Vec<String>,
+    /// Number of tensors in the file the model was read from (0 in memory).
     pub tensor_count: usize,
 }
 
@@ -78,10 +84,15 @@ impl Default for ModelMeta {
 /// observation encoder in front of them).
 #[derive(Clone, Debug, PartialEq)]
 pub struct NinaModel {
+    /// The hyperparameters every shape below follows.
     pub config: FlowConfig,
+    /// `Linear(vlm_dim -> cond_dim)` with bias: the pooled observation embedding h to the conditioning c.
     pub cond_proj: Linear,
+    /// The K flow steps in forward (density) order; sampling runs them in reverse.
     pub steps: Vec<FlowStep>,
+    /// The observation encoder in front of `cond_proj`, for our own trained models; `None` for a bare head.
     pub encoder: Option<ObsEncoder>,
+    /// Everything the file carried besides the weights.
     pub meta: ModelMeta,
 }
 
@@ -125,8 +136,6 @@ impl NinaModel {
         Ok(m)
     }
 
-    /// Seeded random weights with the reference's initialisation (PyTorch defaults, orthogonal PLU,
-    /// random permutations): for benchmarks at the paper's sizes and as the training start point.
     /// A preset at the paper's size (`nina-mlp`, `nina-transformer`: `FlowConfig::preset`) with
     /// seeded random weights, its source saying so; `None` for a name that is no preset. The one
     /// preset rule: `nina sample --model nina-mlp`, `nina bench`, the browser's `preset`.
@@ -148,6 +157,9 @@ impl NinaModel {
         )
     }
 
+    /// Seeded random weights with the reference's initialisation (PyTorch defaults, orthogonal PLU,
+    /// random permutations): for benchmarks at the paper's sizes and as the training start point.
+    /// The config is validated first; the same `(config, seed)` always gives the same weights.
     pub fn random(config: FlowConfig, seed: u64) -> Result<Self> {
         let mut m = Self::skeleton(config)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -17,7 +17,9 @@ pub enum Init {
     Uniform(f32),
     /// N(0, 1) (`nn.Embedding`).
     Normal,
+    /// All zeros (biases of attention input projections, LayerNorm biases).
     Zeros,
+    /// All ones (LayerNorm weights).
     Ones,
     /// Zeros, after drawing U(-b, b) values that are thrown away: `nn.MultiheadAttention` resets its
     /// `out_proj` bias to zero after `nn.Linear` drew it, and the seeded stream keeps that draw.
@@ -64,6 +66,7 @@ fn numel(shape: &[usize]) -> usize {
 /// Reads every tensor from a file by name and exact shape (NaN and infinity refused by the file's
 /// typed reads).
 pub struct Loader<'f> {
+    /// The opened file the tensors are read from.
     pub file: &'f TensorFile,
 }
 
@@ -100,6 +103,7 @@ impl Walker for Loader<'_> {
 
 /// Seeded random weights in walk order.
 pub struct Initializer<'r> {
+    /// The seeded generator every value is drawn from, in walk order.
     pub rng: &'r mut ChaCha8Rng,
 }
 
@@ -143,6 +147,7 @@ impl Walker for Initializer<'_> {
 /// Records every tensor for writing, under its reference name.
 #[derive(Default)]
 pub struct Saver {
+    /// The recorded `(name, tensor)` pairs, in walk order.
     pub out: Vec<(String, OutTensor)>,
 }
 
@@ -164,8 +169,11 @@ impl Walker for Saver {
 /// Counts parameters from the shapes alone: all floats, and the frozen ones apart.
 #[derive(Default)]
 pub struct Counter {
+    /// Every float parameter, frozen ones included (index buffers are not counted).
     pub all: usize,
+    /// The frozen float parameters (the PLU's P and P_inv).
     pub frozen: usize,
+    /// Number of tensors visited, index buffers included.
     pub tensors: usize,
 }
 

@@ -21,20 +21,29 @@ pub enum AutoRule {
     Hardware,
     /// Time `calls` warm 8-sample calls of each path (after one untimed call) and keep the faster
     /// (the browser's `auto`). `now_ms` is the clock: a page has no `std::time`.
-    Faster { calls: usize, now_ms: fn() -> f64 },
+    Faster {
+        /// Timed calls per path.
+        calls: usize,
+        /// The clock, in milliseconds.
+        now_ms: fn() -> f64,
+    },
 }
 
 /// The GPU device a front end opened for `auto`, or why there is none.
 pub enum Device {
+    /// An opened hardware adapter.
     #[cfg(feature = "wgpu")]
     Gpu(Arc<crate::exec::wgsl::gpu::Gpu>),
+    /// No usable adapter; the reason becomes the CPU path's fallback reason.
     Absent(String),
 }
 
 /// What `auto` chose: the policy and, when it timed both paths and kept the GPU, what it measured (a
 /// CPU path it fell back to says why in its backend's fallback reason).
 pub struct AutoChoice {
+    /// The policy on the chosen path.
     pub policy: Policy,
+    /// With [`AutoRule::Faster`] keeping the GPU, the timings that decided it; else `None`.
     pub note: Option<String>,
 }
 

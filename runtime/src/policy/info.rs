@@ -9,22 +9,30 @@ use crate::model::NinaModel;
 /// bindings' properties.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct PolicyInfo {
+    /// NinA flow, FLOWER or MSE head.
     pub kind: PolicyKind,
     /// Parameters of the head (with the encoder for NinA models, as `nina info` counts).
     pub params: usize,
     /// Trainable parameters (NinA: without the frozen PLU P / P_inv).
     pub trainable_params: Option<usize>,
+    /// Parameters of the observation encoder (0 without one).
     pub encoder_params: usize,
     /// `nina/1`, `reference state_dict + config.json`, `in memory`.
     pub format: String,
+    /// Number of tensors in the file (0 for baselines and in-memory models).
     pub tensors: usize,
+    /// Tensors in the file no part of the model reads (e.g. `vlm.*` of a full checkpoint).
     pub unused_tensors: Vec<String>,
+    /// The raw `nina.action_stats` JSON, if any.
     pub action_stats: Option<serde_json::Value>,
+    /// The `nina.model_card` JSON, if any.
     pub model_card: Option<serde_json::Value>,
+    /// The `nina.source` text, if any.
     pub source: Option<String>,
 }
 
 impl PolicyInfo {
+    /// What a NinA model is: its parameter counts, format, tensors and metadata.
     pub fn of_model(m: &NinaModel) -> Self {
         let (all, trainable) = m.param_counts();
         PolicyInfo {

@@ -16,7 +16,9 @@ use std::sync::Arc;
 
 /// A model a front end asked for, before an execution path is chosen (step one).
 pub enum Loaded {
+    /// A NinA flow (from our format, a reference state_dict or a preset).
     Nina(Arc<NinaModel>),
+    /// A trained comparison baseline (FLOWER or the MSE head) that nina-train wrote.
     #[cfg(feature = "burn")]
     Baseline(Arc<crate::baseline::BaselineFile>),
 }
@@ -28,13 +30,17 @@ pub enum Target {
     /// else the CPU path with the reason), on the adapter `adapter` names (a substring of its name or
     /// API, or `#N`).
     Backend {
+        /// The backend asked for (`auto` or an explicit path).
         backend: BackendChoice,
+        /// Which adapter to use for a GPU path; `None` for the best one.
         adapter: Option<String>,
     },
     /// The CPU path with `threads` worker threads (the browser's: one), and the reason a preferred
     /// path was not used.
     Cpu {
+        /// Worker threads (0 counts as 1).
         threads: usize,
+        /// Why the CPU path was chosen over a preferred one, reported in the backend info.
         fallback_reason: Option<String>,
     },
 }
@@ -106,6 +112,7 @@ impl Loaded {
         })
     }
 
+    /// What kind of policy the loaded model is.
     pub fn kind(&self) -> PolicyKind {
         match self {
             Loaded::Nina(_) => PolicyKind::Nina,

@@ -49,7 +49,9 @@ pub struct Samples {
     pub actions: Vec<f32>,
     /// log p(x | h) of the unclamped sample x, [B, n], in nats.
     pub log_prob: Vec<f32>,
+    /// B, the number of observations.
     pub n_obs: usize,
+    /// n, the samples drawn per observation.
     pub n_samples: usize,
 }
 
@@ -100,6 +102,7 @@ impl Policy {
         Arc::make_mut(&mut self.rules).limits = limits;
     }
 
+    /// What kind of policy this is (a NinA flow or one of the baselines).
     pub fn kind(&self) -> PolicyKind {
         self.rules.kind
     }
@@ -109,6 +112,7 @@ impl Policy {
         &self.rules.shape
     }
 
+    /// The observation encoder the model carries, if any (it maps raw states to h).
     pub fn encoder(&self) -> Option<&ObsEncoder> {
         self.rules.encoder.as_ref()
     }
@@ -118,7 +122,6 @@ impl Policy {
         self.model.as_ref()
     }
 
-    /// Parameters, format, card and provenance.
     /// The model's action statistics (`nina.action_stats`) for this head's action dimension, `None`
     /// when the file has none; malformed statistics are an error naming the field.
     pub fn action_stats(&self) -> Result<Option<crate::model::ActionStats>> {
@@ -130,6 +133,7 @@ impl Policy {
             .transpose()
     }
 
+    /// Parameters, format, card and provenance.
     pub fn info(&self) -> &PolicyInfo {
         &self.info
     }
@@ -352,7 +356,7 @@ impl Policy {
         self.samples(req)
     }
 
-    /// Runs the model's observation encoder: states [B, state_dim] and task ids [B] to h
+    /// Runs the model's observation encoder: states `[B, state_dim]` and task ids `[B]` to h
     /// [B, vlm_dim], under the same checks as a request.
     pub fn encode(&self, states: &[f32], tasks: &[usize]) -> Result<Vec<f32>> {
         let req = Request::sample(Vec::new(), tasks.len(), 1).with_obs(Observation::State {

@@ -13,13 +13,17 @@ pub enum Observation<'a> {
     H(Cow<'a, [f32]>),
     /// Raw states [B, state_dim] and one task id per observation, through the model's encoder.
     State {
+        /// `[B, state_dim]` raw states, row-major.
         states: Cow<'a, [f32]>,
+        /// `[B]` task ids (each below the encoder's `num_tasks` for a multi-task encoder).
         tasks: Cow<'a, [usize]>,
     },
     /// The raw state when its length fits the model's encoder, else h (the rule of `nina sample
     /// --obs` and the browser's `sample(obs, ...)`); `tasks` as for `State`.
     Either {
+        /// `[B, state_dim]` raw states or `[B, vlm_dim]` embeddings, told apart by length.
         values: Cow<'a, [f32]>,
+        /// `[B]` task ids, used only when `values` are raw states.
         tasks: Cow<'a, [usize]>,
     },
 }
@@ -41,29 +45,48 @@ pub enum Work<'a> {
     /// x = flow^-1(z | h), z ~ N(0, temperature^2 I) or given; actions clamped to [-1, 1] when
     /// `clamp` (the reference's final clamp); log p of the unclamped x when `log_prob`.
     Sample {
+        /// Where the base noise z comes from.
         noise: Noise<'a>,
+        /// Scales drawn noise (z ~ N(0, temperature^2 I)); must be valid even for given noise.
         temperature: f32,
+        /// Whether the actions are clamped to [-1, 1].
         clamp: bool,
+        /// Whether log p of the unclamped samples is returned (only NinA flows have one).
         log_prob: bool,
     },
     /// log p(actions | h) for chunks [B, n, T, D].
-    LogProb { actions: Cow<'a, [f32]> },
+    LogProb {
+        /// The chunks to score, `[B, n, T, D]` flattened.
+        actions: Cow<'a, [f32]>,
+    },
     /// z = flow(actions | h), with log p.
-    Latent { actions: Cow<'a, [f32]> },
+    Latent {
+        /// The chunks to map to the latent, `[B, n, T, D]` flattened.
+        actions: Cow<'a, [f32]>,
+    },
 }
 
 /// How a front end names each input in its messages (a field, a flag, an argument), so an error
 /// names what the user typed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct InputNames {
+    /// The embeddings h.
     pub h: &'static str,
+    /// The raw observation states.
     pub obs: &'static str,
+    /// The task ids.
     pub task: &'static str,
+    /// The observation count B.
     pub batch: &'static str,
+    /// The sample count n.
     pub samples: &'static str,
+    /// The sampling temperature.
     pub temperature: &'static str,
+    /// Given base noise z.
     pub noise: &'static str,
+    /// Given action chunks (for log p or the latent).
     pub actions: &'static str,
+    /// The request for log p alongside samples.
     pub log_prob: &'static str,
 }
 
@@ -109,6 +132,7 @@ impl InputNames {
 /// One request to a policy.
 #[derive(Clone, Debug)]
 pub struct Request<'a> {
+    /// The observations, as embeddings or raw states.
     pub obs: Observation<'a>,
     /// B, the observations in `obs`.
     pub n_obs: usize,
@@ -116,7 +140,9 @@ pub struct Request<'a> {
     /// chunks hold (`Rules::sample_count`: a whole number of chunks per observation, or an error
     /// naming the array).
     pub n_samples: Option<usize>,
+    /// What to compute.
     pub work: Work<'a>,
+    /// How errors name the inputs (the front end's spelling).
     pub names: InputNames,
 }
 
@@ -220,6 +246,7 @@ impl<'a> Request<'a> {
         self
     }
 
+    /// Sets how errors name the inputs (e.g. [`InputNames::SERVER`], [`InputNames::CLI`]).
     pub fn with_names(mut self, names: InputNames) -> Self {
         self.names = names;
         self

@@ -32,8 +32,11 @@ pub enum Direction {
 /// What the caller gets back, beside the values.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Returns {
+    /// Sampled action chunks (from the inverse).
     Actions,
+    /// Only log p of given chunks; the values are dropped.
     LogProb,
+    /// The latents z of given chunks (from the forward), with log p.
     Latent,
 }
 
@@ -41,17 +44,25 @@ pub enum Returns {
 /// (noise for sampling, chunks for density).
 #[derive(Clone, Debug)]
 pub struct Prepared<'a> {
+    /// `[B, vlm_dim]` embeddings (raw states already through the encoder).
     pub h: Cow<'a, [f32]>,
+    /// B, the number of observations.
     pub n_obs: usize,
+    /// n, rows per observation (resolved, never `None`).
     pub n_samples: usize,
+    /// Which executor call to make.
     pub direction: Direction,
     /// [B, n, T, D]: z for `Inverse`, x for `Forward`.
     pub input: Cow<'a, [f32]>,
+    /// What the output's values are.
     pub returns: Returns,
+    /// Whether `finish` clamps sampled actions to [-1, 1].
     pub clamp: bool,
+    /// Whether log p is returned (always for density requests).
     pub log_prob: bool,
     /// Whether the noise was the caller's (for saying why an output overflowed).
     pub given_noise: bool,
+    /// The request's input names, for error messages.
     pub names: InputNames,
 }
 
@@ -72,6 +83,7 @@ impl Prepared<'_> {
         }
     }
 
+    /// Executor rows: B x n.
     pub fn rows(&self) -> usize {
         self.n_obs * self.n_samples
     }
@@ -80,7 +92,9 @@ impl Prepared<'_> {
 /// An executor's raw result for one prepared request: [rows, T, D] values and one log p per row.
 #[derive(Clone, Debug)]
 pub struct Raw {
+    /// `[rows, T, D]`: unclamped actions (inverse) or latents (forward).
     pub values: Vec<f32>,
+    /// One log p per row, in nats (NaN for baselines without a density).
     pub log_prob: Vec<f32>,
 }
 
@@ -91,7 +105,9 @@ pub struct Output {
     pub values: Vec<f32>,
     /// log p in nats, [B, n]; `None` when not asked or the policy has no density.
     pub log_prob: Option<Vec<f32>>,
+    /// B, the number of observations.
     pub n_obs: usize,
+    /// n, the samples (or given chunks) per observation.
     pub n_samples: usize,
     /// What produced it.
     pub backend: BackendInfo,
@@ -100,8 +116,11 @@ pub struct Output {
 /// Where a non-finite output value appeared, for the error message.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct NonFinite {
+    /// Which output: `"action"`, `"latent"` or `"log p"`.
     pub what: &'static str,
+    /// The observation index.
     pub obs: usize,
+    /// The sample index within that observation.
     pub sample: usize,
     /// (t, d) within the chunk, for actions and latents.
     pub at: Option<(usize, usize)>,
@@ -112,8 +131,11 @@ pub struct NonFinite {
 pub struct Rules {
     /// The chunk shape and conditioning width (T, D, vlm_dim); the flow fields for NinA models.
     pub shape: FlowConfig,
+    /// The observation encoder that turns raw states into h, if the model has one.
     pub encoder: Option<ObsEncoder>,
+    /// The policy kind, which decides whether log p exists.
     pub kind: PolicyKind,
+    /// The request size bounds `prepare` enforces.
     pub limits: Limits,
 }
 
@@ -133,6 +155,7 @@ fn expect_len(name: &str, got: usize, n: usize, what: &str, width: usize) -> Res
 }
 
 impl Rules {
+    /// Rules for a policy of `shape`, `encoder` and `kind`, with the default [`Limits`].
     pub fn new(shape: FlowConfig, encoder: Option<ObsEncoder>, kind: PolicyKind) -> Self {
         Rules {
             shape,

@@ -208,6 +208,8 @@ pub struct CpuExec {
 }
 
 impl CpuExec {
+    /// Precomputes the model for the CPU path (transposed weights, PLU W and W^-1 in f64, the context
+    /// matrix), with the default thread count and the AVX2/FMA kernels where the CPU has them.
     pub fn new(model: &NinaModel) -> Self {
         let cfg = model.config.clone();
         let steps = match cfg.backbone {
@@ -269,6 +271,7 @@ impl CpuExec {
         self
     }
 
+    /// The number of worker threads large sample batches are split across.
     pub fn threads(&self) -> usize {
         self.threads
     }
@@ -383,16 +386,20 @@ impl CpuExec {
 /// One row's state after each WGSL kernel, as the CPU path computes it (the per-kernel tests).
 #[derive(Clone, Debug)]
 pub struct KernelTrace {
+    /// The WGSL kernel's name (e.g. `trans_embed`, `trans_out`).
     pub kernel: &'static str,
     /// The flow step (in the model's order) and the sub-block.
     pub step: usize,
+    /// The sub-block, for the per-sub-block kernels; `None` otherwise.
     pub sub: Option<usize>,
+    /// The kernel's output for the row, in the reference's order ([`Snapshot::reference_values`]).
     pub values: Vec<f32>,
+    /// The embed kernel's second output (scratch E, `[T/2][h]`), else empty.
     pub extra: Vec<f32>,
 }
 
 impl CpuExec {
-    /// The per-observation context ([NCTX]: what `context.wgsl` writes) for one observation `h`,
+    /// The per-observation context (`[NCTX]`: what `context.wgsl` writes) for one observation `h`,
     /// with the portable kernels: the reference of the per-kernel tests.
     pub fn context_values(&self, h: &[f32]) -> Vec<f32> {
         let (mut c, mut ctx) = (Vec::new(), Vec::new());

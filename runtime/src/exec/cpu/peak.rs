@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 /// One measurement: the best of several rounds.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Peak {
+    /// How many threads ran the loop at once.
     pub threads: usize,
     /// Total GFLOP/s over all threads (a multiply-add is two flops).
     pub gflops: f64,

@@ -15,11 +15,13 @@ use crate::model::{Coupling, FlowStep};
 /// what the per-kernel tests hold each kernel to (runtime/tests/kernels.rs). `values` is the state x
 /// for `trans_embed` and `trans_out`, else the kernel's scratch output (E, QKV or G).
 pub struct Snapshot<'a> {
+    /// The WGSL kernel this snapshot stands for (e.g. `trans_embed`, `trans_out`).
     pub kernel: &'static str,
     /// The sub-block, for the per-sub-block kernels.
     pub sub: Option<usize>,
+    /// The state or scratch output after the kernel, in the CPU path's layout (see `order`).
     pub values: &'a [f32],
-    /// The scratch E [T2][H] the embed kernel also writes (beside the state), else empty.
+    /// The scratch E `[T2][H]` the embed kernel also writes (beside the state), else empty.
     pub extra: &'a [f32],
     /// For the QKV snapshot: `values` is in blocks of `order.len()` in the head-minor order
     /// (`head_minor`), position p holding the reference's index `order[p]` of its block.

@@ -8,15 +8,21 @@ use std::sync::Arc;
 
 /// One opened adapter.
 pub struct Gpu {
+    /// The wgpu instance the adapter was enumerated from.
     pub instance: wgpu::Instance,
+    /// The chosen adapter.
     pub adapter: wgpu::Adapter,
+    /// The device opened on it, with the adapter's own limits and features.
     pub device: wgpu::Device,
+    /// The device's queue, which every submission goes through.
     pub queue: wgpu::Queue,
+    /// The adapter as reported in results and messages.
     pub info: AdapterInfo,
     #[cfg(all(feature = "burn", not(target_arch = "wasm32")))]
     burn_device: std::sync::OnceLock<burn::backend::wgpu::WgpuDevice>,
 }
 
+/// The adapter's name, backend, device type and driver (name and info joined) as an [`AdapterInfo`].
 pub fn adapter_info(a: &wgpu::Adapter) -> AdapterInfo {
     let i = a.get_info();
     let driver = match (i.driver.is_empty(), i.driver_info.is_empty()) {

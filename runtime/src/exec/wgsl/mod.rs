@@ -84,6 +84,7 @@ impl WgslExec {
         pollster::block_on(Self::new(model, gpu))
     }
 
+    /// The adapter, device and queue this executor runs on.
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
     }
@@ -213,6 +214,8 @@ impl WgslExec {
         Ok((x.to_vec(), l.to_vec()))
     }
 
+    /// Sampling, x = flow^-1(z | h), awaited: the same contract as [`Executor::inverse`](super::Executor::inverse).
+    /// More than 65535 samples per observation is an input error on this path.
     pub async fn inverse_async(
         &mut self,
         h: &[f32],
@@ -225,6 +228,8 @@ impl WgslExec {
         Ok(InverseOut { actions, log_prob })
     }
 
+    /// Density, z = flow(x | h) and log p(x | h), awaited: the same contract as
+    /// [`Executor::forward`](super::Executor::forward).
     pub async fn forward_async(
         &mut self,
         h: &[f32],
@@ -237,6 +242,7 @@ impl WgslExec {
         Ok(ForwardOut { latent, log_prob })
     }
 
+    /// The path (`wgsl`) and adapter this executor reports.
     pub fn backend_info(&self) -> &BackendInfo {
         &self.info
     }
@@ -310,6 +316,7 @@ impl WgslExec {
         })
     }
 
+    /// Dispatches and submissions of the last `inverse`/`forward` call (all its chunks together).
     pub fn last_stats(&self) -> ExecStats {
         self.stats
     }
@@ -318,11 +325,11 @@ impl WgslExec {
 /// One row's buffers after a partial call (`WgslExec::run_partial`).
 #[derive(Clone, Debug)]
 pub struct Stage {
-    /// The state x [F] (the output once the flow kernels have run).
+    /// The state x `[F]` (the output once the flow kernels have run).
     pub x: Vec<f32>,
     /// The row's log-det accumulator (log p once the last step has run).
     pub log_det: f32,
-    /// The context [NCTX] of the observation.
+    /// The context `[NCTX]` of the observation.
     pub ctx: Vec<f32>,
     /// The Transformer's scratch row (E, QKV, G at `pack::TransLayout`'s offsets); one element for
     /// the MLP.

@@ -5,15 +5,23 @@
 
 use crate::error::{NinaError, Result};
 
+/// `common.wgsl`: the prelude of shared functions (finite tanh, GELU, ...) prepended to every kernel.
 pub const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 /// The Transformer kernels' second prelude: their uniform `Params` and bindings 0 and 1.
 pub const TRANS_COMMON: &str = include_str!("../../../shaders/trans_common.wgsl");
+/// `context.wgsl`: c = cond_proj(h), then every coupling's per-observation context term.
 pub const CONTEXT: &str = include_str!("../../../shaders/context.wgsl");
+/// `mlp_flow.wgsl`: the whole NinA-MLP flow, one chunk per workgroup, in either direction.
 pub const MLP_FLOW: &str = include_str!("../../../shaders/mlp_flow.wgsl");
+/// `trans_embed.wgsl`: the start of a Transformer coupling step (PLU inverse or permutation, then `input_proj`).
 pub const TRANS_EMBED: &str = include_str!("../../../shaders/trans_embed.wgsl");
+/// `trans_ln_linear.wgsl`: LayerNorm then one Linear on the x1 tokens (the qkv and ffn pipelines).
 pub const TRANS_LN_LINEAR: &str = include_str!("../../../shaders/trans_ln_linear.wgsl");
+/// `trans_attn.wgsl`: a sub-block's self-attention, `out_proj`, residual and the folded cross-attention bias.
 pub const TRANS_ATTN: &str = include_str!("../../../shaders/trans_attn.wgsl");
+/// `trans_out.wgsl`: the end of a Transformer coupling step (heads' second layers, affine update, log-det, PLU or inverse permutation).
 pub const TRANS_OUT: &str = include_str!("../../../shaders/trans_out.wgsl");
+/// `probe.wgsl`: `y = x + 1`, the bare submit-and-readback round trip the kernels are measured against.
 pub const PROBE: &str = include_str!("../../../shaders/probe.wgsl");
 
 /// Every kernel file (name, source); `common.wgsl` is the prelude prepended to each of them, and
@@ -33,8 +41,11 @@ const END: &str = "// @end-constants";
 
 /// A constant's WGSL literal.
 pub enum Value {
+    /// A `u32` constant, written `{v}u` (sizes, offsets).
     U32(usize),
+    /// An `f32` constant (e.g. an epsilon).
     F32(f32),
+    /// A `bool` constant (e.g. `FORWARD`, `GELU`).
     Bool(bool),
 }
 
