@@ -3,7 +3,8 @@
 # real wgpu adapter when lavapipe is installed; the burn paths included); the lean CLI (no burn) built
 # and run; a type-check of the CUDA training build; the Python package installed the README's way and
 # its tests; the browser package built and driven in headless Chromium (WebGPU and the CPU fallback,
-# parity with the native CLI, the benchmark page with onnxruntime-web beside nina); the MetaWorld client against a real `nina serve`;
+# parity with the native CLI, the benchmark page with onnxruntime-web beside nina) and the npm package in
+# a bundled app; the MetaWorld client against a real `nina serve`;
 # a small load test of the server; the docs' result tables against the raw reports. Prerequisites are
 # installed by .ci/run.
 set -euo pipefail
@@ -51,28 +52,51 @@ echo "$lean" | grep -q 'features burn' || { echo "the lean serve did not say how
 step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backend compiles kernels with NVRTC at run time)"
 cargo check -p nina-train --features cuda --locked
 
-step "cargo package: nina-runtime, nina-cli and nina-train each build from their packaged files alone"
+step "cargo package: nina-runtime, nina-cli and nina-train, each built from its packaged files alone"
 # The kernels, nina view's demonstrations and the shared flag parsers reach the packages through links
 # (runtime/shaders, native/src/view/lasa_demos.json, train/src/flags.rs); nina-web and nina-python are
-# published as the npm and Python packages, not as crates.
-cargo package --allow-dirty -p nina-runtime -p nina-cli -p nina-train
+# published as the npm and Python packages, not as crates. The three .crate files are unpacked into one
+# scratch workspace (nina-runtime patched to its unpacked package, so the other two build on it, not on
+# runtime/) and built there with this workspace's lock file, profiles and target folder: the registry
+# crates the tests above built are reused. `cargo package`'s own verify built each crate in a workspace of
+# its own (upstream burn, no profiles): 6.5 min here, against about 1.5 for this.
+cargo package --allow-dirty --no-verify -p nina-runtime -p nina-cli -p nina-train
 VERSION=$(sed -n '/^\[workspace.package\]/,/^\[/s/^version = "\(.*\)"/\1/p' Cargo.toml)
+verify=$(realpath -m "$T/package-verify")
+rm -rf "$verify" && mkdir -p "$verify"
+for c in nina-runtime nina-cli nina-train; do tar xzf "$T/package/$c-$VERSION.crate" -C "$verify"; done
 for c in nina-runtime-$VERSION/shaders/mlp_flow.wgsl nina-cli-$VERSION/src/view/lasa_demos.json nina-train-$VERSION/src/flags.rs; do
-  [ -f "$T/package/$c" ] || { echo "$c is not in its package"; exit 1; }
+  [ -f "$verify/$c" ] && [ ! -L "$verify/$c" ] || { echo "$c is not in its package"; exit 1; }
 done
+{
+  echo '[workspace]'
+  echo "members = [\"nina-runtime-$VERSION\", \"nina-cli-$VERSION\", \"nina-train-$VERSION\"]"
+  echo 'resolver = "2"'
+  echo '[patch.crates-io]'
+  echo "nina-runtime = { path = \"nina-runtime-$VERSION\" }"
+  sed -n '/^\[patch.crates-io\]/,$p' Cargo.toml | grep -E '^burn-[a-z]+ = ' | sed "s|path = \"|path = \"$PWD/|"
+  sed -n '/^\[profile/,/^\[patch/p' Cargo.toml | grep -v -e '^\[patch' -e '^#'
+} > "$verify/Cargo.toml"
+cp Cargo.lock "$verify/Cargo.lock"
+CARGO_TARGET_DIR=$(realpath -m "$T") cargo build --offline --manifest-path "$verify/Cargo.toml" --workspace --features nina-cli/burn
+echo "the three packages build from their own files"
 
 # macOS (Metal) and Windows (DX12, Vulkan): type-checked here; linking and running there are not
-# (README, "What it runs on").
+# (README, "What it runs on"). Both targets in one cargo call, so their crates share the two cores.
+targets=()
 for target in aarch64-apple-darwin x86_64-pc-windows-gnu; do
   if rustup target list --installed 2> /dev/null | grep -qx "$target"; then
-    step "cargo check for $target: nina-runtime and nina-cli (window, burn), the Python extension (abi3)"
-    cargo check --locked --target "$target" -p nina-runtime -p nina-cli --features nina-cli/burn
-    PYO3_CROSS_PYTHON_VERSION=3.9 cargo check --locked --target "$target" -p nina-python
+    targets+=(--target "$target")
   else
     echo; echo "== cargo check for $target skipped: rustup target add $target (run .ci/run)"
     [ -z "${CI:-}" ] || exit 1
   fi
 done
+if [ ${#targets[@]} -gt 0 ]; then
+  step "cargo check ${targets[*]}: nina-runtime and nina-cli (window, burn), the Python extension (abi3)"
+  cargo check --locked "${targets[@]}" -p nina-runtime -p nina-cli --features nina-cli/burn
+  PYO3_CROSS_PYTHON_VERSION=3.9 cargo check --locked "${targets[@]}" -p nina-python
+fi
 
 if [ -x .venv/bin/python ]; then
   step "Python package: one abi3 wheel (maturin build --release), installed into a clean venv with no Rust toolchain on PATH, and into .venv; pytest python/tests against the installed wheel"
@@ -122,6 +146,9 @@ if command -v chromium > /dev/null && command -v wasm-bindgen > /dev/null && [ -
   sleep 1
   NINA_BIN="$NINA" NINA_WEB_URL="http://127.0.0.1:$port/" NINA_PARITY_JSON="$parity" node web/e2e/run.mjs
   kill $srv 2> /dev/null || true
+  step "npm package: npm pack (web/pack.sh), installed into a fresh app, its types checked by tsc, a page bundled by esbuild, run in headless Chromium against nina sample"
+  tgz=$(bash web/pack.sh "$T/npm" | tail -1)
+  NINA_BIN="$NINA" NINA_NPM_TGZ="$tgz" NINA_PARITY_JSON="$parity" node web/e2e/npm-app.mjs
 else
   echo; echo "== browser test skipped: chromium, wasm-bindgen or web/e2e/node_modules missing (run .ci/run)"
   [ -z "${CI:-}" ] || exit 1

@@ -49,6 +49,13 @@ pub fn build_info() -> JsValue {
     }))
 }
 
+/// The package's version: the workspace's, so the same as `nina --version`, `nina.__version__` (Python)
+/// and the npm package's `version` (tests/run.sh checks all of them).
+#[wasm_bindgen]
+pub fn version() -> String {
+    env!("CARGO_PKG_VERSION").to_string()
+}
+
 /// Whether this build shares its memory between threads (web/build.sh's pkg-threads/): then a Web
 /// Worker given this module and its memory can serve as the CPU path's helper (`serveAsHelper`).
 #[wasm_bindgen(js_name = sharedMemory)]

@@ -20,9 +20,31 @@ export const RELAXED_SIMD = (() => {
 /** The package's folder this browser runs. */
 export const PKG = RELAXED_SIMD ? 'pkg-relaxed' : 'pkg';
 
+// Where the builds (pkg/, pkg-relaxed/, pkg-threads/) and the workers (nina-worker.js,
+// nina-helper.js) are served from: this file's own folder unless setAssetBase says otherwise. A page
+// whose bundler has inlined this file into its own bundle serves the npm package's folder somewhere
+// (docs/web-api.md, "From npm") and names it here before loading.
+let base = new URL('./', import.meta.url);
+
+/**
+ * Sets the URL of the folder that holds the package's builds and workers (absolute, or relative to the
+ * page), for a bundled app: `setAssetBase('/nina/')`. Returns the resolved URL. Call it before
+ * loadNina, loadNinaThreads or NinaWorkers.
+ */
+export function setAssetBase(url) {
+  const u = new URL(String(url), globalThis.location ? globalThis.location.href : import.meta.url);
+  base = new URL(u.href.endsWith('/') ? u.href : `${u.href}/`);
+  return base;
+}
+
+/** The folder the builds and workers are loaded from (see setAssetBase). */
+export function assetBase() {
+  return base;
+}
+
 /** Imports and initialises the package from `dir` (default PKG; pkg/ when the relaxed build is absent). */
 export async function loadNina(dir = PKG) {
-  const url = (d) => new URL(`./${d}/nina_web.js`, import.meta.url).href;
+  const url = (d) => new URL(`./${d}/nina_web.js`, base).href;
   let mod;
   try {
     mod = await import(url(dir));
@@ -66,14 +88,14 @@ export function loadNinaThreads(helpers = 1) {
 async function startThreads(helpers) {
   const why = threadsUnavailable();
   if (why) throw new Error(`the threads build cannot run here: ${why}`);
-  const glue = new URL('./pkg-threads/nina_web.js', import.meta.url).href;
+  const glue = new URL('./pkg-threads/nina_web.js', base).href;
   let mod;
   try {
     mod = await import(glue);
   } catch (e) {
     throw new Error(`could not import ./pkg-threads/nina_web.js (build it: bash web/build.sh): ${e && e.message ? e.message : e}`);
   }
-  const wasmUrl = new URL('./pkg-threads/nina_web_bg.wasm', import.meta.url);
+  const wasmUrl = new URL('./pkg-threads/nina_web_bg.wasm', base);
   const resp = await fetch(wasmUrl);
   if (!resp.ok) throw new Error(`could not fetch ./pkg-threads/nina_web_bg.wasm: HTTP ${resp.status}`);
   const module = await WebAssembly.compile(await resp.arrayBuffer());
@@ -82,7 +104,7 @@ async function startThreads(helpers) {
   const started = [];
   try {
     for (let i = 0; i < helpers; i++) {
-      const w = new Worker(new URL('./nina-helper.js', import.meta.url), { type: 'module' });
+      const w = new Worker(new URL('./nina-helper.js', base), { type: 'module' });
       started.push(w);
       await new Promise((ok, fail) => {
         w.onmessage = ({ data }) => (data.error ? fail(new Error(`nina helper ${i}: ${data.error}`)) : ok());

@@ -9,6 +9,8 @@
 //   const { actions, logProb } = await w.sampleWithNoise(h, 0, z, false);
 //   w.free();
 
+import { assetBase } from './nina.js';
+
 function call(worker, msg, transfer = []) {
   return new Promise((resolve, reject) => {
     worker.onmessage = (ev) => (ev.data && ev.data.error ? reject(new Error(ev.data.error)) : resolve(ev.data));
@@ -26,7 +28,7 @@ export class NinaWorkers {
 
   static async spawn(n, msg, chunk) {
     if (!(Number.isInteger(n) && n >= 1 && n <= 64)) throw new Error(`workers: must be 1 to 64, got ${n}`);
-    const ws = Array.from({ length: n }, () => new Worker(new URL('./nina-worker.js', import.meta.url), { type: 'module' }));
+    const ws = Array.from({ length: n }, () => new Worker(new URL('./nina-worker.js', assetBase()), { type: 'module' }));
     try {
       await Promise.all(ws.map((w) => call(w, msg)));
     } catch (e) {
