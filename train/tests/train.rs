@@ -408,6 +408,31 @@ fn baselines_train_export_and_load() {
             export::load::<<Cpu as AutodiffBackend>::InnerBackend>(&path, &Default::default())
                 .unwrap();
         assert!(nina.is_none() && a2.as_ref() == Some(&t.state.arch));
+        if kind == Kind::Flower {
+            // The RMSNorm weights train (parameters, as the reference's are), not constants left at 1.
+            // (Not the cross-attention's q/k norms: with one context token its softmax is 1 whatever
+            // the keys, so their gradient is zero, in the reference too.)
+            let bytes = std::fs::read(&path).unwrap();
+            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+            for name in [
+                "cond_norm.weight",
+                "dit.0.norm1.weight",
+                "dit.0.norm3.weight",
+                "dit.0.self_attn.q_norm.weight",
+                "dit.0.self_attn.k_norm.weight",
+            ] {
+                let t = st.tensor(name).unwrap();
+                let v: Vec<f32> = t
+                    .data()
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                    .collect();
+                assert!(
+                    v.iter().any(|x| (x - 1.0).abs() > 1e-5),
+                    "{name} stayed at its initial 1: {v:?}"
+                );
+            }
+        }
         let s = data.samples(true)[0];
         let mut x = BurnSampler {
             policy: ema,

@@ -8,6 +8,7 @@ use super::weights::{FlowerWeights, FREQ_DIM};
 use crate::error::{NinaError, Result};
 use crate::flow::convert::{gelu, linear, tensor1, tensor2, to_vec};
 use crate::model;
+use burn::module::Param;
 use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::{sigmoid, softmax};
@@ -19,10 +20,10 @@ fn silu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
 }
 
 /// timm RmsNorm: x / sqrt(mean(x^2) + eps) * w over the last dimension.
-fn rms_norm<B: Backend, const D: usize>(x: Tensor<B, D>, w: &Tensor<B, 1>) -> Tensor<B, D> {
+fn rms_norm<B: Backend, const D: usize>(x: Tensor<B, D>, w: &Param<Tensor<B, 1>>) -> Tensor<B, D> {
     let ms = x.clone().powi_scalar(2).mean_dim(D - 1);
     let n = x.dims()[D - 1];
-    let w = w.clone().reshape({
+    let w = w.val().reshape({
         let mut s = [1usize; D];
         s[D - 1] = n;
         s
@@ -75,9 +76,9 @@ pub struct SelfAttention<B: Backend> {
     /// Output projection `Linear(d -> d)`, no bias.
     pub proj: Linear<B>,
     /// RMSNorm weight on each head's queries, `[hd]`.
-    pub q_norm: Tensor<B, 1>,
+    pub q_norm: Param<Tensor<B, 1>>,
     /// RMSNorm weight on each head's keys, `[hd]`.
-    pub k_norm: Tensor<B, 1>,
+    pub k_norm: Param<Tensor<B, 1>>,
     /// RoPE tables [rope_max_len, hd/2].
     pub cos: Tensor<B, 2>,
     /// The sine RoPE table, `[rope_max_len, hd/2]`.
@@ -96,9 +97,9 @@ pub struct CrossAttention<B: Backend> {
     /// Output projection `Linear(d -> d)`, no bias.
     pub proj: Linear<B>,
     /// RMSNorm weight on each head's queries, `[hd]`.
-    pub q_norm: Tensor<B, 1>,
+    pub q_norm: Param<Tensor<B, 1>>,
     /// RMSNorm weight on each head's keys, `[hd]`.
-    pub k_norm: Tensor<B, 1>,
+    pub k_norm: Param<Tensor<B, 1>>,
 }
 
 /// SwiGLU feed-forward, `proj(SiLU(fc1 a) * fc2 a)`, all without bias.
@@ -116,11 +117,11 @@ pub struct SwiGlu<B: Backend> {
 #[derive(Module, Debug)]
 pub struct FlowBlock<B: Backend> {
     /// RMSNorm weight before the self-attention, `[d]`.
-    pub norm1: Tensor<B, 1>,
+    pub norm1: Param<Tensor<B, 1>>,
     /// RMSNorm weight before the cross-attention, `[d]`.
-    pub norm2: Tensor<B, 1>,
+    pub norm2: Param<Tensor<B, 1>>,
     /// RMSNorm weight before the SwiGLU, `[d]`.
-    pub norm3: Tensor<B, 1>,
+    pub norm3: Param<Tensor<B, 1>>,
     /// Causal RoPE self-attention over the T action tokens.
     pub self_attn: SelfAttention<B>,
     /// Cross-attention onto the VLM context tokens.
@@ -137,7 +138,7 @@ pub struct FlowBlock<B: Backend> {
 #[derive(Module, Debug)]
 pub struct Flower<B: Backend> {
     /// RMSNorm weight on the VLM features, `[vlm_dim]`.
-    pub cond_norm: Tensor<B, 1>,
+    pub cond_norm: Param<Tensor<B, 1>>,
     /// `Linear(vlm_dim -> d)`, no bias: the context tokens.
     pub cond_linear: Linear<B>,
     /// The time embedder on the sinusoid of t.
@@ -202,19 +203,21 @@ impl<B: Backend> Flower<B> {
     pub fn new(w: &FlowerWeights, device: &B::Device) -> Result<Self> {
         let c = &w.config;
         let v1 = |n: &str| -> Result<Tensor<B, 1>> { Ok(tensor1(w.get(n)?, device)) };
+        // The RMSNorm weights are parameters (trained, as the reference trains them), not constants.
+        let n1 = |n: &str| -> Result<Param<Tensor<B, 1>>> { Ok(Param::from_tensor(v1(n)?)) };
         let (hd, r) = (c.head_dim(), c.rope_max_len);
         let mut blocks = Vec::with_capacity(c.n_layers);
         for i in 0..c.n_layers {
             let p = |n: &str| format!("dit.{i}.{n}");
             blocks.push(FlowBlock {
-                norm1: v1(&p("norm1.weight"))?,
-                norm2: v1(&p("norm2.weight"))?,
-                norm3: v1(&p("norm3.weight"))?,
+                norm1: n1(&p("norm1.weight"))?,
+                norm2: n1(&p("norm2.weight"))?,
+                norm3: n1(&p("norm3.weight"))?,
                 self_attn: SelfAttention {
                     qkv: lin(w, &p("self_attn.qkv"), false, device)?,
                     proj: lin(w, &p("self_attn.proj"), false, device)?,
-                    q_norm: v1(&p("self_attn.q_norm.weight"))?,
-                    k_norm: v1(&p("self_attn.k_norm.weight"))?,
+                    q_norm: n1(&p("self_attn.q_norm.weight"))?,
+                    k_norm: n1(&p("self_attn.k_norm.weight"))?,
                     cos: tensor2(w.get(&p("self_attn.cos"))?, r, hd / 2, device),
                     sin: tensor2(w.get(&p("self_attn.sin"))?, r, hd / 2, device),
                 },
@@ -223,8 +226,8 @@ impl<B: Backend> Flower<B> {
                     k_proj: lin(w, &p("cross_attn.k_proj"), false, device)?,
                     v_proj: lin(w, &p("cross_attn.v_proj"), false, device)?,
                     proj: lin(w, &p("cross_attn.proj"), false, device)?,
-                    q_norm: v1(&p("cross_attn.q_norm.weight"))?,
-                    k_norm: v1(&p("cross_attn.k_norm.weight"))?,
+                    q_norm: n1(&p("cross_attn.q_norm.weight"))?,
+                    k_norm: n1(&p("cross_attn.k_norm.weight"))?,
                 },
                 mlp: SwiGlu {
                     fc1: lin(w, &p("mlp.fc1"), false, device)?,
@@ -240,7 +243,7 @@ impl<B: Backend> Flower<B> {
             l2: lin(w, "frequency_embedder.mlp.2", true, device)?,
         };
         Ok(Flower {
-            cond_norm: v1("cond_norm.weight")?,
+            cond_norm: n1("cond_norm.weight")?,
             cond_linear: lin(w, "cond_linear", false, device)?,
             t_embedder: Embedder {
                 l0: lin(w, "t_embedder.mlp.0", true, device)?,
