@@ -5,8 +5,8 @@
 #
 #     bash tools/gpu-run.sh [--pack DIR | --bin DIR] [--out DIR] [--quick] [--adapter FILTER]
 #
-# --pack DIR: a folder made by tools/gpu-pack.sh (binaries, models, fixtures; for machines with no package
-#   registry); --bin DIR: a folder with `nina` (and optionally `nina-train`, `wgsl-tests`), default
+# --pack DIR: a folder made by tools/gpu-pack.sh (xz-compressed binaries; the models and fixtures are the
+#   checkout's; for machines with no package registry); --bin DIR: a folder with `nina` (and optionally `nina-train`, `wgsl-tests`), default
 #   target/release. --quick: a smoke run for software adapters (0.2 s budgets, batch 1, presets nina-mlp and
 #   flower-31m only: the full preset list on lavapipe's burn paths ran past 17 minutes). --adapter: only
 #   adapters matching FILTER (as `nina bench --adapter`; e.g. Vulkan, to leave out a GL adapter: Mesa's
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 BIN=target/release; OUT=""; QUICK=""; PACK=""; ADAPTER=()
 while [ $# -gt 0 ]; do
   case "$1" in
-    --pack) PACK="$2"; BIN="$2/bin"; shift 2 ;;
+    --pack) PACK="$2"; shift 2 ;;
     --bin) BIN="$2"; shift 2 ;;
     --out) OUT="$2"; shift 2 ;;
     --quick) QUICK=1; shift ;;
@@ -27,13 +27,24 @@ while [ $# -gt 0 ]; do
     *) echo "unknown argument $1"; exit 2 ;;
   esac
 done
+# A pack from tools/gpu-pack.sh: its binaries are xz files; unpacked here into a folder of the run's own.
+if [ -n "$PACK" ]; then
+  [ -d "$PACK" ] || { echo "no pack folder $PACK (tools/gpu-pack.sh makes it)"; exit 2; }
+  BIN=$(mktemp -d)
+  for f in "$PACK"/*.xz; do
+    [ -e "$f" ] || { echo "$PACK holds no .xz binaries (tools/gpu-pack.sh makes them)"; exit 2; }
+    xz -dc "$f" > "$BIN/$(basename "$f" .xz)" && chmod +x "$BIN/$(basename "$f" .xz)"
+  done
+fi
 NINA="$BIN/nina"
 [ -x "$NINA" ] || { echo "no nina binary at $NINA (build: cargo build --release -p nina-cli --features burn, or tools/gpu-pack.sh)"; exit 2; }
 host=$(hostname 2> /dev/null || echo host)
 OUT="${OUT:-gpu-results/$host-$(date -u +%Y%m%dT%H%M%SZ)}"
 mkdir -p "$OUT"
 MODELS=models; FIXTURES=tests/fixtures/nina
-[ -n "$PACK" ] && { MODELS="$PACK/models"; FIXTURES="$PACK/fixtures/nina"; }
+# The checkout's models and fixtures travel with it; a pack that holds its own (older packs) wins.
+[ -n "$PACK" ] && [ -d "$PACK/models" ] && MODELS="$PACK/models"
+[ -n "$PACK" ] && [ -d "$PACK/fixtures/nina" ] && FIXTURES="$PACK/fixtures/nina"
 summary="$OUT/SUMMARY.md"
 fail=0
 say() { echo "$*" | tee -a "$summary"; }
