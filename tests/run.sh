@@ -52,6 +52,9 @@ echo "$lean" | grep -q 'features burn' || { echo "the lean serve did not say how
 step "cargo check -p nina-train --features cuda (offline; burn 0.21's CUDA backend compiles kernels with NVRTC at run time)"
 cargo check -p nina-train --features cuda --locked
 
+step "cargo doc --no-deps -p nina-runtime with warnings as errors (#![warn(missing_docs)]: every public item documented)"
+RUSTDOCFLAGS="-D warnings" cargo doc --no-deps -p nina-runtime --locked
+
 step "cargo package: nina-runtime, nina-cli and nina-train, each built from its packaged files alone"
 # The kernels, nina view's demonstrations and the shared flag parsers reach the packages through links
 # (runtime/shaders, native/src/view/lasa_demos.json, train/src/flags.rs); nina-web and nina-python are
