@@ -490,3 +490,94 @@ fn given_noise_and_chunks_count_their_own_samples() {
         "{e}"
     );
 }
+
+/// `nina serve` runs a large request as bounded slices of rows with other clients' requests between
+/// them (`Policy::run_slice`): every slicing, whole observations or part of one, gives the unsliced
+/// call's values and log p bit for bit, for sampling and for log p, on a flow, the MSE head and
+/// (with burn) FLOWER; a call finished early is refused.
+#[test]
+fn sliced_calls_give_the_whole_calls_bits() {
+    use nina_runtime::policy::SlicedCall;
+    let mut models = vec![
+        ("lasa-mlp.safetensors", "cpu"),
+        ("lasa-transformer.safetensors", "cpu"),
+        ("mt10-mse.safetensors", "cpu"),
+    ];
+    if cfg!(feature = "burn") {
+        models.push(("mt10-flower.safetensors", "burn-ndarray"));
+    }
+    for (name, backend) in models {
+        let loaded = Loaded::open(shipped(name).to_str().unwrap(), None, 0).unwrap();
+        let mut p = Policy::on(loaded, backend.parse::<BackendChoice>().unwrap()).unwrap();
+        let (n_obs, n) = (3, 5);
+        let (states, tasks): (Vec<f32>, Vec<usize>) = match p.rules().encoder.as_ref() {
+            Some(e) => {
+                let d = e.config.state_dim;
+                let s = (0..n_obs * d)
+                    .map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.1)
+                    .collect();
+                (s, (0..n_obs).map(|i| i % 3).collect())
+            }
+            None => panic!("{name}: the shipped models have encoders"),
+        };
+        let obs = || Observation::State {
+            states: states.clone().into(),
+            tasks: tasks.clone().into(),
+        };
+        let sample = p
+            .prepare(
+                Request::sample(Vec::new(), n_obs, n)
+                    .with_obs(obs())
+                    .with_noise(Noise::Seed(11))
+                    .with_log_prob(p.rules().kind.has_density()),
+            )
+            .unwrap();
+        let whole = p.execute(&sample).unwrap();
+        let mut requests = vec![("sample", sample, whole.clone())];
+        // Flows only: the baselines have no density.
+        if p.rules().kind.has_density() {
+            let lp = p
+                .prepare(Request::log_prob(Vec::new(), n_obs, whole.values.clone()).with_obs(obs()))
+                .unwrap();
+            let want = p.execute(&lp).unwrap();
+            requests.push(("log_prob", lp, want));
+        }
+        for (what, prepared, want) in &requests {
+            for max_rows in [1, 2, 4, 5, 7, 10, 15, 100] {
+                let mut call = SlicedCall::new(prepared.clone());
+                let mut slices = 0;
+                while !call.is_done() {
+                    let rows = p.run_slice(&mut call, max_rows).unwrap();
+                    assert!(
+                        (1..=max_rows).contains(&rows),
+                        "{name} {what}: a slice of {rows} rows"
+                    );
+                    slices += 1;
+                }
+                assert!(
+                    slices >= (n_obs * n).div_ceil(max_rows),
+                    "{name} {what}: {slices} slices"
+                );
+                let got = p.finish_sliced(call).unwrap();
+                assert_eq!(
+                    got.values, want.values,
+                    "{name} {what} in slices of {max_rows}"
+                );
+                let bits = |v: &Option<Vec<f32>>| {
+                    v.as_ref()
+                        .map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+                };
+                assert_eq!(
+                    bits(&got.log_prob),
+                    bits(&want.log_prob),
+                    "{name} {what} log p"
+                );
+                assert_eq!((got.n_obs, got.n_samples), (want.n_obs, want.n_samples));
+            }
+        }
+        let mut call = SlicedCall::new(requests[0].1.clone());
+        p.run_slice(&mut call, 2).unwrap();
+        let e = p.finish_sliced(call).unwrap_err().to_string();
+        assert!(e.contains("after 2 of its 15 rows"), "{e}");
+    }
+}

@@ -210,6 +210,50 @@ impl Policy {
         })
     }
 
+    /// Runs the next slice of `call`: at most `max_rows` of its rows (at least one), in order; a slice
+    /// is whole observations, or part of one observation's samples when one observation has more
+    /// rows than that. Returns the rows it ran. Between two slices the caller may run anything else
+    /// on this policy (`nina serve` runs waiting small requests there); the finished call
+    /// (`finish_sliced`) has the same values and log p as `execute` of the whole request, bit for bit.
+    pub fn run_slice(&mut self, call: &mut SlicedCall<'_>, max_rows: usize) -> Result<usize> {
+        let p = &call.prepared;
+        let n = p.n_samples.max(1);
+        let (obs, sample) = (call.done / n, call.done % n);
+        let max_rows = max_rows.max(1);
+        let (n_obs, n_samples) = if sample != 0 || max_rows < n {
+            (1, (n - sample).min(max_rows))
+        } else {
+            ((max_rows / n).min(p.n_obs - obs), n)
+        };
+        let part = p.part(obs, n_obs, sample, n_samples, self.rules.flat_dim());
+        let raw = self.call(&part)?;
+        call.values.extend_from_slice(&raw.values);
+        call.log_prob.extend_from_slice(&raw.log_prob);
+        let rows = n_obs * n_samples;
+        call.done += rows;
+        Ok(rows)
+    }
+
+    /// The output of a call whose slices have all run (the same checks and finishing as
+    /// `execute`); an error when rows are still to run.
+    pub fn finish_sliced(&mut self, call: SlicedCall<'_>) -> Result<Output> {
+        if !call.is_done() {
+            return Err(crate::error::NinaError::Input {
+                name: "sliced call".into(),
+                reason: format!(
+                    "finished after {} of its {} rows (run_slice until is_done)",
+                    call.done,
+                    call.rows()
+                ),
+            });
+        }
+        let raw = Raw {
+            values: call.values,
+            log_prob: call.log_prob,
+        };
+        self.finish(&call.prepared, raw)
+    }
+
     /// `execute` where the device is awaited (the browser's WebGPU path); the CPU paths run at once.
     pub async fn execute_async(&mut self, p: &Prepared<'_>) -> Result<Output> {
         let raw = match p.direction {
@@ -373,5 +417,46 @@ impl Policy {
             )?
             .h
             .into_owned())
+    }
+}
+
+/// A prepared request run a slice of rows at a time (`Policy::run_slice`): the rows done so far and
+/// their raw results.
+pub struct SlicedCall<'a> {
+    prepared: Prepared<'a>,
+    done: usize,
+    values: Vec<f32>,
+    log_prob: Vec<f32>,
+}
+
+impl<'a> SlicedCall<'a> {
+    /// A call of `prepared` with no rows run yet.
+    pub fn new(prepared: Prepared<'a>) -> Self {
+        SlicedCall {
+            prepared,
+            done: 0,
+            values: Vec::new(),
+            log_prob: Vec::new(),
+        }
+    }
+
+    /// The request.
+    pub fn prepared(&self) -> &Prepared<'a> {
+        &self.prepared
+    }
+
+    /// All its rows (B x n).
+    pub fn rows(&self) -> usize {
+        self.prepared.rows()
+    }
+
+    /// The rows run so far.
+    pub fn rows_done(&self) -> usize {
+        self.done
+    }
+
+    /// Whether every row has run.
+    pub fn is_done(&self) -> bool {
+        self.done >= self.rows()
     }
 }

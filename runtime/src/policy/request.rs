@@ -147,8 +147,9 @@ pub struct Request<'a> {
 }
 
 impl<'a> Request<'a> {
-    /// `n_samples` chunks for each of `n_obs` embeddings, noise from `noise` at `temperature`,
-    /// clamped, with log p.
+    /// `n_samples` chunks for each of `n_obs` embeddings, from the policy's own noise stream at
+    /// temperature 1, clamped, with log p (`with_noise`, `with_temperature` and the other builders
+    /// change those).
     pub fn sample(h: impl Into<Cow<'a, [f32]>>, n_obs: usize, n_samples: usize) -> Self {
         Request {
             obs: Observation::H(h.into()),

@@ -87,6 +87,37 @@ impl Prepared<'_> {
     pub fn rows(&self) -> usize {
         self.n_obs * self.n_samples
     }
+
+    /// The part of this request that is `n_obs` observations from observation `obs`, each with
+    /// `n_samples` of its rows from row `sample` within it (a whole observation: `sample` 0 and
+    /// `n_samples == self.n_samples`; part of one: `n_obs` 1), borrowing this request's data. Each
+    /// row's result depends only on its own input row and its observation, so running the parts
+    /// gives the whole request's rows bit for bit (`Policy::run_slice`). `flat` is T x D.
+    pub fn part(
+        &self,
+        obs: usize,
+        n_obs: usize,
+        sample: usize,
+        n_samples: usize,
+        flat: usize,
+    ) -> Prepared<'_> {
+        debug_assert!(n_obs == 1 || (sample == 0 && n_samples == self.n_samples));
+        debug_assert!(obs + n_obs <= self.n_obs && sample + n_samples <= self.n_samples);
+        let hd = self.h.len() / self.n_obs.max(1);
+        let row = obs * self.n_samples + sample;
+        Prepared {
+            h: Cow::Borrowed(&self.h[obs * hd..(obs + n_obs) * hd]),
+            input: Cow::Borrowed(&self.input[row * flat..(row + n_obs * n_samples) * flat]),
+            n_obs,
+            n_samples,
+            direction: self.direction,
+            returns: self.returns,
+            clamp: self.clamp,
+            log_prob: self.log_prob,
+            given_noise: self.given_noise,
+            names: self.names,
+        }
+    }
 }
 
 /// An executor's raw result for one prepared request: [rows, T, D] values and one log p per row.
