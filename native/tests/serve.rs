@@ -1194,7 +1194,16 @@ async fn a_small_request_waits_for_one_call_not_for_the_queue() {
 /// replies nobody will read, and /health counts them.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn work_of_clients_that_left_is_not_computed() {
-    let srv = start(&["--max-result-bytes", "100000000", "--max-batch", "1"]);
+    // Unsliced (--slice-ms 0): queued requests dropped whole; slices dropped mid-request are the
+    // next test's.
+    let srv = start(&[
+        "--max-result-bytes",
+        "100000000",
+        "--max-batch",
+        "1",
+        "--slice-ms",
+        "0",
+    ]);
     let mut ws = connect(&srv.url).await;
     for i in 0..8u64 {
         let m = frame(vec![
@@ -1219,6 +1228,106 @@ async fn work_of_clients_that_left_is_not_computed() {
     assert!(cancelled >= 1 && calls < 8, "{hv}");
     let mut ws = connect(&srv.url).await;
     let r = call(&mut ws, infer(1, &h_for(1), Some(4))).await;
+    assert_eq!(floats(get(&r, "actions")), local(4, &h_for(1)), "{r}");
+}
+
+/// `n` seeded samples for one embedding, as the runtime computes them unsliced.
+fn local_n(seed: u64, h: &[f32], n: usize) -> Vec<f32> {
+    let m = nina_runtime::NinaModel::open(&model_path(), None).unwrap();
+    let mut exec = CpuExec::new(&m).with_threads(1);
+    let mut z = vec![0.0; 70 * n];
+    nina_runtime::policy::gaussian_noise(
+        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed),
+        &mut z,
+        1.0,
+    );
+    exec.inverse(h, 1, &z, n)
+        .unwrap()
+        .actions
+        .iter()
+        .map(|v| v.clamp(-1.0, 1.0))
+        .collect()
+}
+
+/// A request predicted past --slice-ms runs as slices of rows (here 100 us a chunk and 1 ms
+/// slices: 9 chunks a slice), with the same bits as the unsliced call; a small request sent
+/// meanwhile is answered between its slices; a large request whose client leaves mid-request has
+/// its remaining slices dropped, and /health counts them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn large_requests_run_in_slices_the_same_bits_and_stop_when_their_client_goes() {
+    let srv = start(&[
+        "--row-cost-us",
+        "100",
+        "--slice-ms",
+        "1",
+        "--max-result-bytes",
+        "100000000",
+    ]);
+    let mut big = connect(&srv.url).await;
+    let mut m = vec![
+        ("type", Value::from("infer")),
+        ("id", Value::from(1u64)),
+        ("h", h_value(&h_for(3))),
+        ("num_samples", Value::from(64u64)),
+        ("seed", Value::from(5u64)),
+    ];
+    big.send(frame(m.clone())).await.unwrap();
+    let mut small = connect(&srv.url).await;
+    let r = call(&mut small, infer(2, &h_for(1), Some(7))).await;
+    assert_eq!(floats(get(&r, "actions")), local(7, &h_for(1)), "{r}");
+    let r = next_reply(&mut big).await;
+    assert!(get(&r, "error").is_nil(), "{r}");
+    assert_eq!(
+        floats(get(&r, "actions")),
+        local_n(5, &h_for(3), 64),
+        "sliced != unsliced"
+    );
+    let hv = health_json(&srv.url).await;
+    let slices = hv["model_thread"]["slices"].as_u64().unwrap();
+    assert!(
+        slices >= 8,
+        "64 chunks in slices of 9 ran as {slices} slices: {hv}"
+    );
+    assert_eq!(hv["model_thread"]["slice_ms"], 1.0, "{hv}");
+
+    // 4096 chunks (the most one observation may ask): about 455 slices; the client leaves once
+    // they have started.
+    m[3] = ("num_samples", Value::from(4096u64));
+    m[1] = ("id", Value::from(3u64));
+    big.send(frame(m)).await.unwrap();
+    let t0 = std::time::Instant::now();
+    // Leave once its slices have started.
+    while health_json(&srv.url).await["model_thread"]["slices"]
+        .as_u64()
+        .unwrap()
+        <= slices + 2
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the large request never started"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    drop(big);
+    let t0 = std::time::Instant::now();
+    let hv = loop {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let hv = health_json(&srv.url).await;
+        if hv["model_thread"]["cancelled_slices"].as_u64().unwrap() > 0
+            && hv["model_thread"]["busy_for_s"].is_null()
+        {
+            break hv;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{hv}");
+    };
+    let ran = hv["model_thread"]["slices"].as_u64().unwrap() - slices;
+    let dropped = hv["model_thread"]["cancelled_slices"].as_u64().unwrap();
+    eprintln!("64 chunks ran as {slices} slices; 4096 chunks: {ran} slices ran, {dropped} dropped");
+    assert!(
+        ran < 400 && dropped >= 50,
+        "ran {ran}, dropped {dropped}: {hv}"
+    );
+    let r = call(&mut small, infer(4, &h_for(1), Some(4))).await;
     assert_eq!(floats(get(&r, "actions")), local(4, &h_for(1)), "{r}");
 }
 

@@ -128,6 +128,13 @@ pub struct Args {
     /// with a shape, protocol 2) or `arrays` (msgpack arrays, protocol 1, for clients before 2).
     #[arg(long, default_value = "bin", value_parser = ["bin", "arrays"])]
     reply_floats: String,
+    /// The slice budget in milliseconds (0: off): no executor call is planned past it. Batches grow
+    /// only within it, and a request predicted past it runs as slices of rows predicted within it
+    /// with the waiting requests' batches between them, so a small request waits for at most one
+    /// slice of a neighbour's large one (not its whole call); the results are the same bits. A
+    /// slice is at least one chunk. In [0, 10000].
+    #[arg(long, default_value_t = 5.0, allow_negative_numbers = true, value_parser = crate::flags::float(0.0, 10_000.0))]
+    slice_ms: f64,
     /// Microseconds to wait for more requests after the first of a batch (0: only what is queued).
     #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = int(0u64, 100_000))]
     batch_window_us: u64,
@@ -219,6 +226,7 @@ pub fn run(a: Args) -> Result<()> {
         batch_budget,
         small: SMALL_JOB.min(batch_budget),
         small_batch: (2 * SMALL_JOB).min(batch_budget),
+        slice: Duration::from_secs_f64(a.slice_ms / 1e3),
     };
     let (worker_state, worker_queue, worker_cost) = (state.clone(), queue.clone(), cost.clone());
     let worker = std::thread::Builder::new()
@@ -250,7 +258,12 @@ pub fn run(a: Args) -> Result<()> {
             task: a.obs_key_task.clone(),
             seed: a.obs_key_seed.clone(),
         },
-        batch_budget,
+        batch_budget: if a.slice_ms > 0.0 {
+            batch_budget.min(Duration::from_secs_f64(a.slice_ms / 1e3))
+        } else {
+            batch_budget
+        },
+        slice_ms: a.slice_ms,
         max_frame: a.max_frame_bytes,
         served: AtomicU64::new(0),
         state,
@@ -390,6 +403,9 @@ async fn health(
             "compute_limit_ms": s.opts.max_compute.as_millis() as u64,
             "queued": s.queue.len(),
             "cancelled": s.state.cancelled.load(Ordering::Relaxed),
+            "slices": s.state.slices.load(Ordering::Relaxed),
+            "cancelled_slices": s.state.cancelled_slices.load(Ordering::Relaxed),
+            "slice_ms": s.slice_ms,
             "chunk_cost_us": s.cost.per_unit_us(),
             "batch_budget_ms": s.batch_budget.as_millis() as u64,
         },

@@ -129,6 +129,8 @@ pub struct Shared {
     pub(super) cost: Arc<worker::Cost>,
     pub(super) openpi_keys: openpi::Keys,
     pub(super) batch_budget: Duration,
+    /// `--slice-ms` (0: off).
+    pub(super) slice_ms: f64,
     pub(super) max_frame: usize,
     pub(super) served: AtomicU64,
     pub(super) state: Arc<worker::State>,

@@ -17,7 +17,7 @@
 //! - **Cancelled work.** A job whose connection has gone (its reply channel is closed) is dropped
 //!   when its turn comes, without computing it.
 
-use nina_runtime::policy::{Output, Prepared};
+use nina_runtime::policy::{Output, Prepared, SlicedCall};
 use nina_runtime::Policy;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -33,6 +33,11 @@ pub struct State {
     pub calls: AtomicU64,
     /// Jobs dropped unrun because their connection had gone.
     pub cancelled: AtomicU64,
+    /// Slices run of requests too large for one call (`Options::slice`).
+    pub slices: AtomicU64,
+    /// Slices of such requests dropped unrun because their connection had gone (or their request
+    /// had already failed) mid-request.
+    pub cancelled_slices: AtomicU64,
     alive: AtomicBool,
 }
 
@@ -44,6 +49,8 @@ impl State {
             last_success: Mutex::new(None),
             calls: AtomicU64::new(0),
             cancelled: AtomicU64::new(0),
+            slices: AtomicU64::new(0),
+            cancelled_slices: AtomicU64::new(0),
             alive: AtomicBool::new(true),
         })
     }
@@ -163,6 +170,22 @@ pub struct Options {
     pub small: Duration,
     /// A batch of small jobs grows only while its predicted time stays within this.
     pub small_batch: Duration,
+    /// The slice budget (`--slice-ms`; zero: off). No executor call is planned past it: batches
+    /// grow only within it, and a request predicted past it alone runs as slices of rows predicted
+    /// within it, with the waiting requests' batches between its slices.
+    pub slice: Duration,
+}
+
+impl Options {
+    /// The budgets with the slice budget applied (every planned call within it).
+    fn sliced(mut self) -> Self {
+        if !self.slice.is_zero() {
+            self.batch_budget = self.batch_budget.min(self.slice);
+            self.small = self.small.min(self.slice);
+            self.small_batch = self.small_batch.min(self.slice);
+        }
+        self
+    }
 }
 
 /// One line of jobs per connection, served in turn.
@@ -226,11 +249,23 @@ impl Queue {
     /// the batch is predicted to fit its budget (the first job always fits), skipping cancelled ones.
     /// While small jobs wait at the front of their lines, every other batch takes small jobs only.
     /// None once closed.
-    fn next_batch(&self, opt: &Options, cost: &Cost, state: &State) -> Option<Vec<Job>> {
+    ///
+    /// With `wait` false (the model thread has sliced calls to go on with) it neither waits for a
+    /// first job nor for more: an empty batch when nothing is queued.
+    fn next_batch(
+        &self,
+        opt: &Options,
+        cost: &Cost,
+        state: &State,
+        wait: bool,
+    ) -> Option<Vec<Job>> {
         let mut q = self.lock();
         while q.jobs == 0 {
             if q.closed {
                 return None;
+            }
+            if !wait {
+                return Some(Vec::new());
             }
             q = self.ready.wait(q).unwrap_or_else(|p| p.into_inner());
         }
@@ -249,7 +284,7 @@ impl Queue {
             (None, opt.batch_budget)
         };
         let budget_ms = budget.as_secs_f64() * 1e3;
-        let deadline = Instant::now() + opt.window;
+        let deadline = Instant::now() + if wait { opt.window } else { Duration::ZERO };
         let mut batch: Vec<Job> = Vec::new();
         let mut units = 0u64;
         loop {
@@ -324,7 +359,18 @@ fn take_turns(
     false
 }
 
-/// Runs until the queue is closed.
+/// A request too large for one call, run a slice at a time between the other requests' batches.
+struct Sliced {
+    call: SlicedCall<'static>,
+    reply: oneshot::Sender<Result<Done, String>>,
+    enqueued: Instant,
+    first_slice: Option<Instant>,
+    compute_ms: f64,
+}
+
+/// Runs until the queue is closed. Each turn runs one batch of waiting requests (every batch
+/// predicted within the budgets), then one slice of the next request too large for one call (in
+/// turn, when there are several), so a waiting request waits for at most one slice of them.
 pub fn run(
     mut policy: Policy,
     queue: Arc<Queue>,
@@ -333,9 +379,12 @@ pub fn run(
     cost: Arc<Cost>,
 ) {
     let _alive = Alive(state.clone(), queue.clone());
-    while let Some(jobs) = queue.next_batch(&opt, &cost, &state) {
+    let opt = opt.sliced();
+    let slice_ms = opt.slice.as_secs_f64() * 1e3;
+    let mut sliced: VecDeque<Sliced> = VecDeque::new();
+    while let Some(jobs) = queue.next_batch(&opt, &cost, &state, sliced.is_empty()) {
         // Jobs whose connection went while the batch was formed.
-        let jobs: Vec<Job> = jobs
+        let mut jobs: Vec<Job> = jobs
             .into_iter()
             .filter(|j| {
                 let gone = j.reply.is_closed();
@@ -345,38 +394,127 @@ pub fn run(
                 !gone
             })
             .collect();
-        if jobs.is_empty() {
-            continue;
+        // A request predicted past the slice budget comes alone (batches grow only within it) and
+        // runs as slices from the next turn on.
+        if jobs.len() == 1 && slice_ms > 0.0 && cost.predict_ms(jobs[0].units) > slice_ms {
+            let j = jobs.pop().expect("one job");
+            sliced.push_back(Sliced {
+                call: SlicedCall::new(j.prepared),
+                reply: j.reply,
+                enqueued: j.enqueued,
+                first_slice: None,
+                compute_ms: 0.0,
+            });
         }
-        let units: u64 = jobs.iter().map(|j| j.units).sum();
-        let started = Instant::now();
-        let (prepared, replies): (Vec<_>, Vec<_>) = jobs
-            .into_iter()
-            .map(|j| (j.prepared, (j.reply, j.enqueued)))
-            .unzip();
-        state.set_busy(true);
-        let results = policy.execute_batch(&prepared);
-        state.set_busy(false);
-        drop(prepared);
-        state.calls.fetch_add(1, Ordering::Relaxed);
-        if results.iter().any(|(r, _)| r.is_ok()) {
-            state.succeeded();
+        if !jobs.is_empty() {
+            run_batch(&mut policy, jobs, &state, &cost);
         }
-        let compute_ms = started.elapsed().as_secs_f64() * 1e3;
-        cost.observe(units, compute_ms);
-        for ((result, batched_with), (reply, enqueued)) in results.into_iter().zip(replies) {
-            let done = result
-                .map(|out| Done {
-                    out,
-                    compute_ms,
-                    queue_ms: (started - enqueued).as_secs_f64() * 1e3,
-                    batched_with,
-                })
-                .map_err(|e| e.to_string());
-            // A client that went away mid-request just does not get its reply.
-            let _ = reply.send(done);
+        if let Some(s) = sliced.pop_front() {
+            if let Some(s) = run_slice(&mut policy, s, slice_ms, &state, &cost) {
+                sliced.push_back(s);
+            }
         }
     }
+}
+
+/// One executor call for a batch of jobs, and their replies.
+fn run_batch(policy: &mut Policy, jobs: Vec<Job>, state: &State, cost: &Cost) {
+    let units: u64 = jobs.iter().map(|j| j.units).sum();
+    let started = Instant::now();
+    let (prepared, replies): (Vec<_>, Vec<_>) = jobs
+        .into_iter()
+        .map(|j| (j.prepared, (j.reply, j.enqueued)))
+        .unzip();
+    state.set_busy(true);
+    let results = policy.execute_batch(&prepared);
+    state.set_busy(false);
+    drop(prepared);
+    state.calls.fetch_add(1, Ordering::Relaxed);
+    if results.iter().any(|(r, _)| r.is_ok()) {
+        state.succeeded();
+    }
+    let compute_ms = started.elapsed().as_secs_f64() * 1e3;
+    cost.observe(units, compute_ms);
+    for ((result, batched_with), (reply, enqueued)) in results.into_iter().zip(replies) {
+        let done = result
+            .map(|out| Done {
+                out,
+                compute_ms,
+                queue_ms: (started - enqueued).as_secs_f64() * 1e3,
+                batched_with,
+            })
+            .map_err(|e| e.to_string());
+        // A client that went away mid-request just does not get its reply.
+        let _ = reply.send(done);
+    }
+}
+
+/// The next slice of a sliced request (rows predicted within `slice_ms`); the request back when
+/// rows remain, None when it has been answered or dropped. A request whose connection has gone
+/// (or which has already failed at the connection, on the compute limit) is dropped with the rest
+/// of its slices unrun.
+fn run_slice(
+    policy: &mut Policy,
+    mut s: Sliced,
+    slice_ms: f64,
+    state: &State,
+    cost: &Cost,
+) -> Option<Sliced> {
+    let rows_left = s.call.rows() - s.call.rows_done();
+    let n = s.call.prepared().n_samples.max(1);
+    if s.reply.is_closed() {
+        // Slices of at most the rows one would take now, at least one.
+        let per = slice_rows(cost, slice_ms, n);
+        state
+            .cancelled_slices
+            .fetch_add(rows_left.div_ceil(per) as u64, Ordering::Relaxed);
+        state.cancelled.fetch_add(1, Ordering::Relaxed);
+        return None;
+    }
+    let max_rows = slice_rows(cost, slice_ms, n);
+    let started = Instant::now();
+    s.first_slice.get_or_insert(started);
+    state.set_busy(true);
+    let ran = policy.run_slice(&mut s.call, max_rows);
+    state.set_busy(false);
+    let ms = started.elapsed().as_secs_f64() * 1e3;
+    state.calls.fetch_add(1, Ordering::Relaxed);
+    state.slices.fetch_add(1, Ordering::Relaxed);
+    s.compute_ms += ms;
+    match ran {
+        Ok(rows) => {
+            state.succeeded();
+            cost.observe(Cost::units(rows.div_ceil(n), rows), ms);
+            if !s.call.is_done() {
+                return Some(s);
+            }
+            let first = s.first_slice.unwrap_or(started);
+            let done = policy
+                .finish_sliced(s.call)
+                .map(|out| Done {
+                    out,
+                    compute_ms: s.compute_ms,
+                    queue_ms: (first - s.enqueued).as_secs_f64() * 1e3,
+                    batched_with: 1,
+                })
+                .map_err(|e| e.to_string());
+            let _ = s.reply.send(done);
+        }
+        Err(e) => {
+            let _ = s.reply.send(Err(e.to_string()));
+        }
+    }
+    None
+}
+
+/// Rows of a slice predicted within `slice_ms` (at least one): whole observations of `n` rows
+/// when one fits, else part of one.
+fn slice_rows(cost: &Cost, slice_ms: f64, n: usize) -> usize {
+    let per_row_ms = cost.per_unit_us() / 1e3;
+    let rows = (slice_ms / per_row_ms.max(1e-9)).floor() as usize;
+    // Each observation in a slice costs a unit too.
+    let rows = rows.saturating_sub(rows.div_ceil(n.max(1)));
+    rows.max(1)
 }
 
 /// Measures the per-unit time of this policy on this machine: a few calls of `rows` chunks for one
