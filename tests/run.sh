@@ -55,14 +55,15 @@ cargo check -p nina-train --features cuda --locked
 step "cargo doc --no-deps -p nina-runtime with warnings as errors (#![warn(missing_docs)]: every public item documented)"
 RUSTDOCFLAGS="-D warnings" cargo doc --no-deps -p nina-runtime --locked
 
-step "cargo package: nina-runtime, nina-cli and nina-train, each built from its packaged files alone"
+step "cargo package: nina-runtime, nina-cli and nina-train, each compiled from its packaged files alone"
 # The kernels, nina view's demonstrations and the shared flag parsers reach the packages through links
 # (runtime/shaders, native/src/view/lasa_demos.json, train/src/flags.rs); nina-web and nina-python are
 # published as the npm and Python packages, not as crates. The three .crate files are unpacked into one
 # scratch workspace (nina-runtime patched to its unpacked package, so the other two build on it, not on
-# runtime/) and built there with this workspace's lock file, profiles and target folder: the registry
-# crates the tests above built are reused. `cargo package`'s own verify built each crate in a workspace of
-# its own (upstream burn, no profiles): 6.5 min here, against about 1.5 for this.
+# runtime/) with this workspace's lock file, profiles and vendored burn crates, and type-checked there:
+# a file a package lacks (a kernel, an include_str!, a module) fails here. `cargo package`'s own verify
+# (a full build of each crate in a workspace of its own) took 6.5 min here beside a training, a build in
+# the scratch workspace 8.6 min (it reuses nothing of the test build: other features), this check 5.2.
 cargo package --allow-dirty --no-verify -p nina-runtime -p nina-cli -p nina-train
 VERSION=$(sed -n '/^\[workspace.package\]/,/^\[/s/^version = "\(.*\)"/\1/p' Cargo.toml)
 verify=$(realpath -m "$T/package-verify")
@@ -81,8 +82,8 @@ done
   sed -n '/^\[profile/,/^\[patch/p' Cargo.toml | grep -v -e '^\[patch' -e '^#'
 } > "$verify/Cargo.toml"
 cp Cargo.lock "$verify/Cargo.lock"
-CARGO_TARGET_DIR=$(realpath -m "$T") cargo build --offline --manifest-path "$verify/Cargo.toml" --workspace --features nina-cli/burn
-echo "the three packages build from their own files"
+CARGO_TARGET_DIR=$(realpath -m "$T") cargo check --offline --manifest-path "$verify/Cargo.toml" --workspace --features nina-cli/burn
+echo "the three packages compile from their own files"
 
 # macOS (Metal) and Windows (DX12, Vulkan): type-checked here; linking and running there are not
 # (README, "What it runs on"). Both targets in one cargo call, so their crates share the two cores.
