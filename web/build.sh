@@ -9,19 +9,17 @@ if ! wasm-bindgen --version 2>/dev/null | grep -qx "wasm-bindgen $WBV"; then
   echo "== installing wasm-bindgen-cli $WBV (a few minutes, once)"
   cargo install wasm-bindgen-cli --version "=$WBV"
 fi
-cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web
-rm -rf web/www/pkg
-wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg \
-  "${CARGO_TARGET_DIR:-target}/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
+# The three builds run at once, each in its own target folder (their flags differ, and sharing one
+# would rebuild everything each time): each ends in a long one-codegen-unit LTO step on one core, so
+# side by side they take about the time of the longest instead of the sum.
+cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web &
+pkg_build=$!
 # The same package with relaxed SIMD (fused multiply-adds in the CPU path's GEMM tiles) into
-# web/www/pkg-relaxed/; web/www/nina.js loads it where the browser validates relaxed SIMD. Its own
-# target folder: the flags differ, and sharing one would rebuild everything each time.
+# web/www/pkg-relaxed/; web/www/nina.js loads it where the browser validates relaxed SIMD.
 RELAXED_TARGET="${CARGO_TARGET_DIR:-target}/wasm-relaxed"
 RUSTFLAGS="-C target-feature=+simd128,+relaxed-simd" CARGO_TARGET_DIR="$RELAXED_TARGET" \
-  cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web
-rm -rf web/www/pkg-relaxed
-wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg-relaxed \
-  "$RELAXED_TARGET/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
+  cargo build --profile wasm-release --target wasm32-unknown-unknown -p nina-web &
+relaxed_build=$!
 # The threads build into web/www/pkg-threads/: relaxed SIMD and memory shared with Web Workers, so the
 # CPU path's helper thread runs in a worker (nina.js loadNinaThreads; pages that are cross-origin
 # isolated). Shared memory needs std rebuilt with atomics: a pinned nightly with rust-src
@@ -40,11 +38,23 @@ if rustup component list --toolchain "$THREADS_TC" --installed 2>/dev/null | gre
     CARGO_TARGET_DIR="$THREADS_TARGET" cargo "+$THREADS_TC" rustc -Z build-std=panic_abort,std \
     --profile wasm-release --target wasm32-unknown-unknown -p nina-web --lib --crate-type cdylib -- \
     -C link-arg=--shared-memory -C link-arg=--import-memory -C link-arg=--export=__wasm_init_tls \
-    -C link-arg=--export=__tls_size -C link-arg=--export=__tls_align -C link-arg=--export=__tls_base
+    -C link-arg=--export=__tls_size -C link-arg=--export=__tls_align -C link-arg=--export=__tls_base &
+  threads_build=$!
+else
+  threads_build=""
+  echo "== web/www/pkg-threads skipped: toolchain $THREADS_TC with rust-src and wasm32-unknown-unknown is not installed (.ci/run installs it)"
+fi
+wait "$pkg_build" || { echo "the pkg/ build failed"; exit 1; }
+wait "$relaxed_build" || { echo "the pkg-relaxed/ build failed"; exit 1; }
+[ -z "$threads_build" ] || wait "$threads_build" || { echo "the pkg-threads/ build failed"; exit 1; }
+rm -rf web/www/pkg web/www/pkg-relaxed
+wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg \
+  "${CARGO_TARGET_DIR:-target}/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
+wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg-relaxed \
+  "$RELAXED_TARGET/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
+if [ -n "$threads_build" ]; then
   wasm-bindgen --target web --remove-name-section --remove-producers-section --out-dir web/www/pkg-threads \
     "$THREADS_TARGET/wasm32-unknown-unknown/wasm-release/nina_web.wasm"
-else
-  echo "== web/www/pkg-threads skipped: toolchain $THREADS_TC with rust-src and wasm32-unknown-unknown is not installed (.ci/run installs it)"
 fi
 # The page's revision (the benchmark page records it in its JSON, as `nina bench` records its own).
 REV=$(git describe --always --abbrev=12 --dirty 2>/dev/null || echo unknown)
