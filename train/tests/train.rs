@@ -636,15 +636,15 @@ fn a_run_starts_from_an_exported_policy() {
         arch(Kind::Mse, &data),
     ] {
         let kind = a.kind.as_str();
-        let mut src = trainer(a, hyper(40), &data);
-        for _ in 0..40 {
+        let mut src = trainer(a, hyper(15), &data);
+        for _ in 0..15 {
             src.step();
         }
         let path = dir.join(format!(
             "{kind}-{:?}.safetensors",
             src.state.arch.flow_steps
         ));
-        let card = serde_json::json!({"name": "source", "training": {"steps": 40}, "data": {"file": "lasa"}});
+        let card = serde_json::json!({"name": "source", "training": {"steps": 15}, "data": {"file": "lasa"}});
         export::save(&src.valid_ema(), &src.state.arch, card, None, &path).unwrap();
 
         let mut t =
@@ -663,14 +663,14 @@ fn a_run_starts_from_an_exported_policy() {
                 init["steps"].as_u64(),
                 init["kind"].as_str()
             ),
-            (Some("source"), Some(40), Some(kind))
+            (Some("source"), Some(15), Some(kind))
         );
         assert_eq!(
             init["file"].as_str(),
             Some(path.display().to_string().as_str())
         );
         // It starts where the source left off: on the same seeded batch, a lower loss than fresh
-        // weights (40 steps at lr 3e-3 are well past the first loss).
+        // weights (15 steps at lr 3e-3 are past the first loss; 40 took 3.5 min of CI in debug).
         let mut fresh = trainer(src.state.arch.clone(), hyper(5), &data);
         let (from_file, from_scratch) = (t.step(), fresh.step());
         println!("{kind}: first loss from the export {from_file:.3}, from fresh weights {from_scratch:.3}");
