@@ -397,6 +397,9 @@ MT50_ROWS = [
     ("`mt50-mlp-100ep`: NinA-MLP (small), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json",
      "mt50-mlp-cpu-latency.json"),
     ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
+    # The same architecture as mt50-transformer (its latency report applies), trained 100 epochs (2026-12-24).
+    ("`mt50-transformer-100ep`" + ("" if False else ": NinA-Transformer (small), 96937 steps = 100 epochs, `--dropout 0`"),
+     "mt50-transformer-100ep-T0.0-eval.json", "mt50-transformer-cpu-latency.json", " (picked on training seeds)"),
     # The same architecture as mt50-mse (its latency report applies), trained 100 epochs (2026-12-24).
     ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json",
      "mt50-mse-cpu-latency.json"),
@@ -467,6 +470,8 @@ def mt50_diff():
                      ("NinA-MLP 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-mlp-100ep-eval.json"),
                      ("NinA-MLP 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
                       "mt50-mlp-100ep-T0.0-eval.json"),
+                     ("NinA-Transformer 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
+                      "mt50-transformer-100ep-T0.0-eval.json"),
                      ("MSE head 100 epochs minus FLOWER 12000 steps", "mt50-mse-100ep-eval.json")]:
         m, lo, hi, tally, n = paired(load(f), flower)
         out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
@@ -478,7 +483,8 @@ def mt50_diff():
 def mt50_sweep():
     return sweep_table([(f"{name} (`mt50-{m}`)", {t: f"mt50-{m}-trainseeds5-T{t}.json" for t in (1.0, 0.5, 0.0)})
                         for name, m in (("NinA-MLP", "mlp"), ("NinA-Transformer", "transformer"),
-                                        ("NinA-MLP, 100 epochs", "mlp-100ep"))]) + [
+                                        ("NinA-MLP, 100 epochs", "mlp-100ep"),
+                                        ("NinA-Transformer, 100 epochs", "transformer-100ep"))]) + [
         "", "Success in percent on the training seeds 0..4 (5 episodes of every task; the demonstrations were "
         "recorded from seeds 0..19), at each temperature; the pick is the highest mean, ties to the higher "
         "temperature, and only then are the held-out seeds run at it."]
@@ -521,6 +527,7 @@ def mt50_tasks():
     reports = [load(x[1]) for x in MT50_ROWS]
     tasks = list(reports[0]["tasks"])
     names = [("NinA-MLP 100 epochs" if "mlp-100ep" in x[1] else "MSE 100 epochs" if "mse-100ep" in x[1] else
+              "NinA-Transformer 100 epochs" if "transformer-100ep" in x[1] else
               "NinA-MLP" if "mlp" in x[1] else
               "NinA-Transformer" if "transformer" in x[1] else
               "FLOWER" if "flower" in x[1] else "MSE") + (f", T={t_of(r)}" if is_nina(r) else "")
