@@ -400,6 +400,10 @@ MT50_ROWS = [
     # The same architecture as mt50-transformer (its latency report applies), trained 100 epochs (2026-12-24).
     ("`mt50-transformer-100ep`" + ("" if False else ": NinA-Transformer (small), 96937 steps = 100 epochs, `--dropout 0`"),
      "mt50-transformer-100ep-T0.0-eval.json", "mt50-transformer-cpu-latency.json", " (picked on training seeds)"),
+    # The same architecture as mt50-flower (its latency report applies), trained 100 epochs with its
+    # RMSNorm weights trained (2026-12-24).
+    ("`mt50-flower-100ep`: FLOWER (diffusion, 4 Euler steps), 96937 steps = 100 epochs",
+     "mt50-flower-100ep-eval.json", "mt50-flower-burn-ndarray-latency.json"),
     # The same architecture as mt50-mse (its latency report applies), trained 100 epochs (2026-12-24).
     ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json",
      "mt50-mse-cpu-latency.json"),
@@ -475,6 +479,16 @@ def mt50_diff():
                      ("MSE head 100 epochs minus FLOWER 12000 steps", "mt50-mse-100ep-eval.json")]:
         m, lo, hi, tally, n = paired(load(f), flower)
         out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
+    # At equal training: against FLOWER trained 100 epochs too.
+    flower100 = load("mt50-flower-100ep-eval.json")
+    for label, f in [("NinA-MLP 100 epochs (T=0, picked) minus FLOWER 100 epochs", "mt50-mlp-100ep-T0.0-eval.json"),
+                     ("NinA-Transformer 100 epochs (T=0, picked) minus FLOWER 100 epochs",
+                      "mt50-transformer-100ep-T0.0-eval.json"),
+                     ("MSE head 100 epochs minus FLOWER 100 epochs", "mt50-mse-100ep-eval.json"),
+                     ("FLOWER 100 epochs minus FLOWER 12000 steps", "mt50-flower-100ep-eval.json")]:
+        base = flower if "12000" in label else flower100
+        m, lo, hi, tally, n = paired(load(f), base)
+        out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
     return table(head, out) + ["", "Each episode (task, seed) was run by every policy; the difference of their "
                                "successes (+1, 0 or -1) is averaged over the episodes, with a normal 95% interval "
                                "on those paired differences (1.96 standard errors)."]
@@ -528,6 +542,7 @@ def mt50_tasks():
     tasks = list(reports[0]["tasks"])
     names = [("NinA-MLP 100 epochs" if "mlp-100ep" in x[1] else "MSE 100 epochs" if "mse-100ep" in x[1] else
               "NinA-Transformer 100 epochs" if "transformer-100ep" in x[1] else
+              "FLOWER 100 epochs" if "flower-100ep" in x[1] else
               "NinA-MLP" if "mlp" in x[1] else
               "NinA-Transformer" if "transformer" in x[1] else
               "FLOWER" if "flower" in x[1] else "MSE") + (f", T={t_of(r)}" if is_nina(r) else "")
