@@ -398,8 +398,10 @@ MT50_ROWS = [
      "mt50-mlp-cpu-latency.json"),
     ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
     # The same architecture as mt50-transformer (its latency report applies), trained 100 epochs (2026-12-24).
-    ("`mt50-transformer-100ep`" + ("" if False else ": NinA-Transformer (small), 96937 steps = 100 epochs, `--dropout 0`"),
-     "mt50-transformer-100ep-T0.0-eval.json", "mt50-transformer-cpu-latency.json", " (picked on training seeds)"),
+    ("`mt50-transformer-100ep`: NinA-Transformer (small), 96937 steps = 100 epochs, `--dropout 0`",
+     "mt50-transformer-100ep-eval.json", "mt50-transformer-cpu-latency.json"),
+    ("`mt50-transformer-100ep`", "mt50-transformer-100ep-T0.0-eval.json", "mt50-transformer-cpu-latency.json",
+     " (picked on training seeds)"),
     # The same architecture as mt50-flower (its latency report applies), trained 100 epochs with its
     # RMSNorm weights trained (2026-12-24).
     ("`mt50-flower-100ep`: FLOWER (diffusion, 4 Euler steps), 96937 steps = 100 epochs",
@@ -474,6 +476,7 @@ def mt50_diff():
                      ("NinA-MLP 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-mlp-100ep-eval.json"),
                      ("NinA-MLP 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
                       "mt50-mlp-100ep-T0.0-eval.json"),
+                     ("NinA-Transformer 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-transformer-100ep-eval.json"),
                      ("NinA-Transformer 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
                       "mt50-transformer-100ep-T0.0-eval.json"),
                      ("MSE head 100 epochs minus FLOWER 12000 steps", "mt50-mse-100ep-eval.json")]:
