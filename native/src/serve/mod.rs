@@ -132,8 +132,10 @@ pub struct Args {
     /// only within it, and a request predicted past it runs as slices of rows predicted within it
     /// with the waiting requests' batches between them, so a small request waits for at most one
     /// slice of a neighbour's large one (not its whole call); the results are the same bits. A
-    /// slice is at least one chunk. In [0, 10000].
-    #[arg(long, default_value_t = 5.0, allow_negative_numbers = true, value_parser = crate::flags::float(0.0, 10_000.0))]
+    /// slice is at least one chunk. The default, 2, kept 8 clients' p99 beside `loadtest.py
+    /// --hostile` within twice their p99 alone plus 2 ms in 10 runs of 10 here (5 did not:
+    /// docs/protocol.md). In [0, 10000].
+    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true, value_parser = crate::flags::float(0.0, 10_000.0))]
     slice_ms: f64,
     /// Microseconds to wait for more requests after the first of a batch (0: only what is queued).
     #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = int(0u64, 100_000))]
