@@ -132,7 +132,8 @@ pub struct Args {
     /// only within it, and a request predicted past it runs as slices of rows predicted within it
     /// with the waiting requests' batches between them, so a small request waits for at most one
     /// slice of a neighbour's large one (not its whole call); the results are the same bits. A
-    /// slice is at least one chunk. The default, 2, kept 8 clients' p99 beside `loadtest.py
+    /// slice is at least one chunk, and the budget at least the predicted time of 8 units (four
+    /// one-chunk requests, so a slow model still merges them). The default, 2, kept 8 clients' p99 beside `loadtest.py
     /// --hostile` within twice their p99 alone plus 2 ms in 10 runs of 10 here (5 did not:
     /// docs/protocol.md). In [0, 10000].
     #[arg(long, default_value_t = 2.0, allow_negative_numbers = true, value_parser = crate::flags::float(0.0, 10_000.0))]
@@ -222,13 +223,20 @@ pub fn run(a: Args) -> Result<()> {
     // Merged calls stay short (merging large requests gains little, and every request in the call
     // waits for all of it); small requests get every other turn within a short budget of their own.
     let batch_budget = (max_compute / 4).min(MERGE_BUDGET);
+    // The slice budget, never below the predicted time of 8 units (four one-chunk requests), so a
+    // model slow on this machine still merges small requests.
+    let slice_ms = if a.slice_ms > 0.0 {
+        a.slice_ms.max(cost.predict_ms(8))
+    } else {
+        0.0
+    };
     let opt = worker::Options {
         max_batch: a.max_batch,
         window: Duration::from_micros(a.batch_window_us),
         batch_budget,
         small: SMALL_JOB.min(batch_budget),
         small_batch: (2 * SMALL_JOB).min(batch_budget),
-        slice: Duration::from_secs_f64(a.slice_ms / 1e3),
+        slice: Duration::from_secs_f64(slice_ms / 1e3),
     };
     let (worker_state, worker_queue, worker_cost) = (state.clone(), queue.clone(), cost.clone());
     let worker = std::thread::Builder::new()
@@ -260,12 +268,12 @@ pub fn run(a: Args) -> Result<()> {
             task: a.obs_key_task.clone(),
             seed: a.obs_key_seed.clone(),
         },
-        batch_budget: if a.slice_ms > 0.0 {
-            batch_budget.min(Duration::from_secs_f64(a.slice_ms / 1e3))
+        batch_budget: if slice_ms > 0.0 {
+            batch_budget.min(Duration::from_secs_f64(slice_ms / 1e3))
         } else {
             batch_budget
         },
-        slice_ms: a.slice_ms,
+        slice_ms,
         max_frame: a.max_frame_bytes,
         served: AtomicU64::new(0),
         state,
