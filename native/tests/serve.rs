@@ -161,20 +161,7 @@ fn infer(id: u64, h: &[f32], seed: Option<u64>) -> Message {
 
 /// What the runtime itself returns for a seeded request (the server must be bit-identical).
 fn local(seed: u64, h: &[f32]) -> Vec<f32> {
-    let m = nina_runtime::NinaModel::open(&model_path(), None).unwrap();
-    let mut exec = CpuExec::new(&m).with_threads(1);
-    let mut z = vec![0.0; 70];
-    nina_runtime::policy::gaussian_noise(
-        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed),
-        &mut z,
-        1.0,
-    );
-    exec.inverse(h, 1, &z, 1)
-        .unwrap()
-        .actions
-        .iter()
-        .map(|v| v.clamp(-1.0, 1.0))
-        .collect()
+    local_n(seed, h, 1)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

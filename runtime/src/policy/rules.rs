@@ -69,11 +69,31 @@ pub struct Prepared<'a> {
 impl Prepared<'_> {
     /// An owned copy, for sending to another thread.
     pub fn into_owned(self) -> Prepared<'static> {
+        let mut p = self.with_data(
+            Cow::Borrowed(&[]),
+            Cow::Borrowed(&[]),
+            self.n_obs,
+            self.n_samples,
+        );
+        // Moved, not copied, when already owned (a large request's noise).
+        p.h = Cow::Owned(self.h.into_owned());
+        p.input = Cow::Owned(self.input.into_owned());
+        p
+    }
+
+    /// This request's rules (direction, returns, clamp, log p, names) on other data.
+    fn with_data<'b>(
+        &self,
+        h: Cow<'b, [f32]>,
+        input: Cow<'b, [f32]>,
+        n_obs: usize,
+        n_samples: usize,
+    ) -> Prepared<'b> {
         Prepared {
-            h: Cow::Owned(self.h.into_owned()),
-            input: Cow::Owned(self.input.into_owned()),
-            n_obs: self.n_obs,
-            n_samples: self.n_samples,
+            h,
+            input,
+            n_obs,
+            n_samples,
             direction: self.direction,
             returns: self.returns,
             clamp: self.clamp,
@@ -105,18 +125,12 @@ impl Prepared<'_> {
         debug_assert!(obs + n_obs <= self.n_obs && sample + n_samples <= self.n_samples);
         let hd = self.h.len() / self.n_obs.max(1);
         let row = obs * self.n_samples + sample;
-        Prepared {
-            h: Cow::Borrowed(&self.h[obs * hd..(obs + n_obs) * hd]),
-            input: Cow::Borrowed(&self.input[row * flat..(row + n_obs * n_samples) * flat]),
+        self.with_data(
+            Cow::Borrowed(&self.h[obs * hd..(obs + n_obs) * hd]),
+            Cow::Borrowed(&self.input[row * flat..(row + n_obs * n_samples) * flat]),
             n_obs,
             n_samples,
-            direction: self.direction,
-            returns: self.returns,
-            clamp: self.clamp,
-            log_prob: self.log_prob,
-            given_noise: self.given_noise,
-            names: self.names,
-        }
+        )
     }
 }
 
