@@ -1122,10 +1122,58 @@ async fn a_neighbour_at_the_size_limits_cannot_fail_another_client() {
         hv["memory"]["refused_requests"].as_u64().unwrap() >= 1,
         "{hv}"
     );
+    // All given back but the executor's working memory, held from the start.
+    let m = &hv["memory"];
     assert!(
-        hv["memory"]["held_bytes"].as_u64().unwrap() < 1 << 20,
+        m["held_bytes"].as_u64().unwrap() - m["working_bytes"].as_u64().unwrap() < 1 << 20,
         "{hv}"
     );
+}
+
+/// The executor's working memory for the largest call is in the memory budget from the start
+/// (held before any request), calls are planned within it, and without slices a request too
+/// large for one call's share of the budget is refused naming the flags, before any work.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_executors_working_memory_is_held_in_the_budget() {
+    let srv = start(&[
+        "--slice-ms",
+        "0",
+        "--max-memory-bytes",
+        "16777216",
+        "--row-cost-us",
+        "1",
+    ]);
+    let hv = health_json(&srv.url).await;
+    let (m, t) = (&hv["memory"], &hv["model_thread"]);
+    let working = m["working_bytes"].as_u64().unwrap();
+    let call_rows = t["max_call_rows"].as_u64().unwrap();
+    assert!(working > 0 && working <= 16777216 / 4, "{hv}");
+    // Held from the start (beside the bytes of the /health request being read).
+    let held = |hv: &serde_json::Value| hv["memory"]["held_bytes"].as_u64().unwrap();
+    assert!(held(&hv) >= working && held(&hv) - working < 1024, "{hv}");
+    // The paper-size fixture needs kilobytes a row: a quarter of 16 MiB holds fewer rows than
+    // --max-rows allows, so the call size is cut to what fits.
+    assert!(call_rows > 100 && call_rows < 65536, "{hv}");
+    let mut c = connect(&srv.url).await;
+    let ask = |id: u64, n: u64| {
+        frame(vec![
+            ("type", Value::from("infer")),
+            ("id", Value::from(id)),
+            ("h", h_value(&h_for(id))),
+            ("num_samples", Value::from(n)),
+        ])
+    };
+    let r = call(&mut c, ask(1, call_rows + 1)).await;
+    let e = get(&r, "error").as_str().unwrap_or_default().to_string();
+    assert!(
+        e.contains(&format!("at most {call_rows} chunks")) && e.contains("--slice-ms"),
+        "{r}"
+    );
+    let r = call(&mut c, ask(2, call_rows)).await;
+    assert!(get(&r, "error").is_nil(), "{r}");
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let hv = health_json(&srv.url).await;
+    assert!(held(&hv) >= working && held(&hv) - working < 1024, "{hv}");
 }
 
 /// A small request waits for the one call running when it arrives, not for a neighbour's queue of

@@ -581,3 +581,59 @@ fn sliced_calls_give_the_whole_calls_bits() {
         assert!(e.contains("after 2 of its 15 rows"), "{e}");
     }
 }
+
+/// The CPU path's scratch after calls of any shape (one observation of many samples, many of one,
+/// split across threads or not, both directions) stays within `working_bytes` for the largest call,
+/// and the figure is not a wild overestimate: a fresh executor's one call of that size holds at
+/// least a third of it. The server reserves this figure in its memory budget.
+#[test]
+fn the_cpu_paths_scratch_stays_within_working_bytes() {
+    use nina_runtime::exec::cpu::CpuExec;
+    use nina_runtime::Executor;
+    let r = 96;
+    for case in ["mlp-small", "trans-small"] {
+        let path = root().join(format!("tests/fixtures/nina/{case}/model.safetensors"));
+        let model = NinaModel::open(&path, None).unwrap();
+        let (f, v) = (model.config.flat_dim(), model.config.vlm_dim);
+        for threads in [1, 2, 3] {
+            let mut e = CpuExec::new(&model).with_threads(threads);
+            let bound = e.working_bytes(r);
+            assert_eq!(
+                e.held_bytes(),
+                0,
+                "{case}: a fresh executor holds no scratch"
+            );
+            e.inverse(&vec![0.1; v], 1, &vec![0.2; r * f], r).unwrap();
+            let first = e.held_bytes();
+            assert!(
+                first <= bound && first * 3 >= bound,
+                "{case}, {threads} threads: one call of {r} samples holds {first} bytes; working_bytes says {bound}"
+            );
+            for (obs, n) in [
+                (r, 1),
+                (1, 15),
+                (3, 32),
+                (6, 16),
+                (2, 17),
+                (1, r - 1),
+                (4, 24),
+                (2, 48),
+            ] {
+                assert!(obs * n <= r);
+                e.inverse(&vec![0.1; obs * v], obs, &vec![0.2; obs * n * f], n)
+                    .unwrap();
+                e.forward(&vec![0.1; obs * v], obs, &vec![0.2; obs * n * f], n)
+                    .unwrap();
+                assert!(
+                    e.held_bytes() <= bound,
+                    "{case}, {threads} threads: after {obs} x {n} the executor holds {} bytes, past working_bytes({r}) = {bound}",
+                    e.held_bytes()
+                );
+            }
+            assert!(
+                e.working_bytes(2 * r) > bound,
+                "working_bytes grows with the rows"
+            );
+        }
+    }
+}

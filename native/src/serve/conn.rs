@@ -7,7 +7,8 @@
 //! - **memory**: a complete frame is charged to the server's budget (net.rs) with what decoding it
 //!   will allocate (`protocol::decoded_size`) before it is decoded, then with what its prepared inputs,
 //!   result and encoded reply will hold before it is prepared; the charge is given back once its
-//!   reply is written. A request that does not fit gets an error reply naming the budget;
+//!   reply is written. A request that does not fit gets an error reply naming the budget (the
+//!   executor's working memory for the largest call is held in it from start-up: mod.rs);
 //! - **time**: a request predicted to run past `--max-compute-ms` on its own is refused naming its
 //!   predicted time; a request only fails for the compute limit if the model thread is stuck;
 //! - **cancelled work**: when the peer goes (close, end of stream, error), its queued requests are
@@ -263,6 +264,15 @@ fn accept(
                 Ok(r) => r,
                 Err(e) => return fail(id, &e.to_string()),
             };
+            if s.slice_ms == 0.0 && rows > s.max_call_rows {
+                return fail(
+                    id,
+                    &format!(
+                        "this request ({rows} chunks) would run as one call whose working memory passes a quarter of the memory budget (calls of at most {} chunks fit; --max-memory-bytes); ask for fewer chunks per request, or serve with --slice-ms above 0 to run it in slices",
+                        s.max_call_rows
+                    ),
+                );
+            }
             let units = worker::Cost::units(req.n_obs, rows);
             let predicted = s.cost.predict_ms(units);
             let limit_ms = s.opts.max_compute.as_secs_f64() * 1e3;

@@ -230,7 +230,44 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         0.0
     };
+    // The largest executor call, whose working memory (`Policy::working_bytes`) is held in the
+    // memory budget from the start: with slices, four slices' rows at the measured cost (calls
+    // stay within it if the machine turns out faster), at least 64; without, a whole request of
+    // --max-rows. A call whose working memory would pass a quarter of the budget is made smaller:
+    // slices of fewer rows, or (without slices) requests of more rows are refused, naming it.
+    let wanted = if slice_ms > 0.0 {
+        ((slice_ms * 1e3 / per_unit.max(1e-6)).ceil() as usize)
+            .saturating_mul(4)
+            .max(64)
+            .min(a.max_rows)
+    } else {
+        a.max_rows
+    };
+    let quarter = a.max_memory_bytes / 4;
+    let max_call_rows = if policy.working_bytes(wanted) <= quarter {
+        wanted
+    } else {
+        // The most rows that fit (working_bytes grows with rows).
+        let (mut lo, mut hi) = (1usize, wanted);
+        while lo + 1 < hi {
+            let mid = lo + (hi - lo) / 2;
+            if policy.working_bytes(mid) <= quarter {
+                lo = mid
+            } else {
+                hi = mid
+            }
+        }
+        lo
+    };
+    let working = policy.working_bytes(max_call_rows);
+    let budget = net::Budget::with_working(
+        a.max_memory_bytes,
+        a.max_pending_bytes.max(a.max_frame_bytes),
+        working,
+    )
+    .map_err(anyhow::Error::msg)?;
     let opt = worker::Options {
+        max_call_rows,
         max_batch: a.max_batch,
         window: Duration::from_micros(a.batch_window_us),
         batch_budget,
@@ -243,10 +280,6 @@ pub fn run(a: Args) -> Result<()> {
         .name("nina-model".into())
         .spawn(move || worker::run(policy, worker_queue, opt, worker_state, worker_cost))
         .context("starting the model thread")?;
-    let budget = net::Budget::new(
-        a.max_memory_bytes,
-        a.max_pending_bytes.max(a.max_frame_bytes),
-    );
     let slots = Arc::new(Semaphore::new(a.max_connections));
     let shared = Arc::new(Shared {
         name: std::path::Path::new(&a.m.model)
@@ -274,6 +307,7 @@ pub fn run(a: Args) -> Result<()> {
             batch_budget
         },
         slice_ms,
+        max_call_rows,
         max_frame: a.max_frame_bytes,
         served: AtomicU64::new(0),
         state,
@@ -416,11 +450,13 @@ async fn health(
             "slices": s.state.slices.load(Ordering::Relaxed),
             "cancelled_slices": s.state.cancelled_slices.load(Ordering::Relaxed),
             "slice_ms": s.slice_ms,
+            "max_call_rows": s.max_call_rows,
             "chunk_cost_us": s.cost.per_unit_us(),
             "batch_budget_ms": s.batch_budget.as_millis() as u64,
         },
         "memory": {
             "held_bytes": s.budget.held(),
+            "working_bytes": s.budget.working,
             "budget_bytes": s.budget.limit,
             "reserve_bytes": s.budget.reserve(),
             "per_connection_bytes": s.budget.per_connection,

@@ -41,6 +41,8 @@ pub struct Budget {
     pending: AtomicUsize,
     /// Requests refused for the budget, for `/health`.
     pub refused: AtomicUsize,
+    /// Bytes held for the executor's working memory from start-up on (`with_working`).
+    pub working: usize,
 }
 
 /// A request at most this large may use the reserve.
@@ -57,7 +59,29 @@ impl Budget {
             held: AtomicUsize::new(0),
             pending: AtomicUsize::new(0),
             refused: AtomicUsize::new(0),
+            working: 0,
         })
+    }
+
+    /// A budget of `limit` bytes of which `working` are held from the start, for good: the
+    /// executor's working memory for the largest call the model thread makes (its buffers grow to
+    /// that and are kept), so requests share what is left. Fails, naming the flag, when that
+    /// leaves less than half the budget.
+    pub fn with_working(
+        limit: usize,
+        pending_limit: usize,
+        working: usize,
+    ) -> Result<Arc<Self>, String> {
+        if working > limit / 2 {
+            return Err(format!(
+                "the executor's working memory for one call ({working} bytes) would take more than half of the memory budget of {limit} bytes (--max-memory-bytes); raise --max-memory-bytes, or lower --max-rows or --slice-ms"
+            ));
+        }
+        let mut b = Budget::new(limit, pending_limit);
+        let m = Arc::get_mut(&mut b).expect("a new budget has one owner");
+        m.working = working;
+        *m.held.get_mut() = working;
+        Ok(b)
     }
 
     /// The reserve for small requests, on top of `limit`.

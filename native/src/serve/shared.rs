@@ -131,6 +131,8 @@ pub struct Shared {
     pub(super) batch_budget: Duration,
     /// `--slice-ms` (0: off).
     pub(super) slice_ms: f64,
+    /// Most rows of one executor call (`worker::Options::max_call_rows`).
+    pub(super) max_call_rows: usize,
     pub(super) max_frame: usize,
     pub(super) served: AtomicU64,
     pub(super) state: Arc<worker::State>,

@@ -152,6 +152,13 @@ pub struct Job {
     pub reply: oneshot::Sender<Result<Done, String>>,
 }
 
+impl Job {
+    /// Its rows (observations x samples).
+    pub fn rows(&self) -> usize {
+        self.prepared.n_obs.saturating_mul(self.prepared.n_samples)
+    }
+}
+
 pub struct Done {
     pub out: Output,
     pub compute_ms: f64,
@@ -174,6 +181,10 @@ pub struct Options {
     /// grow only within it, and a request predicted past it alone runs as slices of rows predicted
     /// within it, with the waiting requests' batches between its slices.
     pub slice: Duration,
+    /// Most rows (chunks) of one executor call: batches grow only within it, and slices are never
+    /// larger, so the executor's working memory stays within what was reserved for it in the memory
+    /// budget at start-up (`Policy::working_bytes` of this many rows).
+    pub max_call_rows: usize,
 }
 
 impl Options {
@@ -287,12 +298,13 @@ impl Queue {
         let deadline = Instant::now() + if wait { opt.window } else { Duration::ZERO };
         let mut batch: Vec<Job> = Vec::new();
         let mut units = 0u64;
+        let mut rows = 0usize;
         loop {
             let full = take_turns(
                 &mut q,
                 &mut batch,
-                &mut units,
-                (opt.max_batch, budget_ms, filter),
+                (&mut units, &mut rows),
+                (opt.max_batch, budget_ms, filter, opt.max_call_rows),
                 cost,
                 state,
             );
@@ -312,12 +324,13 @@ impl Queue {
 }
 
 /// Takes jobs into `batch`, one per connection in turn (with `only_within`, only jobs predicted
-/// within that many ms: the others keep their place); true when the batch can take no more.
+/// within that many ms: the others keep their place), while the batch's rows stay within
+/// `max_rows`; true when the batch can take no more.
 fn take_turns(
     q: &mut Lines,
     batch: &mut Vec<Job>,
-    units: &mut u64,
-    (max_batch, budget_ms, only_within): (usize, f64, Option<f64>),
+    (units, rows): (&mut u64, &mut usize),
+    (max_batch, budget_ms, only_within, max_rows): (usize, f64, Option<f64>, usize),
     cost: &Cost,
     state: &State,
 ) -> bool {
@@ -343,11 +356,13 @@ fn take_turns(
             continue;
         }
         let next = units.saturating_add(job.units);
-        if !batch.is_empty() && cost.predict_ms(next) > budget_ms {
+        let next_rows = rows.saturating_add(job.rows());
+        if !batch.is_empty() && (cost.predict_ms(next) > budget_ms || next_rows > max_rows) {
             // Its turn stays where it is for the next batch.
             return true;
         }
         *units = next;
+        *rows = next_rows;
         let (conn, mut line) = q.lines.remove(i).expect("index in range");
         batch.push(line.pop_front().expect("a front job"));
         q.jobs -= 1;
@@ -394,9 +409,12 @@ pub fn run(
                 !gone
             })
             .collect();
-        // A request predicted past the slice budget comes alone (batches grow only within it) and
-        // runs as slices from the next turn on.
-        if jobs.len() == 1 && slice_ms > 0.0 && cost.predict_ms(jobs[0].units) > slice_ms {
+        // A request predicted past the slice budget, or larger than a call may be, comes alone
+        // (batches grow only within both) and runs as slices from the next turn on.
+        if jobs.len() == 1
+            && slice_ms > 0.0
+            && (cost.predict_ms(jobs[0].units) > slice_ms || jobs[0].rows() > opt.max_call_rows)
+        {
             let j = jobs.pop().expect("one job");
             sliced.push_back(Sliced {
                 call: SlicedCall::new(j.prepared),
@@ -410,7 +428,8 @@ pub fn run(
             run_batch(&mut policy, jobs, &state, &cost);
         }
         if let Some(s) = sliced.pop_front() {
-            if let Some(s) = run_slice(&mut policy, s, slice_ms, &state, &cost) {
+            if let Some(s) = run_slice(&mut policy, s, (slice_ms, opt.max_call_rows), &state, &cost)
+            {
                 sliced.push_back(s);
             }
         }
@@ -456,7 +475,7 @@ fn run_batch(policy: &mut Policy, jobs: Vec<Job>, state: &State, cost: &Cost) {
 fn run_slice(
     policy: &mut Policy,
     mut s: Sliced,
-    slice_ms: f64,
+    (slice_ms, max_call_rows): (f64, usize),
     state: &State,
     cost: &Cost,
 ) -> Option<Sliced> {
@@ -464,14 +483,14 @@ fn run_slice(
     let n = s.call.prepared().n_samples.max(1);
     if s.reply.is_closed() {
         // Slices of at most the rows one would take now, at least one.
-        let per = slice_rows(cost, slice_ms, n);
+        let per = slice_rows(cost, slice_ms, n).min(max_call_rows.max(1));
         state
             .cancelled_slices
             .fetch_add(rows_left.div_ceil(per) as u64, Ordering::Relaxed);
         state.cancelled.fetch_add(1, Ordering::Relaxed);
         return None;
     }
-    let max_rows = slice_rows(cost, slice_ms, n);
+    let max_rows = slice_rows(cost, slice_ms, n).min(max_call_rows.max(1));
     let started = Instant::now();
     s.first_slice.get_or_insert(started);
     state.set_busy(true);

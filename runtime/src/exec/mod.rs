@@ -174,6 +174,18 @@ pub trait Executor: MaybeSend {
     fn stats(&self) -> ExecStats {
         ExecStats::default()
     }
+    /// Bytes of working memory (scratch and staging buffers, beside a call's inputs and result) this
+    /// executor may hold after any calls of at most `rows` rows (observations x samples, in any mix):
+    /// what a server charges to its memory budget before such calls run. The CPU and fused WGSL paths
+    /// compute it from the model's layout (their buffers grow to the largest call and are kept); the
+    /// default, for paths that allocate per operation (burn), is an estimate: eight rows' worth of
+    /// the widest layer live at once, with the flat input and the conditioning.
+    fn working_bytes(&self, rows: usize) -> usize {
+        let c = self.config();
+        let widest = c.affine_dim.max(c.cond_dim).max(c.flat_dim());
+        rows.saturating_mul(c.flat_dim() + c.vlm_dim + 8 * widest)
+            .saturating_mul(4)
+    }
     /// `inverse` where the device is awaited instead of blocked on (the browser cannot block); the
     /// CPU paths compute at once.
     fn inverse_async<'a>(

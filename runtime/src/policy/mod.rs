@@ -150,6 +150,13 @@ impl Policy {
         self.exec.info()
     }
 
+    /// Bytes of working memory the executor may hold after calls of at most `rows` rows
+    /// ([`Executor::working_bytes`]): what a server reserves in its memory budget for the largest
+    /// call it will make.
+    pub fn working_bytes(&self, rows: usize) -> usize {
+        self.exec.working_bytes(rows)
+    }
+
     /// Device work of the last call (dispatches and submissions on the fused GPU path).
     pub fn stats(&self) -> ExecStats {
         self.exec.stats()

@@ -34,6 +34,12 @@ fn tail(n: &MlpNet) -> NetTail {
 }
 
 impl MlpStep {
+    /// f32 values of scratch one row needs in a call (`conditioner`'s a, b, s, t and the frame's
+    /// tmp of `fdim`): what `CpuExec::working_bytes` counts.
+    pub(super) fn scratch_per_row(&self, fdim: usize) -> usize {
+        2 * (2 * self.h) + 2 * self.half + fdim
+    }
+
     pub(super) fn new(st: &FlowStep, half: usize, h: usize) -> Self {
         let Coupling::Mlp(m) = &st.coupling else {
             unreachable!("MLP step built from a non-MLP coupling")

@@ -276,6 +276,26 @@ impl CpuExec {
         self.threads
     }
 
+    /// Bytes of scratch this executor holds now (its workers' rows, log-dets and step scratch, and
+    /// the per-observation context): what [`Executor::working_bytes`] bounds.
+    pub fn held_bytes(&self) -> usize {
+        let f = |v: &Vec<f32>| v.len() * 4;
+        let workers: usize = self
+            .workers
+            .iter()
+            .map(|w| {
+                let s = &w.sc;
+                f(&w.x)
+                    + w.ld.len() * 8
+                    + [&s.a, &s.b, &s.e, &s.s, &s.t, &s.x1, &s.tmp, &s.scores]
+                        .into_iter()
+                        .map(f)
+                        .sum::<usize>()
+            })
+            .sum();
+        workers + f(&self.c) + f(&self.ctx)
+    }
+
     fn run(
         &mut self,
         h: &[f32],
@@ -525,6 +545,37 @@ impl Executor for CpuExec {
 
     fn config(&self) -> &FlowConfig {
         &self.plan.cfg
+    }
+
+    /// From the layout: each worker's rows (state, log-det, step scratch), for the largest share
+    /// of `rows` a worker gets in any call (all of them on one worker, or an equal share of a split
+    /// call, never more than `PAR_MIN_ROWS` beside), and the one observation's context.
+    fn working_bytes(&self, rows: usize) -> usize {
+        let fdim = self.plan.cfg.flat_dim();
+        let (per_row, fixed) = match &self.plan.steps {
+            Steps::Mlp(s) => (
+                s.iter().map(|s| s.scratch_per_row(fdim)).max().unwrap_or(0),
+                0,
+            ),
+            Steps::Trans(s) => s
+                .iter()
+                .map(|s| s.scratch_per_row(fdim))
+                .fold((0, 0), |a, b| (a.0.max(b.0), a.1.max(b.1))),
+        };
+        let row_bytes = (fdim + per_row) * 4 + 8;
+        // Worker 0 may have run a whole unsplit call (fewer than PAR_MIN_ROWS samples, or many
+        // observations of few samples); split calls give each of `threads` workers at most half.
+        let w0 = rows;
+        let others = if self.threads > 1 {
+            rows.div_ceil(2).max(PAR_MIN_ROWS.min(rows))
+        } else {
+            0
+        };
+        let worker_rows = w0.saturating_add(others.saturating_mul(self.threads - 1));
+        worker_rows
+            .saturating_mul(row_bytes)
+            .saturating_add(fixed * 4 * self.threads)
+            .saturating_add((self.plan.cond_proj.out + self.plan.nctx) * 4)
     }
 
     fn inverse(

@@ -84,6 +84,17 @@ pub(super) struct TransStep {
 }
 
 impl TransStep {
+    /// f32 values of scratch one row needs in a call (`conditioner`'s x1, e, a, b, s, t for each of
+    /// its tokens and the frame's tmp of `fdim`), and the fixed part (the attention scores), for
+    /// `CpuExec::working_bytes`.
+    pub(super) fn scratch_per_row(&self, fdim: usize) -> (usize, usize) {
+        let (h, d) = (self.h, self.d);
+        (
+            self.half_tokens * (3 * d + 8 * h) + fdim,
+            (self.half_tokens + 2) * self.heads,
+        )
+    }
+
     pub(super) fn new(st: &FlowStep, cfg: &FlowConfig) -> Self {
         let Coupling::Trans(t) = &st.coupling else {
             unreachable!("Transformer step built from a non-Transformer coupling")

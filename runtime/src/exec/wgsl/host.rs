@@ -161,6 +161,29 @@ pub(crate) struct Io {
 }
 
 impl Io {
+    /// Bytes of the buffers `new` makes for `obs` observations and `rows` rows: the one rule for
+    /// their sizes, which `new` allocates and `WgslExec::working_bytes` reports.
+    pub(crate) fn sizes(
+        cfg: &FlowConfig,
+        nctx: usize,
+        scratch_per_row: usize,
+        obs: usize,
+        rows: usize,
+    ) -> [usize; 8] {
+        let f = cfg.flat_dim();
+        [
+            4,
+            obs * cfg.vlm_dim,
+            rows * f,
+            rows * f,
+            rows,
+            obs * nctx,
+            rows * (f + 1),
+            rows * scratch_per_row,
+        ]
+        .map(|floats| floats.max(1) * 4)
+    }
+
     pub(crate) fn new(
         gpu: &Gpu,
         cfg: &FlowConfig,
@@ -169,25 +192,25 @@ impl Io {
         obs: usize,
         rows: usize,
     ) -> Self {
-        let f = cfg.flat_dim();
-        let mk = |label: &str, floats: usize, usage: wgpu::BufferUsages| {
+        let b = Self::sizes(cfg, nctx, scratch_per_row, obs, rows);
+        let mk = |label: &str, bytes: usize, usage: wgpu::BufferUsages| {
             gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(label),
-                size: (floats.max(1) * 4) as u64,
+                size: bytes as u64,
                 usage,
                 mapped_at_creation: false,
             })
         };
         use wgpu::BufferUsages as U;
         Io {
-            params: mk("params", 4, U::UNIFORM | U::COPY_DST),
-            h: mk("h", obs * cfg.vlm_dim, U::STORAGE | U::COPY_DST),
-            input: mk("input", rows * f, U::STORAGE | U::COPY_DST | U::COPY_SRC),
-            output: mk("output", rows * f, U::STORAGE | U::COPY_SRC | U::COPY_DST),
-            log_prob: mk("log_prob", rows, U::STORAGE | U::COPY_SRC),
-            ctx: mk("ctx", obs * nctx, U::STORAGE | U::COPY_SRC),
-            staging: mk("staging", rows * (f + 1), U::MAP_READ | U::COPY_DST),
-            scratch: mk("scratch", rows * scratch_per_row, U::STORAGE | U::COPY_SRC),
+            params: mk("params", b[0], U::UNIFORM | U::COPY_DST),
+            h: mk("h", b[1], U::STORAGE | U::COPY_DST),
+            input: mk("input", b[2], U::STORAGE | U::COPY_DST | U::COPY_SRC),
+            output: mk("output", b[3], U::STORAGE | U::COPY_SRC | U::COPY_DST),
+            log_prob: mk("log_prob", b[4], U::STORAGE | U::COPY_SRC),
+            ctx: mk("ctx", b[5], U::STORAGE | U::COPY_SRC),
+            staging: mk("staging", b[6], U::MAP_READ | U::COPY_DST),
+            scratch: mk("scratch", b[7], U::STORAGE | U::COPY_SRC),
             cap_obs: obs,
             cap_rows: rows,
         }

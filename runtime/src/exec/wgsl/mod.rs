@@ -89,12 +89,16 @@ impl WgslExec {
         &self.gpu
     }
 
+    fn scratch_per_row(&self) -> usize {
+        match &self.kernels {
+            Kernels::Mlp(_) => 0,
+            Kernels::Trans(k) => k.scratch_per_row(),
+        }
+    }
+
     fn ensure_io(&mut self, n_obs: usize, rows: usize) {
         if n_obs > self.io.cap_obs || rows > self.io.cap_rows {
-            let scratch = match &self.kernels {
-                Kernels::Mlp(_) => 0,
-                Kernels::Trans(k) => k.scratch_per_row(),
-            };
+            let scratch = self.scratch_per_row();
             let obs = n_obs.max(self.io.cap_obs).next_power_of_two();
             let r = rows.max(self.io.cap_rows).next_power_of_two();
             self.io = Io::new(&self.gpu, &self.cfg, self.context.nctx, scratch, obs, r);
@@ -403,6 +407,21 @@ impl super::Executor for WgslExec {
 
     fn stats(&self) -> ExecStats {
         self.stats
+    }
+
+    /// The I/O buffers (device memory; host memory on a software adapter) for calls of at most
+    /// `rows` rows: they grow to the next power of two of the largest call and are kept.
+    fn working_bytes(&self, rows: usize) -> usize {
+        let r = rows.max(1).next_power_of_two();
+        let now = Io::sizes(
+            &self.cfg,
+            self.context.nctx,
+            self.scratch_per_row(),
+            self.io.cap_obs,
+            self.io.cap_rows,
+        );
+        let then = Io::sizes(&self.cfg, self.context.nctx, self.scratch_per_row(), r, r);
+        then.iter().sum::<usize>().max(now.iter().sum())
     }
 
     fn inverse_async<'a>(
