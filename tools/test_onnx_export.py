@@ -118,7 +118,7 @@ def check_against_nina(graph, enc, j, runner="onnxruntime"):
 SHIPPED = [
     ("models/lasa-mlp.safetensors", [0.5, -0.3], 13, 8, 1.0),
     ("models/mt10-mlp.safetensors", None, 3, 8, 0.5),
-    ("models/nina-mlp-fixture.safetensors", None, 0, 8, 1.0),
+    ("tests/fixtures/nina/mlp-paper/model.safetensors", None, 0, 8, 1.0),
     ("models/lasa-transformer.safetensors", [0.5, -0.3], 13, 8, 1.0),
     ("models/mt10-transformer.safetensors", None, 7, 8, 0.75),
     ("nina-mlp", None, 0, 16, 1.0),
@@ -126,7 +126,7 @@ SHIPPED = [
 ]
 
 
-@pytest.mark.parametrize("model,obs,task,n,temp", SHIPPED, ids=[os.path.basename(s[0]) for s in SHIPPED])
+@pytest.mark.parametrize("model,obs,task,n,temp", SHIPPED, ids=[os.path.basename(s[0].replace("/model.safetensors", "")) for s in SHIPPED])
 def test_against_nina(model, obs, task, n, temp, tmp_path):
     nina = nina_bin()
     path = model

@@ -13,7 +13,7 @@ use std::time::Duration;
 use tokio_tungstenite::tungstenite::Message;
 
 fn model_path() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/nina-mlp-fixture.safetensors")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/nina/mlp-paper/model.safetensors")
 }
 
 struct Server {
