@@ -62,6 +62,7 @@ sys.path.insert(0, HERE)
 sys.path.append(os.path.dirname(HERE))  # tools/ (for nina_client); appended so it never shadows packages
 import mw_common  # noqa: E402
 from outcome import outcome  # noqa: E402,F401  (what two runs must agree on; ray_smoke_test uses it from here)
+from report import dumps as report_json  # noqa: E402
 
 
 class InProcessClient:
@@ -449,7 +450,7 @@ def main():
     if client is not None:
         client.close()
     with open(args.out, "w") as f:
-        json.dump(report, f, indent=1)
+        f.write(report_json(report))
     print()
     print_table(report)
     print(f"wrote {args.out} ({report['wall_seconds']:.1f}s)")

@@ -30,6 +30,35 @@ SHORT = {
 Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
 
 
+def dumps(report):
+    """A report as JSON, indented, with each list of flat records (the per-episode lists) one record a
+    line: the same values as `json.dumps(report, indent=1)` at about two thirds of the size, which keeps
+    docs/results small enough for the checkout to travel to the GPU machine (tools/gpu-pack.sh)."""
+    inline = {}
+
+    def flat(v):
+        return isinstance(v, list) and len(v) > 4 and all(
+            isinstance(e, dict) and all(not isinstance(x, (dict, list)) for x in e.values()) for e in v)
+
+    def walk(x):
+        if isinstance(x, dict):
+            out = {}
+            for k, v in x.items():
+                if flat(v):
+                    key = f"\0records{len(inline)}\0"
+                    inline[json.dumps(key)] = "[\n" + ",\n".join(json.dumps(e, separators=(", ", ": ")) for e in v) + "\n]"
+                    out[k] = key
+                else:
+                    out[k] = walk(v)
+            return out
+        return [walk(e) for e in x] if isinstance(x, list) else x
+
+    s = json.dumps(walk(report), indent=1)
+    for k, v in inline.items():
+        s = s.replace(k, v, 1)
+    return s
+
+
 def pooled(r):
     """(successes, episodes) over all tasks of an eval_client report."""
     k = sum(t["successes"] for t in r["tasks"].values())
