@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Builds what tools/gpu-run.sh needs on a GPU machine that has no package registry and packs it into one
-# folder to carry there: the release binaries (nina with burn, nina-train with CUDA, the WGSL parity and
-# per-kernel test binaries), stripped and each compressed with xz. Models and fixtures are not packed:
-# the checkout travels with the pack and gpu-run.sh reads its models/ and tests/fixtures/.
+# folder to carry there: the release binaries (nina with burn, the WGSL parity and per-kernel test
+# binaries; with NINA_CUDA=1 also nina-train with CUDA), stripped, in one tar compressed with `xz -9`
+# (one archive, so the code the binaries share is stored about once: 10.0 MiB for the three on
+# 2026-12-24, where each alone compressed came to 14.4). Models and fixtures are not packed: the
+# checkout travels with the pack and gpu-run.sh reads its models/ and tests/fixtures/.
 #
 #     bash tools/gpu-pack.sh [OUT_DIR]          # default: gpu-pack/ (gitignored)
 #     # then on the GPU machine, in the checkout:  bash tools/gpu-run.sh --pack gpu-pack
@@ -10,8 +12,10 @@
 # The GPU machine takes at most 64 MiB in all: the checkout's travelling files (tracked and untracked
 # files git does not ignore) plus the carried pack. This script adds the two up and fails, naming the
 # largest parts of each, when they pass NINA_GPU_BUDGET_MIB (default 64), so a run is not lost to its
-# size there. NINA_NO_CUDA=1 leaves nina-train out (gpu-run.sh then skips the CUDA throughput rows);
-# NINA_LEAN=1 packs the lean nina (no burn: the fused WGSL and CPU paths, no burn-wgpu rows) instead.
+# size there. The checkout is about 53 MiB, so the default pack leaves nina-train out (gpu-run.sh then
+# skips the CUDA throughput rows, saying why): with it (NINA_CUDA=1) the pack is about 17 MiB and the
+# whole about 70, past the limit, until the checkout sheds 7 MiB more. NINA_LEAN=1 packs the lean nina
+# (no burn: the fused WGSL and CPU paths, no burn-wgpu rows) instead.
 # Release builds of burn take about 30 minutes on 2 cores; CARGO_TARGET_DIR is respected.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,7 +35,7 @@ else
   cargo build --release --locked -p nina-cli --features burn
 fi
 cp "$T/release/nina" "$stage/nina"
-if [ -z "${NINA_NO_CUDA:-}" ]; then
+if [ -n "${NINA_CUDA:-}" ]; then
   echo "== cargo build --release -p nina-train --features cuda (NVRTC is loaded at run time: builds without CUDA here)"
   cargo build --release --locked -p nina-train --features cuda
   cp "$T/release/nina-train" "$stage/nina-train"
@@ -50,10 +54,9 @@ done < "$stage/.tests"
 rm -f "$stage/.tests"
 [ -x "$stage/wgsl-tests" ] && [ -x "$stage/kernel-tests" ] || { echo "the WGSL test binaries were not found"; exit 1; }
 strip "$stage"/*
-for f in "$stage"/*; do
-  echo "== xz $(basename "$f") ($(du -m "$f" | cut -f1) MB stripped)"
-  xz -6 -T0 -c "$f" > "$OUT/$(basename "$f").xz"
-done
+for f in "$stage"/*; do echo "   $(basename "$f"): $(du -m "$f" | cut -f1) MB stripped"; done
+echo "== tar | xz -9 (one thread: one stream, so the binaries' shared code is found across them)"
+(cd "$stage" && tar -cf - -- *) | xz -9 -T1 > "$OUT/bin.tar.xz"
 git describe --always --abbrev=12 --dirty > "$OUT/REVISION" 2> /dev/null || echo unknown > "$OUT/REVISION"
 
 # What travels: the checkout's files (as the GPU tool counts them) and the pack.
@@ -70,7 +73,7 @@ echo "checkout (tracked and untracked-not-ignored files): $(mib "$tree_bytes") M
 if [ "$total" -gt "$budget" ]; then
   echo "TOO LARGE by $(mib $((total - budget))) MiB: the GPU machine would refuse it. The checkout's largest files:"
   head -12 "$tree_list" | while read -r b f; do echo "  $(mib "$b") MiB  $f"; done
-  echo "Pack less (NINA_NO_CUDA=1, NINA_LEAN=1) or make the checkout smaller."
+  echo "Pack less (leave NINA_CUDA unset, or NINA_LEAN=1) or make the checkout smaller."
   rm -f "$tree_list"
   exit 1
 fi

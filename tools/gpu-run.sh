@@ -27,14 +27,19 @@ while [ $# -gt 0 ]; do
     *) echo "unknown argument $1"; exit 2 ;;
   esac
 done
-# A pack from tools/gpu-pack.sh: its binaries are xz files; unpacked here into a folder of the run's own.
+# A pack from tools/gpu-pack.sh: its binaries in bin.tar.xz (older packs: one .xz file each); unpacked
+# here into a folder of the run's own.
 if [ -n "$PACK" ]; then
   [ -d "$PACK" ] || { echo "no pack folder $PACK (tools/gpu-pack.sh makes it)"; exit 2; }
   BIN=$(mktemp -d)
-  for f in "$PACK"/*.xz; do
-    [ -e "$f" ] || { echo "$PACK holds no .xz binaries (tools/gpu-pack.sh makes them)"; exit 2; }
-    xz -dc "$f" > "$BIN/$(basename "$f" .xz)" && chmod +x "$BIN/$(basename "$f" .xz)"
-  done
+  if [ -f "$PACK/bin.tar.xz" ]; then
+    xz -dc "$PACK/bin.tar.xz" | tar -xf - -C "$BIN" || { echo "$PACK/bin.tar.xz does not unpack"; exit 2; }
+  else
+    for f in "$PACK"/*.xz; do
+      [ -e "$f" ] || { echo "$PACK holds neither bin.tar.xz nor .xz binaries (tools/gpu-pack.sh makes them)"; exit 2; }
+      xz -dc "$f" > "$BIN/$(basename "$f" .xz)" && chmod +x "$BIN/$(basename "$f" .xz)"
+    done
+  fi
 fi
 NINA="$BIN/nina"
 [ -x "$NINA" ] || { echo "no nina binary at $NINA (build: cargo build --release -p nina-cli --features burn, or tools/gpu-pack.sh)"; exit 2; }
@@ -132,7 +137,7 @@ elif [ -x "$BIN/nina-train" ]; then
     fi
   done
 else
-  say "cuda throughput: skipped (no $BIN/nina-train built with --features cuda)"
+  say "cuda throughput: skipped (no $BIN/nina-train built with --features cuda; tools/gpu-pack.sh packs it with NINA_CUDA=1)"
 fi
 
 say ""

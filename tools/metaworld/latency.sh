@@ -11,7 +11,7 @@
 # models/mt10-flower.safetensors" "transformer cpu models/mt10-transformer.safetensors" "transformer-f12
 # cpu runs/mt10-transformer-f12-d0-12k/model.safetensors".
 #
-# MT50: SUITE=mt50 bash tools/metaworld/latency.sh runs/latency-mt50 2026-12-22 "mlp cpu models/mt50-mlp.safetensors" ...
+# MT50: SUITE=mt50 bash tools/metaworld/latency.sh runs/latency-mt50 2026-12-22 "mlp cpu models/mt50-mlp-100ep.safetensors" ...
 #
 # Needs target/release/nina (cargo build --release -p nina-cli; --features burn for FLOWER and the MSE
 # head) and the client's Python packages (.venv's interpreter when there is one).
