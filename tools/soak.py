@@ -18,7 +18,8 @@ For `--minutes` it runs, each kind in its own process (so one kind's Python neve
   spaced; every client reconnects through its normal retry (a new connection, or for openpi a new
   `WebsocketClientPolicy`, tried every 0.2 s) and sends its unanswered request again;
 - `/health` polled twice a second on the server's own health address (`--health-addr`);
-- the server's RSS and open file descriptors sampled every `--sample-s` seconds.
+- the server's RSS and open file descriptors sampled every `--sample-s` seconds (and reported first,
+  last and highest over each server life's samples after its first `--warm-s`: flat or not).
 
 Expected replies: before the run, `nina sample --seed S --json` (the same backend) for every
 observation a client will send (each client cycles through its own pool, seeds distinct across
@@ -363,6 +364,8 @@ def main():
     ap.add_argument("--max-memory-mb", type=int, default=128, help="the server's --max-memory-bytes, in MiB")
     ap.add_argument("--rss-slack-mb", type=float, default=32.0,
                     help="RSS may pass idle RSS + the memory budget by this much (allocator slack)")
+    ap.add_argument("--warm-s", type=float, default=120.0,
+                    help="RSS and fds are reported first -> last -> max over the samples this long into each server's life")
     ap.add_argument("--server-args", default="", help="extra `nina serve` arguments")
     ap.add_argument("--json")
     args = ap.parse_args()
@@ -530,6 +533,13 @@ def main():
         bound = life["idle_rss_mb"] + budget / 1048576 + args.rss_slack_mb
         life.update(samples=len(s), rss_max_mb=max((x["rss_mb"] for x in s), default=None),
                     fds_max=max((x["fds"] or 0 for x in s), default=None), rss_bound_mb=round(bound, 1))
+        # Flat or not: the samples after the first --warm-s seconds of this server's life.
+        warm = [x for x in s if x["t_s"] >= life["started"] - t_start + args.warm_s]
+        if warm:
+            life["after_warmup"] = {
+                "samples": len(warm), "from_s": warm[0]["t_s"],
+                "rss_mb": [warm[0]["rss_mb"], warm[-1]["rss_mb"], max(x["rss_mb"] for x in warm)],
+                "fds": [warm[0]["fds"], warm[-1]["fds"], max(x["fds"] or 0 for x in warm)]}
         over = [x for x in s if x["rss_mb"] > bound]
         if over:
             failures.append(f"server life {i}: RSS {over[0]['rss_mb']} MB past idle + budget + slack = {bound:.1f} MB")
@@ -551,7 +561,10 @@ def main():
           f"(slowest {health['max_ms_outside']} ms); restarts: {[r['down_s'] for r in restarts]} s down")
     for i, life in enumerate(lives):
         print(f"server life {i}: idle RSS {life['idle_rss_mb']} MB, max {life['rss_max_mb']} MB "
-              f"(bound {life['rss_bound_mb']}), fds max {life['fds_max']}, {life['samples']} samples")
+              f"(bound {life['rss_bound_mb']}), fds max {life['fds_max']}, {life['samples']} samples", end="")
+        w = life.get("after_warmup")
+        print(f"; after its first {args.warm_s:g} s: RSS {w['rss_mb'][0]} -> {w['rss_mb'][1]} MB (max {w['rss_mb'][2]}), "
+              f"fds {w['fds'][0]} -> {w['fds'][1]} (max {w['fds'][2]})" if w else "")
     print(f"neighbour: {neighbour}")
     if args.json:
         with open(args.json, "w") as f:
