@@ -13,7 +13,8 @@ For `--minutes` it runs, each kind in its own process (so one kind's Python neve
 - the hostile neighbour of `tools/loadtest.py --hostile` (two connections pipelining requests at the
   size limits, a never-finished fragmented message, requests dropped in flight), all the time;
 - connections dropped and reopened: every client closes its connection every `--drop-s` seconds
-  (alternately cleanly, and abruptly with a request in flight, which it then sends again);
+  (the native clients alternately cleanly and abruptly with a request in flight, which they then send
+  again; the openpi clients cleanly, as openpi's client can);
 - the server killed with SIGKILL and started again on the same addresses `--restarts` times, evenly
   spaced; every client reconnects through its normal retry (a new connection, or for openpi a new
   `WebsocketClientPolicy`, tried every 0.2 s) and sends its unanswered request again;
@@ -103,19 +104,38 @@ def expected(nina, model, backend, item, samples):
     return f32_bytes(d["expected"]), f32_bytes(d["expected_log_prob"])
 
 
+class DroppedOnPurpose(Exception):
+    """A client's own abrupt drop (told apart from a connection the server or the network broke)."""
+
+
 class Rec:
     """One client's counts (plain data, sent back to the main process)."""
 
     def __init__(self, name, kind):
         self.d = {"name": name, "kind": kind, "sent": 0, "answered": 0, "good": 0, "crossed": 0,
                   "errors": 0, "error_samples": [], "timeouts": 0, "broken": [], "reconnects": 0,
-                  "abandoned": 0, "lat_ms": [], "retried_wait_ms": [], "good_times": [], "hung": False}
+                  "abandoned": 0, "lat_ms": [], "retried_wait_ms": [], "good_times": [],
+                  "unanswered_at_deadline": 0, "finished": False}
 
-    def good(self, t_sent, ms, first_try):
+    def check(self, rep, rid, want):
+        """Counts one reply: an error reply, another request's or different bits (crossed), or good."""
+        self.d["answered"] += 1
+        if "error" in rep:
+            self.error(rep.get("error"))
+            return False
+        try:
+            ok = rep.get("id", rid) == rid and want(rep)
+        except (KeyError, TypeError, ValueError):  # a reply without the fields: not this request's answer
+            ok = False
+        if not ok:
+            self.d["crossed"] += 1
+        return ok
+
+    def good(self, ms, first_try):
         d = self.d
         d["good"] += 1
         (d["lat_ms"] if first_try else d["retried_wait_ms"]).append(round(ms, 3))
-        d["good_times"].append(round(t_sent, 3))
+        d["good_times"].append(round(time.time(), 3))
 
     def error(self, msg):
         self.d["errors"] += 1
@@ -152,7 +172,7 @@ async def native_client(url, name, kind, pool, want, period_s, deadline, drop_s,
             m["task"] = task
         msg = msgpack.packb(m, use_bin_type=True)
         rec.d["sent"] += 1
-        t_sent, t0, first = time.time(), time.perf_counter(), True
+        t0, first = time.perf_counter(), True
         rep = None
         while rep is None:
             try:
@@ -161,7 +181,7 @@ async def native_client(url, name, kind, pool, want, period_s, deadline, drop_s,
                     await ws.send(msg)
                     ws.transport.abort()
                     rec.d["abandoned"] += 1
-                    raise ConnectionAbortedError("dropped on purpose")
+                    raise DroppedOnPurpose()
                 await ws.send(msg)
                 raw = await asyncio.wait_for(ws.recv(), 10)
                 rep = msgpack.unpackb(raw, raw=False)
@@ -169,7 +189,7 @@ async def native_client(url, name, kind, pool, want, period_s, deadline, drop_s,
                 rec.d["timeouts"] += 1
                 ws.transport.abort()
             except Exception as e:  # noqa: BLE001 - a broken connection: reconnect and send again
-                if isinstance(e, ConnectionAbortedError):
+                if isinstance(e, DroppedOnPurpose):
                     next_drop, abrupt = time.time() + drop_s, not abrupt
                 else:
                     rec.d["broken"].append(round(time.time(), 3))
@@ -177,15 +197,16 @@ async def native_client(url, name, kind, pool, want, period_s, deadline, drop_s,
                 first = False
                 ws = await ws_open(url, deadline, rec)
                 if ws is None:
+                    # The run ended while this request waited for a connection: not a lost reply.
+                    rec.d["unanswered_at_deadline"] += 1
+                    rec.d["finished"] = True
                     return rec.d
-        rec.d["answered"] += 1
         ms = (time.perf_counter() - t0) * 1e3
+        exp = want[k % len(pool)]
         if rep.get("type") == "error":
-            rec.error(rep.get("error"))
-        elif rep.get("id") != k or (bytes(rep["actions"]), bytes(rep["log_prob"])) != want[k % len(pool)]:
-            rec.d["crossed"] += 1
-        else:
-            rec.good(t_sent, ms, first)
+            rep = {"error": rep.get("error")}
+        if rec.check(rep, k, lambda r: (bytes(r["actions"]), bytes(r["log_prob"])) == exp):
+            rec.good(ms, first)
         k += 1
         if time.time() >= next_drop and not abrupt:
             await ws.close()
@@ -196,6 +217,7 @@ async def native_client(url, name, kind, pool, want, period_s, deadline, drop_s,
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
     if ws is not None:
         await ws.close()
+    rec.d["finished"] = True
     return rec.d
 
 
@@ -206,8 +228,12 @@ def native_process(url, specs, deadline, drop_s, hostile_on, meta, out_q):
         stats = {}
         neighbour = asyncio.ensure_future(hostile(url, meta, stop, stats)) if hostile_on else None
         recs = await asyncio.gather(*(native_client(url, n, kind, pool, want, period, deadline, drop_s, samples)
-                                      for n, kind, pool, want, period, samples in specs))
+                                      for n, kind, pool, want, period, samples in specs), return_exceptions=True)
+        recs = [r if isinstance(r, dict) else {"name": s[0], "kind": s[1], "crashed": repr(r)}
+                for r, s in zip(recs, specs)]
         if neighbour:
+            # The neighbour runs to the end, with or without clients beside it in this process.
+            await asyncio.sleep(max(0.0, deadline - time.time()))
             stop.set()
             try:
                 await asyncio.wait_for(neighbour, 30)
@@ -219,11 +245,30 @@ def native_process(url, specs, deadline, drop_s, hostile_on, meta, out_q):
 
 # ---- openpi's own client (sync, a thread per client, one process) ----
 
+def openpi_infer(pol, obs, timeout):
+    """`WebsocketClientPolicy.infer` (the same packer, connection and error rule) with a time limit on
+    the reply, which infer itself does not have: a reply that never comes raises TimeoutError."""
+    from openpi_client import msgpack_numpy
+    pol._ws.send(pol._packer.pack(obs))
+    response = pol._ws.recv(timeout=timeout)
+    if isinstance(response, str):
+        raise RuntimeError(f"Error in inference server:\n{response}")
+    return msgpack_numpy.unpackb(response)
+
+
 def openpi_client_run(url, name, pool, want, period_s, deadline, drop_s, recs):
     import numpy as np
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
     rec = Rec(name, "control-openpi")
     recs.append(rec.d)
+    try:
+        openpi_loop(url, pool, want, period_s, deadline, drop_s, rec, np, WebsocketClientPolicy)
+        rec.d["finished"] = True
+    except Exception as e:  # noqa: BLE001 - reported, and a failure
+        rec.d["crashed"] = repr(e)
+
+
+def openpi_loop(url, pool, want, period_s, deadline, drop_s, rec, np, WebsocketClientPolicy):
 
     def open_policy():
         while time.time() < deadline:
@@ -247,30 +292,33 @@ def openpi_client_run(url, name, pool, want, period_s, deadline, drop_s, recs):
         if task is not None:
             obs["task"] = task
         rec.d["sent"] += 1
-        t_sent, t0, first = time.time(), time.perf_counter(), True
+        t0, first = time.perf_counter(), True
         rep = None
         while rep is None:
             try:
-                rep = pol.infer(obs)
+                rep = openpi_infer(pol, obs, 10)
             except RuntimeError as e:  # an error reply (a text frame): the connection stays open
                 rep = {"error": str(e)}
+            except TimeoutError:  # no reply on an open connection: counted, then as a broken one
+                rec.d["timeouts"] += 1
             except Exception:  # noqa: BLE001 - a broken connection: a new client, the request again
                 rec.d["broken"].append(round(time.time(), 3))
+            if rep is None:
                 first = False
+                try:
+                    pol._ws.close()
+                except Exception:  # noqa: BLE001
+                    pass
                 pol = open_policy()
                 if pol is None:
+                    rec.d["unanswered_at_deadline"] += 1
                     return
-        rec.d["answered"] += 1
         ms = (time.perf_counter() - t0) * 1e3
-        if "error" in rep:
-            rec.error(rep["error"])
-        else:
-            a = np.asarray(rep["actions"], np.float32).tobytes()
-            lp = np.asarray([rep["log_prob"]], np.float32).tobytes()
-            if (a, lp) != want[k % len(pool)]:
-                rec.d["crossed"] += 1
-            else:
-                rec.good(t_sent, ms, first)
+        exp = want[k % len(pool)]
+        fp = lambda r: (np.asarray(r["actions"], np.float32).tobytes(),  # noqa: E731
+                        np.asarray([r["log_prob"]], np.float32).tobytes())
+        if rec.check(rep, k, lambda r: fp(r) == exp):
+            rec.good(ms, first)
         k += 1
         if time.time() >= next_drop:
             try:
@@ -291,10 +339,8 @@ def openpi_process(url, specs, deadline, drop_s, out_q):
         t.start()
     for t in threads:
         t.join(max(1.0, deadline - time.time() + 30))
-    for r in recs:
-        if any(t.is_alive() for t in threads):
-            r["hung"] = True
-    out_q.put((recs, {}))
+    # A thread still running (hung) has `finished` False: the main process fails it.
+    out_q.put(([dict(r) for r in recs], {}))
 
 
 # ---- the server, and what is sampled from it ----
@@ -381,7 +427,10 @@ def main():
     proc, _ = start(args, port, hport)
     with NinaClient(url + "/ws") as c:
         meta = c.metadata()
-    mem = get_health(hport)[1]["memory"]
+    st, body, _ = get_health(hport)
+    if st != 200 or not body:
+        sys.exit(f"the server's /health on 127.0.0.1:{hport} answered {st}")
+    mem = body["memory"]
     budget = mem["budget_bytes"] + mem["reserve_bytes"]
 
     # Every client's pool and its expected replies, from `nina sample`.
@@ -492,22 +541,28 @@ def main():
     if unfinished:
         failures.append(f"{unfinished} client process(es) did not report")
     per_client = []
+    for d in [d for d in recs if "crashed" in d and "sent" not in d]:
+        failures.append(f"{d['name']}: the client crashed: {d['crashed']}")
+    recs = [d for d in recs if "sent" in d]
     for d in recs:
         broken_out = [t for t in d["broken"] if not in_window(t)]
         after = []
         for r in restarts:
             later = [t for t in d["good_times"] if t >= r["killed"]]
             after.append(round(min(later) - r["killed"], 3) if later else None)
-        lost = d["sent"] - d["answered"]
+        # A request still waiting for a connection when the run ended is not a lost reply.
+        lost = d["sent"] - d["answered"] - d["unanswered_at_deadline"]
         row = {k: d[k] for k in ("name", "kind", "sent", "answered", "good", "crossed", "errors", "error_samples",
-                                 "timeouts", "reconnects", "abandoned", "hung")}
+                                 "timeouts", "reconnects", "abandoned", "unanswered_at_deadline", "finished")}
+        row["crashed"] = d.get("crashed")
         row.update(lost=lost, broken_in_restarts=len(d["broken"]) - len(broken_out), broken_outside=len(broken_out),
                    first_good_after_kill_s=after, retried=len(d["retried_wait_ms"]),
                    retried_wait_ms_max=max(d["retried_wait_ms"], default=None))
         per_client.append(row)
         bad = {k: row[k] for k in ("lost", "crossed", "errors", "timeouts", "broken_outside") if row[k]}
-        if bad or d["hung"]:
-            failures.append(f"{d['name']}: {bad}{' hung' if d['hung'] else ''} {d['error_samples'][:2]}")
+        if bad or not d["finished"]:
+            why = "" if d["finished"] else f" did not finish ({d.get('crashed') or 'hung'})"
+            failures.append(f"{d['name']}: {bad}{why} {d['error_samples'][:2]}")
         if d["good"] == 0:
             failures.append(f"{d['name']}: no good reply at all")
         if any(a is None for a in after):
