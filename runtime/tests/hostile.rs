@@ -595,7 +595,7 @@ fn the_cpu_paths_scratch_stays_within_working_bytes() {
         let path = root().join(format!("tests/fixtures/nina/{case}/model.safetensors"));
         let model = NinaModel::open(&path, None).unwrap();
         let (f, v) = (model.config.flat_dim(), model.config.vlm_dim);
-        for threads in [1, 2, 3] {
+        for threads in [1, 2, 3, 8] {
             let mut e = CpuExec::new(&model).with_threads(threads);
             let bound = e.working_bytes(r);
             assert_eq!(

@@ -210,10 +210,35 @@ pub fn run(a: Args) -> Result<()> {
     let info = policy.backend().clone();
     let rules = policy.rules().clone();
     let about = policy.info().clone();
-    // The cost model: given, or measured here on this model and backend (64 chunks, best of 3).
+    // The most rows one executor call may have for its working memory (`Policy::working_bytes`,
+    // which grows with rows) to fit a quarter of the memory budget; no call, the measuring one
+    // included, is larger.
+    let quarter = a.max_memory_bytes / 4;
+    let fit = if policy.working_bytes(a.max_rows) <= quarter {
+        a.max_rows
+    } else {
+        let (mut lo, mut hi) = (0usize, a.max_rows);
+        while lo + 1 < hi {
+            let mid = lo + (hi - lo) / 2;
+            if policy.working_bytes(mid) <= quarter {
+                lo = mid
+            } else {
+                hi = mid
+            }
+        }
+        lo
+    };
+    anyhow::ensure!(
+        fit >= 1,
+        "the executor's working memory for a call of one chunk ({} bytes) passes a quarter of the memory budget of {} bytes (--max-memory-bytes); raise it",
+        policy.working_bytes(1),
+        a.max_memory_bytes
+    );
+    // The cost model: given, or measured here on this model and backend (64 chunks or what fits,
+    // best of 3).
     let per_unit = match a.row_cost_us {
         Some(us) => us,
-        None => worker::measure(&mut policy, 64)
+        None => worker::measure(&mut policy, 64.min(fit))
             .context("measuring the cost of a call (pass --row-cost-us to skip)")?,
     };
     let cost = worker::Cost::new(per_unit, a.row_cost_us.is_some());
@@ -230,36 +255,21 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         0.0
     };
-    // The largest executor call, whose working memory (`Policy::working_bytes`) is held in the
-    // memory budget from the start: with slices, four slices' rows at the measured cost (calls
-    // stay within it if the machine turns out faster), at least 64; without, a whole request of
-    // --max-rows. A call whose working memory would pass a quarter of the budget is made smaller:
-    // slices of fewer rows, or (without slices) requests of more rows are refused, naming it.
+    // The largest executor call, whose working memory is held in the memory budget from the start:
+    // with slices, four slices' rows at the measured cost (calls stay within it if the machine
+    // turns out faster), at least 64; without, a whole request of --max-rows; never more than fits
+    // a quarter of the budget (slices of fewer rows then, or, without slices, requests of more
+    // rows refused, naming it).
     let wanted = if slice_ms > 0.0 {
         ((slice_ms * 1e3 / per_unit.max(1e-6)).ceil() as usize)
             .saturating_mul(4)
             .max(64)
-            .min(a.max_rows)
     } else {
         a.max_rows
     };
-    let quarter = a.max_memory_bytes / 4;
-    let max_call_rows = if policy.working_bytes(wanted) <= quarter {
-        wanted
-    } else {
-        // The most rows that fit (working_bytes grows with rows).
-        let (mut lo, mut hi) = (1usize, wanted);
-        while lo + 1 < hi {
-            let mid = lo + (hi - lo) / 2;
-            if policy.working_bytes(mid) <= quarter {
-                lo = mid
-            } else {
-                hi = mid
-            }
-        }
-        lo
-    };
-    let working = policy.working_bytes(max_call_rows);
+    let max_call_rows = wanted.min(fit);
+    // The measuring call's rows too (at most 64, within `fit`): the executor keeps its buffers.
+    let working = policy.working_bytes(max_call_rows.max(64.min(fit)));
     let budget = net::Budget::with_working(
         a.max_memory_bytes,
         a.max_pending_bytes.max(a.max_frame_bytes),

@@ -74,7 +74,7 @@ impl Budget {
     ) -> Result<Arc<Self>, String> {
         if working > limit / 2 {
             return Err(format!(
-                "the executor's working memory for one call ({working} bytes) would take more than half of the memory budget of {limit} bytes (--max-memory-bytes); raise --max-memory-bytes, or lower --max-rows or --slice-ms"
+                "the executor's working memory for one call ({working} bytes) would take more than half of the memory budget of {limit} bytes (--max-memory-bytes); raise --max-memory-bytes"
             ));
         }
         let mut b = Budget::new(limit, pending_limit);

@@ -304,6 +304,8 @@ pub fn tanh_all<const FMA: bool>(x: &mut [f32]) {
 #[inline(always)]
 pub fn ensure(buf: &mut Vec<f32>, n: usize) {
     if buf.len() < n {
+        // Exactly what is needed (resize alone may double the capacity): `working_bytes` counts it.
+        buf.reserve_exact(n - buf.len());
         buf.resize(n, 0.0);
     }
 }

@@ -190,6 +190,22 @@ fn context(
 /// more than it saves: docs/performance.md).
 const PAR_MIN_ROWS: usize = 16;
 
+/// How many workers one observation's `n_samples` are split across, with `threads` threads.
+fn parts_for(threads: usize, n_samples: usize) -> usize {
+    if n_samples >= PAR_MIN_ROWS {
+        threads.min(n_samples / 4).max(1)
+    } else {
+        1
+    }
+}
+
+/// Equal shares of `chunk` rows, as many parts as that needs: with more threads than that (29
+/// samples on 7 threads: chunks of 5) the last parts would start past the end. (parts, chunk).
+fn shares(parts: usize, rows: usize) -> (usize, usize) {
+    let chunk = rows.div_ceil(parts.max(1)).max(1);
+    (rows.div_ceil(chunk).max(1), chunk)
+}
+
 /// The CPU executor.
 pub struct CpuExec {
     plan: Plan,
@@ -279,14 +295,14 @@ impl CpuExec {
     /// Bytes of scratch this executor holds now (its workers' rows, log-dets and step scratch, and
     /// the per-observation context): what [`Executor::working_bytes`] bounds.
     pub fn held_bytes(&self) -> usize {
-        let f = |v: &Vec<f32>| v.len() * 4;
+        let f = |v: &Vec<f32>| v.capacity() * 4;
         let workers: usize = self
             .workers
             .iter()
             .map(|w| {
                 let s = &w.sc;
                 f(&w.x)
-                    + w.ld.len() * 8
+                    + w.ld.capacity() * 8
                     + [&s.a, &s.b, &s.e, &s.s, &s.t, &s.x1, &s.tmp, &s.scores]
                         .into_iter()
                         .map(f)
@@ -304,11 +320,7 @@ impl CpuExec {
         n_samples: usize,
         inverse: bool,
     ) -> (Vec<f32>, Vec<f32>) {
-        let parts = if n_samples >= PAR_MIN_ROWS {
-            self.threads.min(n_samples / 4).max(1)
-        } else {
-            1
-        };
+        let parts = parts_for(self.threads, n_samples);
         // Too few samples to split: split the large products instead (`team`).
         let helper = if parts == 1 && (self.threads >= 2 || !Helper::KEPT) && self.pair {
             self.helper.take().or_else(|| Helper::spawn(self.fma))
@@ -346,8 +358,7 @@ impl CpuExec {
         let rows = n_samples;
         // Equal shares of `chunk` rows, as many parts as that needs: with more threads than that
         // (29 samples on 7 threads: chunks of 5) the last parts would start past the end.
-        let chunk = rows.div_ceil(parts.max(1)).max(1);
-        let parts = rows.div_ceil(chunk).max(1);
+        let (parts, chunk) = shares(parts, rows);
         if self.workers.len() < parts {
             self.workers.resize_with(parts, Worker::default);
         }
@@ -368,6 +379,8 @@ impl CpuExec {
                 kernels::ensure(&mut w.x, (r1 - r0) * f);
                 w.x[..(r1 - r0) * f].copy_from_slice(&obs_in[r0 * f..r1 * f]);
                 w.ld.clear();
+                // Exactly what is needed (resize alone may double the capacity): `working_bytes`.
+                w.ld.reserve_exact(r1 - r0);
                 w.ld.resize(r1 - r0, 0.0);
             }
             let (plan, ctx, fma) = (&self.plan, &self.ctx[..], self.fma);
@@ -547,9 +560,9 @@ impl Executor for CpuExec {
         &self.plan.cfg
     }
 
-    /// From the layout: each worker's rows (state, log-det, step scratch), for the largest share
-    /// of `rows` a worker gets in any call (all of them on one worker, or an equal share of a split
-    /// call, never more than `PAR_MIN_ROWS` beside), and the one observation's context.
+    /// From the layout: each worker's rows (state, log-det, step scratch) for the largest share of
+    /// one observation's samples it gets in any call of at most `rows` rows (the split rule of the
+    /// calls themselves), and the one observation's context.
     fn working_bytes(&self, rows: usize) -> usize {
         let fdim = self.plan.cfg.flat_dim();
         let (per_row, fixed) = match &self.plan.steps {
@@ -563,18 +576,20 @@ impl Executor for CpuExec {
                 .fold((0, 0), |a, b| (a.0.max(b.0), a.1.max(b.1))),
         };
         let row_bytes = (fdim + per_row) * 4 + 8;
-        // Worker 0 may have run a whole unsplit call (fewer than PAR_MIN_ROWS samples, or many
-        // observations of few samples); split calls give each of `threads` workers at most half.
-        let w0 = rows;
-        let others = if self.threads > 1 {
-            rows.div_ceil(2).max(PAR_MIN_ROWS.min(rows))
-        } else {
-            0
-        };
-        let worker_rows = w0.saturating_add(others.saturating_mul(self.threads - 1));
-        worker_rows
+        // Buffers are per observation (its samples split across workers) and kept at their largest:
+        // each worker's largest share over every sample count up to `rows`.
+        let mut most = vec![0usize; self.threads.max(1)];
+        for n in 1..=rows {
+            let (parts, chunk) = shares(parts_for(self.threads, n), n);
+            for (p, m) in most.iter_mut().enumerate().take(parts) {
+                *m = (*m).max(chunk.min(n - p * chunk));
+            }
+        }
+        let workers = most.iter().filter(|&&r| r > 0).count();
+        most.iter()
+            .sum::<usize>()
             .saturating_mul(row_bytes)
-            .saturating_add(fixed * 4 * self.threads)
+            .saturating_add(fixed * 4 * workers)
             .saturating_add((self.plan.cond_proj.out + self.plan.nctx) * 4)
     }
 
