@@ -13,7 +13,8 @@ use std::time::Duration;
 use tokio_tungstenite::tungstenite::Message;
 
 fn model_path() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/nina/mlp-paper/model.safetensors")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/fixtures/nina/mlp-paper/model.safetensors")
 }
 
 struct Server {

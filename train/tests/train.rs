@@ -525,7 +525,8 @@ fn bad_dataset_files_give_clear_errors() {
     assert!(e.contains("cannot read"), "{e}");
     // A valid safetensors file that is not a dataset.
     let e = Dataset::open(
-        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/nina/mlp-paper/model.safetensors"),
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../tests/fixtures/nina/mlp-paper/model.safetensors"),
     )
     .err()
     .unwrap()
