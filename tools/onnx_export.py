@@ -29,6 +29,7 @@ tools/test_onnx_export.py.
 import argparse
 import json
 import math
+import os
 import struct
 import sys
 
@@ -72,8 +73,13 @@ def load_model(path, config_path=None):
             cfg = json.load(f)
     elif "nina.config" in meta:
         cfg = json.loads(meta["nina.config"])
+    elif os.path.exists(os.path.join(os.path.dirname(path), "config.json")):
+        # A reference state_dict with its config.json beside it, as nina itself reads one.
+        with open(os.path.join(os.path.dirname(path), "config.json")) as f:
+            cfg = json.load(f)
     else:
-        raise SystemExit(f"{path} has no nina.config: give the reference hyperparameters with --config")
+        raise SystemExit(f"{path} has no nina.config and no config.json beside it: give the reference "
+                         "hyperparameters with --config")
     defaults = {"block_depth": 1, "n_heads": 1, "use_plu": True, "act_window_size": 10,
                 "action_dim": 7, "vlm_dim": 1024, "cond_dim": 256}
     for k, v in defaults.items():
