@@ -433,8 +433,13 @@ def main():
             if proc:
                 stop_server(proc)
     report["failures"] = failed
-    if args.json:
-        with open(args.json, "w") as f:
+    finish(report, failed, args.json)
+
+
+def finish(report, failed, json_path):
+    """Writes the report (if asked) and ends: exit 1 listing the failures, or says all passed."""
+    if json_path:
+        with open(json_path, "w") as f:
             json.dump(report, f, indent=1)
     if failed:
         print("FAILED:\n  " + "\n  ".join(failed))

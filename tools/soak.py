@@ -48,7 +48,6 @@ import os
 import random
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
@@ -62,7 +61,7 @@ import msgpack
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from loadtest import hostile, raise_nofile, rss_kb  # noqa: E402
+from loadtest import f32_bytes, finish, hostile, raise_nofile, rss_kb  # noqa: E402
 from nina_client import NinaClient, spawn_server  # noqa: E402
 
 try:
@@ -72,10 +71,6 @@ except ImportError:  # websockets < 13
 
 
 # ---- what each client sends, and what it must get back ----
-
-def f32_bytes(values):
-    return struct.pack(f"<{len(values)}f", *values)
-
 
 def pool_items(meta, name, n):
     """Client `name`'s observations: (key, values, task, seed), seeds distinct across clients."""
@@ -621,13 +616,7 @@ def main():
         print(f"; after its first {args.warm_s:g} s: RSS {w['rss_mb'][0]} -> {w['rss_mb'][1]} MB (max {w['rss_mb'][2]}), "
               f"fds {w['fds'][0]} -> {w['fds'][1]} (max {w['fds'][2]})" if w else "")
     print(f"neighbour: {neighbour}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=1)
-    if failures:
-        print("FAILED:\n  " + "\n  ".join(failures))
-        sys.exit(1)
-    print("all checks passed")
+    finish(report, failures, args.json)
 
 
 if __name__ == "__main__":
