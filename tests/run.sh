@@ -173,7 +173,7 @@ if "$PY" -c 'import metaworld, msgpack, websockets, packaging' 2> /dev/null; the
   "$PY" tools/loadtest.py --nina "$NINA" --clients 8 --requests 20 --slow-reader --storm 50 \
     --idle-sockets 300 --half-frames 20 --settle 3 --server-args "--handshake-timeout 2" --rss-bound-mb 400
   # In CI openpi-client must be there (.ci/run installs it): the soak's openpi clients are not left out.
-  opi=2; "$PY" -c 'import numpy, openpi_client' 2> /dev/null || { [ -z "${CI:-}" ] || exit 1; opi=0; }
+  opi=2; "$PY" -c 'import numpy, openpi_client' 2> /dev/null || { [ -z "${CI:-}" ] || { echo "soak: numpy or openpi-client missing (.ci/run installs them)"; exit 1; }; opi=0; }
   step "soak (3 minutes): 2 native + $opi openpi control loops at 50 ms, a batch client, the hostile neighbour, dropped connections, the server SIGKILLed and restarted twice; every reply against nina sample"
   "$PY" tools/soak.py --nina "$NINA" --minutes 3 --restarts 2 --native 2 --openpi "$opi" --sample-s 10 --drop-s 10 --warm-s 20 \
     --batch-samples 64 --json "$T/soak.json"
