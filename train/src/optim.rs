@@ -3,6 +3,10 @@
 //! with the step.
 
 use burn::module::{AutodiffModule, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::record::AdaptorRecord;
+use burn::optim::{
+    AdamW, AdamWConfig, AdamWState, AdaptiveMomentumState, LearningRate, SimpleOptimizer,
+};
 use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 use serde::{Deserialize, Serialize};
@@ -63,6 +67,407 @@ impl TriStage {
         } else {
             self.final_
         }
+    }
+}
+
+/// Whether `B` keeps its tensors in host memory (burn-flex, burn-ndarray, with or without autodiff),
+/// so that reading a tensor's values and making a tensor from values cost a copy at most. There the
+/// optimiser and the EMA run as one pass over each parameter's values ([`HostStep`]) instead of a
+/// dozen tensor operations and three module walks; on a GPU they stay tensor operations.
+pub fn host_backend<B: Backend>(device: &B::Device) -> bool {
+    matches!(
+        B::name(device).as_str(),
+        "flex" | "ndarray" | "autodiff<flex>" | "autodiff<ndarray>"
+    )
+}
+
+/// f32 values of a tensor (a host backend's are moved out without a copy when the tensor is unique).
+fn host_values<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .into_vec::<f32>()
+        .expect("f32 values")
+}
+
+fn host_tensor<B: Backend, const D: usize>(
+    v: Vec<f32>,
+    shape: burn::tensor::Shape,
+    device: &B::Device,
+) -> Tensor<B, D> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+/// AdamW's constants: betas, epsilon, decoupled weight decay.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamWParams {
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+    pub weight_decay: f32,
+}
+
+impl AdamWParams {
+    /// burn's `AdamW` with these constants (no AMSGrad, no cautious decay, no clipping).
+    pub fn burn(&self) -> AdamW {
+        AdamWConfig::new()
+            .with_beta_1(self.beta_1)
+            .with_beta_2(self.beta_2)
+            .with_epsilon(self.epsilon)
+            .with_weight_decay(self.weight_decay)
+            .build()
+    }
+
+    /// Step `time` (1-based) of AdamW on one parameter's values, in place, with the same f32
+    /// operations in the same order as burn's `AdamW`, so the same bits: m = m b1 + g (1 - b1),
+    /// v = v b2 + g g (1 - b2), m^ = m / (1 - b1^t), v^ = v / (1 - b2^t),
+    /// delta = m^ / (sqrt(v^) + eps), p = p (1 - lr wd) - delta lr. A first step starts from
+    /// m = v = 0, which gives burn's first-step values exactly (0 b + x = x).
+    pub fn update(&self, lr: f64, time: usize, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let n = p.len();
+        assert!(
+            g.len() == n && m.len() == n && v.len() == n,
+            "AdamW: a gradient or moment of another size than its parameter"
+        );
+        let (b1, b2, eps) = (self.beta_1, self.beta_2, self.epsilon);
+        let (f1, f2) = (1.0 - b1, 1.0 - b2);
+        let c1 = 1f32 - b1.powi(time as i32);
+        let c2 = 1f32 - b2.powi(time as i32);
+        let decay_rate = lr * self.weight_decay as f64;
+        let keep = (1.0 - decay_rate) as f32;
+        let lr32 = lr as f32;
+        let update = |p: &mut f32, g: f32, m: &mut f32, v: &mut f32, decay: bool| {
+            let mi = *m * b1 + g * f1;
+            let vi = *v * b2 + (g * g) * f2;
+            *m = mi;
+            *v = vi;
+            let delta = (mi / c1) / ((vi / c2).sqrt() + eps);
+            let pi = if decay { *p * keep } else { *p };
+            *p = pi - delta * lr32;
+        };
+        // Two loops, so that neither tests the decay per element (both vectorise).
+        let each = p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut()));
+        if decay_rate == 0.0 {
+            each.for_each(|((p, &g), (m, v))| update(p, g, m, v, false));
+        } else {
+            each.for_each(|((p, &g), (m, v))| update(p, g, m, v, true));
+        }
+    }
+}
+
+/// burn's `AdamW` as a `SimpleOptimizer` whose state and checkpoint records are `AdamW`'s; with
+/// `host` each parameter's step is [`AdamWParams::update`] on its values (the same bits: a test
+/// checks), else burn's tensor operations. nina-train keeps its optimiser state in this type's
+/// records, so checkpoints are the ones burn's `AdamW` writes.
+#[derive(Clone)]
+pub struct FusedAdamW {
+    plain: AdamW,
+    params: AdamWParams,
+    host: bool,
+}
+
+impl FusedAdamW {
+    pub fn new(params: AdamWParams, host: bool) -> Self {
+        FusedAdamW {
+            plain: params.burn(),
+            params,
+            host,
+        }
+    }
+}
+
+impl<B: Backend> SimpleOptimizer<B> for FusedAdamW {
+    type State<const D: usize> = AdamWState<B, D>;
+
+    fn step<const D: usize>(
+        &self,
+        lr: LearningRate,
+        tensor: Tensor<B, D>,
+        grad: Tensor<B, D>,
+        state: Option<Self::State<D>>,
+    ) -> (Tensor<B, D>, Option<Self::State<D>>) {
+        if !self.host {
+            return self.plain.step(lr, tensor, grad, state);
+        }
+        let device = tensor.device();
+        let shape = tensor.shape();
+        let n = shape.num_elements();
+        let mut p = host_values(tensor);
+        let g = host_values(grad);
+        let (time, mut m, mut v) = match state {
+            Some(s) => (
+                s.momentum.time + 1,
+                host_values(s.momentum.moment_1),
+                host_values(s.momentum.moment_2),
+            ),
+            None => (1, vec![0.0; n], vec![0.0; n]),
+        };
+        self.params.update(lr, time, &mut p, &g, &mut m, &mut v);
+        let state = moments_state(time, m, v, shape.clone(), &device);
+        (host_tensor(p, shape, &device), Some(state))
+    }
+
+    fn to_device<const D: usize>(state: Self::State<D>, device: &B::Device) -> Self::State<D> {
+        <AdamW as SimpleOptimizer<B>>::to_device(state, device)
+    }
+}
+
+fn moments_state<B: Backend, const D: usize>(
+    time: usize,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    shape: burn::tensor::Shape,
+    device: &B::Device,
+) -> AdamWState<B, D> {
+    AdamWState {
+        momentum: AdaptiveMomentumState {
+            time,
+            moment_1: host_tensor(m, shape.clone(), device),
+            moment_2: host_tensor(v, shape, device),
+            max_moment_2: None,
+        },
+    }
+}
+
+/// One parameter's entry of the optimiser records nina-train checkpoints (`optim_decay`,
+/// `optim_nodecay`): burn's `OptimizerAdaptor` record of [`FusedAdamW`].
+pub type OptRecord<B> = (ParamId, AdaptorRecord<FusedAdamW, B>);
+
+struct Moments {
+    time: usize,
+    m: Vec<f32>,
+    v: Vec<f32>,
+}
+
+/// The optimiser step and the EMA on a host backend, as one walk over the model per step and one
+/// pass over each parameter's values: AdamW ([`AdamWParams::update`]; weight decay for the decay
+/// group only) and then ema <- d ema + (1 - d) theta, the same f32 operations as the tensor path
+/// (`Opt` and [`Ema::update`]), so the same bits (a test checks). The moments and the EMA live
+/// here as host vectors; checkpoints convert them to and from the tensor path's records.
+pub struct HostStep {
+    decay: AdamWParams,
+    nodecay: AdamWParams,
+    decay_ids: HashSet<ParamId>,
+    moments: HashMap<ParamId, Moments>,
+    ema: HashMap<ParamId, Vec<f32>>,
+}
+
+impl HostStep {
+    /// Fresh moments; the EMA starts at `ema`'s values (the model's at a run's start).
+    pub fn new<B: Backend, M: Module<B>>(
+        decay: AdamWParams,
+        nodecay: AdamWParams,
+        decay_ids: &[ParamId],
+        ema: &M,
+    ) -> Self {
+        let mut c = HostCollect(HashMap::new());
+        ema.visit(&mut c);
+        HostStep {
+            decay,
+            nodecay,
+            decay_ids: decay_ids.iter().copied().collect(),
+            moments: HashMap::new(),
+            ema: c.0,
+        }
+    }
+
+    /// The optimiser step at learning rate `lr` with the gradients in `grads` (parameters found in
+    /// none are left as they are), then the EMA at decay `ema_decay`, over every parameter.
+    pub fn step<B: AutodiffBackend, M: AutodiffModule<B>>(
+        &mut self,
+        model: M,
+        lr: f64,
+        grads: &mut [burn::optim::GradientsParams],
+        ema_decay: f64,
+    ) -> M {
+        model.map(&mut Apply::<B> {
+            s: self,
+            grads,
+            lr,
+            ema_decay,
+            _b: std::marker::PhantomData,
+        })
+    }
+
+    /// `ema` (a module of the model's shapes and ids) holding the EMA's values.
+    pub fn ema_module<B: Backend, M: Module<B>>(&self, ema: M) -> M {
+        ema.map(&mut HostFill(&self.ema))
+    }
+
+    /// The moments as the tensor path's records: (decay group, no-decay group).
+    pub fn records<B: AutodiffBackend, M: AutodiffModule<B>, R: Default + Extend<OptRecord<B>>>(
+        &self,
+        model: &M,
+    ) -> (R, R) {
+        let mut r = ToRecords::<B> {
+            s: self,
+            decay: Vec::new(),
+            nodecay: Vec::new(),
+        };
+        model.visit(&mut r);
+        let (mut decay, mut nodecay) = (R::default(), R::default());
+        decay.extend(r.decay);
+        nodecay.extend(r.nodecay);
+        (decay, nodecay)
+    }
+
+    /// Moments from the tensor path's records, the EMA from `ema`'s values, the decay group from
+    /// `decay_ids` (a resumed run: its parameters have the checkpoint's ids).
+    pub fn load<B: AutodiffBackend, M: AutodiffModule<B>>(
+        &mut self,
+        model: &M,
+        decay_ids: &[ParamId],
+        records: impl IntoIterator<Item = OptRecord<B>>,
+        ema: &M::InnerModule,
+    ) {
+        self.decay_ids = decay_ids.iter().copied().collect();
+        let mut records: HashMap<ParamId, AdaptorRecord<FusedAdamW, B>> =
+            records.into_iter().collect();
+        let mut f = FromRecords::<B> {
+            records: &mut records,
+            moments: HashMap::new(),
+        };
+        model.visit(&mut f);
+        self.moments = f.moments;
+        let mut c = HostCollect(HashMap::new());
+        ema.visit(&mut c);
+        self.ema = c.0;
+    }
+}
+
+struct HostCollect(HashMap<ParamId, Vec<f32>>);
+
+impl<B: Backend> ModuleVisitor<B> for HostCollect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        self.0.insert(param.id, host_values(param.val()));
+    }
+}
+
+struct HostFill<'a>(&'a HashMap<ParamId, Vec<f32>>);
+
+impl<B: Backend> ModuleMapper<B> for HostFill<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let Some(v) = self.0.get(&param.id) else {
+            return param;
+        };
+        param.map(|t| {
+            let device = t.device();
+            host_tensor(v.clone(), t.shape(), &device)
+        })
+    }
+}
+
+struct Apply<'a, B> {
+    s: &'a mut HostStep,
+    grads: &'a mut [burn::optim::GradientsParams],
+    lr: f64,
+    ema_decay: f64,
+    _b: std::marker::PhantomData<B>,
+}
+
+impl<B: AutodiffBackend> ModuleMapper<B> for Apply<'_, B> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let (id, tensor, mapper) = param.consume();
+        let grad = self
+            .grads
+            .iter_mut()
+            .find_map(|g| g.remove::<B::InnerBackend, D>(id));
+        let (d32, k32) = (self.ema_decay as f32, (1.0 - self.ema_decay) as f32);
+        let tensor = match grad {
+            Some(g) => {
+                let require_grad = tensor.is_require_grad();
+                let inner = tensor.inner();
+                let (shape, device) = (inner.shape(), inner.device());
+                let mut p = host_values(inner);
+                let g = host_values(g);
+                let n = p.len();
+                let mo = self.s.moments.entry(id).or_insert_with(|| Moments {
+                    time: 0,
+                    m: vec![0.0; n],
+                    v: vec![0.0; n],
+                });
+                mo.time += 1;
+                let c = if self.s.decay_ids.contains(&id) {
+                    &self.s.decay
+                } else {
+                    &self.s.nodecay
+                };
+                c.update(self.lr, mo.time, &mut p, &g, &mut mo.m, &mut mo.v);
+                blend(self.s.ema.get_mut(&id), &p, d32, k32);
+                let t = Tensor::from_inner(host_tensor(p, shape, &device));
+                if require_grad {
+                    t.require_grad()
+                } else {
+                    t
+                }
+            }
+            None => {
+                // No gradient: the parameter stays; the EMA still moves toward it (as the tensor
+                // path's EMA, which blends every parameter).
+                let p = host_values(tensor.clone().inner());
+                blend(self.s.ema.get_mut(&id), &p, d32, k32);
+                tensor
+            }
+        };
+        Param::from_mapped_value(id, tensor, mapper)
+    }
+}
+
+/// ema <- ema d + theta (1 - d), as `Ema::update`'s tensor expression computes it in f32.
+fn blend(ema: Option<&mut Vec<f32>>, p: &[f32], d: f32, k: f32) {
+    let e = ema.expect("the EMA and the model have the same parameters");
+    assert_eq!(e.len(), p.len(), "an EMA value of another size than its parameter");
+    for (a, &b) in e.iter_mut().zip(p) {
+        *a = *a * d + b * k;
+    }
+}
+
+struct ToRecords<'a, B: AutodiffBackend> {
+    s: &'a HostStep,
+    decay: Vec<OptRecord<B>>,
+    nodecay: Vec<OptRecord<B>>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for ToRecords<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let Some(mo) = self.s.moments.get(&param.id) else {
+            return;
+        };
+        let v = param.val();
+        let state = moments_state::<B::InnerBackend, D>(
+            mo.time,
+            mo.m.clone(),
+            mo.v.clone(),
+            v.shape(),
+            &v.device(),
+        );
+        let group = if self.s.decay_ids.contains(&param.id) {
+            &mut self.decay
+        } else {
+            &mut self.nodecay
+        };
+        group.push((param.id, AdaptorRecord::from_state(state)));
+    }
+}
+
+struct FromRecords<'a, B: AutodiffBackend> {
+    records: &'a mut HashMap<ParamId, AdaptorRecord<FusedAdamW, B>>,
+    moments: HashMap<ParamId, Moments>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for FromRecords<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let Some(r) = self.records.remove(&param.id) else {
+            return;
+        };
+        let s: AdamWState<B::InnerBackend, D> = r.into_state();
+        self.moments.insert(
+            param.id,
+            Moments {
+                time: s.momentum.time,
+                m: host_values(s.momentum.moment_1),
+                v: host_values(s.momentum.moment_2),
+            },
+        );
     }
 }
 

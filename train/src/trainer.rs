@@ -4,11 +4,11 @@
 
 use crate::data::{Dataset, Sample};
 use crate::models::{Arch, Batch, Policy};
-use crate::optim::{groups, Ema, TriStage};
+use crate::optim::{ema_decay, groups, AdamWParams, Ema, FusedAdamW, HostStep, TriStage};
 use anyhow::{Context, Result};
 use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::adaptor::OptimizerAdaptor;
-use burn::optim::{AdamW, AdamWConfig, GradientsParams, Optimizer};
+use burn::optim::{GradientsParams, Optimizer};
 use burn::prelude::*;
 use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
 use burn::tensor::backend::AutodiffBackend;
@@ -127,7 +127,13 @@ pub struct State {
     pub wall_s: f64,
 }
 
-type Opt<B> = OptimizerAdaptor<AdamW, Policy<B>, B>;
+type Opt<B> = OptimizerAdaptor<FusedAdamW, Policy<B>, B>;
+
+/// `NINA_TRAIN_PLAIN_STEP=1`: the optimiser and the EMA as burn's tensor operations even on a host
+/// backend (for A/B timing; [`Trainer::with_tensor_step`] does the same for one trainer).
+fn plain_step() -> bool {
+    std::env::var_os("NINA_TRAIN_PLAIN_STEP").is_some_and(|v| v == "1")
+}
 
 pub struct Trainer<B: AutodiffBackend> {
     pub state: State,
@@ -135,6 +141,9 @@ pub struct Trainer<B: AutodiffBackend> {
     pub ema: Ema<B, Policy<B>>,
     opt_decay: Opt<B>,
     opt_nodecay: Opt<B>,
+    /// On a host backend, the optimiser and the EMA as one pass ([`HostStep`]); `None`: the
+    /// tensor path (`opt_decay`, `opt_nodecay`, `ema`).
+    host: Option<HostStep>,
     decay_ids: Vec<ParamId>,
     nodecay_ids: Vec<ParamId>,
     sched: TriStage,
@@ -210,14 +219,21 @@ impl<B: AutodiffBackend> Trainer<B> {
         device: B::Device,
     ) -> Result<Self> {
         let (decay_ids, nodecay_ids, _) = groups::<B, _>(&model);
-        let adam = |wd: f64| {
-            AdamWConfig::new()
-                .with_beta_1(0.9)
-                .with_beta_2(0.95)
-                .with_epsilon(1e-8)
-                .with_weight_decay(wd as f32)
-                .init::<B, Policy<B>>()
+        let adam_params = |wd: f64| AdamWParams {
+            beta_1: 0.9,
+            beta_2: 0.95,
+            epsilon: 1e-8,
+            weight_decay: wd as f32,
         };
+        let adam = |wd: f64| Opt::<B>::from(FusedAdamW::new(adam_params(wd), false));
+        let host = (crate::optim::host_backend::<B>(&device) && !plain_step()).then(|| {
+            HostStep::new(
+                adam_params(hyper.weight_decay),
+                adam_params(0.0),
+                &decay_ids,
+                &model,
+            )
+        });
         let train = data.samples(false);
         anyhow::ensure!(!train.is_empty(), "the dataset has no training episodes");
         anyhow::ensure!(
@@ -246,6 +262,7 @@ impl<B: AutodiffBackend> Trainer<B> {
         );
         Ok(Trainer {
             ema: Ema::new(&model),
+            host,
             opt_decay: adam(hyper.weight_decay),
             opt_nodecay: adam(0.0),
             sched: TriStage::reference(hyper.lr, hyper.steps).with_cooldown(hyper.cooldown),
@@ -328,7 +345,7 @@ impl<B: AutodiffBackend> Trainer<B> {
         let (a, h) = (&self.state.arch, &self.state.hyper);
         let f = a.horizon * a.action_dim;
         let mut rng = ChaCha8Rng::seed_from_u64(h.seed ^ 0x4e1d_0a7e);
-        let model = &self.ema.model;
+        let model = &self.valid_ema();
         let device = &self.device;
         let (mut total, mut rows) = (0.0, 0usize);
         for part in picked.chunks(256) {
@@ -419,13 +436,21 @@ impl<B: AutodiffBackend> Trainer<B> {
         };
         let t1 = Instant::now();
         let lr = self.sched.lr(k);
-        let m = self
-            .opt_decay
-            .step(lr, self.model.clone(), std::mem::take(&mut gd));
-        self.model = self.opt_nodecay.step(lr, m, std::mem::take(&mut gn));
-        let t2 = Instant::now();
-        self.state.step += 1;
-        self.ema.update(&self.model, self.state.step);
+        let t2;
+        if let Some(host) = &mut self.host {
+            let grads = &mut [std::mem::take(&mut gd), std::mem::take(&mut gn)];
+            self.model = host.step::<B, _>(self.model.clone(), lr, grads, ema_decay(k + 1));
+            t2 = Instant::now();
+            self.state.step += 1;
+        } else {
+            let m = self
+                .opt_decay
+                .step(lr, self.model.clone(), std::mem::take(&mut gd));
+            self.model = self.opt_nodecay.step(lr, m, std::mem::take(&mut gn));
+            t2 = Instant::now();
+            self.state.step += 1;
+            self.ema.update(&self.model, self.state.step);
+        }
         if prof {
             eprintln!(
                 "profile grads {:.3} optim {:.3} ema {:.3} ms",
@@ -522,14 +547,16 @@ impl<B: AutodiffBackend> Trainer<B> {
             .clone()
             .save_file(dir.join("model"), &r)
             .context("saving the model")?;
-        self.ema
-            .model
-            .clone()
+        self.valid_ema()
             .save_file(dir.join("ema"), &r)
             .context("saving the EMA")?;
-        r.record(self.opt_decay.to_record(), dir.join("optim_decay"))
+        let (decay, nodecay) = match &self.host {
+            Some(host) => host.records::<B, _, _>(&self.model),
+            None => (self.opt_decay.to_record(), self.opt_nodecay.to_record()),
+        };
+        r.record(decay, dir.join("optim_decay"))
             .context("saving the optimiser")?;
-        r.record(self.opt_nodecay.to_record(), dir.join("optim_nodecay"))
+        r.record(nodecay, dir.join("optim_nodecay"))
             .context("saving the optimiser")?;
         std::fs::write(
             dir.join("state.json"),
@@ -609,6 +636,11 @@ impl<B: AutodiffBackend> Trainer<B> {
         let (decay, nodecay, _) = groups::<B, _>(&t.model);
         t.decay_ids = decay;
         t.nodecay_ids = nodecay;
+        if let Some(host) = &mut t.host {
+            let mut records = t.opt_decay.to_record();
+            records.extend(t.opt_nodecay.to_record());
+            host.load::<B, _>(&t.model, &t.decay_ids, records, &t.ema.model);
+        }
         t.state = state;
         Ok(t)
     }
@@ -618,8 +650,21 @@ impl<B: AutodiffBackend> Trainer<B> {
         self.sched.lr(self.state.step)
     }
 
+    /// The EMA of the weights.
     pub fn valid_ema(&self) -> Policy<B::InnerBackend> {
-        self.ema.model.clone()
+        match &self.host {
+            Some(host) => host.ema_module(self.ema.model.clone()),
+            None => self.ema.model.clone(),
+        }
+    }
+
+    /// The optimiser and the EMA as burn's tensor operations (the path GPU backends take) even on a
+    /// host backend, for A/B timing and for tests that the one-pass step gives the same bits.
+    /// Before the first step only.
+    pub fn with_tensor_step(mut self) -> Self {
+        assert_eq!(self.state.step, 0, "with_tensor_step before the first step");
+        self.host = None;
+        self
     }
 
     pub fn valid(&self) -> Policy<B::InnerBackend> {

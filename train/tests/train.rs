@@ -182,8 +182,8 @@ fn resume_gives_the_same_state_as_an_uninterrupted_run() {
             param_values(&resumed.model.valid()),
         );
         let (ea, eb) = (
-            param_values(&straight.ema.model),
-            param_values(&resumed.ema.model),
+            param_values(&straight.valid_ema()),
+            param_values(&resumed.valid_ema()),
         );
         assert_eq!(a.len(), b.len());
         let d = a
@@ -829,4 +829,154 @@ fn heldout_loss_is_recorded_and_patience_stops_a_stalled_run() {
         2
     ));
     assert!(!nina_train::trainer::stalled(&[(1, 1.0), (2, 2.0)], 0));
+}
+
+/// Every float parameter's gradient, flattened in visiting order.
+fn param_grads<B: AutodiffBackend, M: AutodiffModule<B>>(
+    m: &M,
+    grads: &burn::optim::GradientsParams,
+) -> Vec<Vec<f32>> {
+    struct G<'a>(&'a burn::optim::GradientsParams, Vec<Vec<f32>>);
+    impl<B: AutodiffBackend> burn::module::ModuleVisitor<B> for G<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<B, D>>) {
+            let g = self.0.get::<B::InnerBackend, D>(p.id);
+            self.1.push(g.map_or_else(Vec::new, |g| g.into_data().to_vec::<f32>().unwrap()));
+        }
+    }
+    let mut g = G(grads, Vec::new());
+    m.visit(&mut g);
+    g.1
+}
+
+/// The fused pieces of a step on burn-flex (GELU as one node with flex's exact backward, the layer
+/// norm backward in one pass per row) give the gradients that burn-ndarray's composed ops give, on
+/// the same weights and batch; the fused AdamW gives burn's AdamW's bits, and the one-pass EMA the
+/// tensor expression's.
+#[test]
+fn the_fused_step_matches_the_plain_one() {
+    use burn::optim::{AdamWConfig, GradientsParams, SimpleOptimizer};
+    use nina_runtime::flow::convert::has_exact_fused_gelu;
+    use nina_train::optim::FusedAdamW;
+    type Nd = nina_train::NdarrayBackend;
+    type Inner = <Cpu as AutodiffBackend>::InnerBackend;
+    let _guard = serial();
+    assert!(has_exact_fused_gelu::<Cpu>(&Default::default()));
+    assert!(has_exact_fused_gelu::<Inner>(&Default::default()));
+    assert!(!has_exact_fused_gelu::<Nd>(&Default::default()));
+    // flex's f32 erf, tanh and exp (nina's vectorisable ones) against f64 libm.
+    let xs: Vec<f32> = (0..=20_000).map(|i| -10.0 + i as f32 / 1000.0).collect();
+    let x = Tensor::<Inner, 1>::from_floats(xs.as_slice(), &Default::default());
+    let vals = |t: Tensor<Inner, 1>| t.into_data().to_vec::<f32>().unwrap();
+    let (erf, tanh, exp) = (vals(x.clone().erf()), vals(x.clone().tanh()), vals(x.exp()));
+    for (i, &v) in xs.iter().enumerate() {
+        let v = v as f64;
+        assert!((erf[i] as f64 - libm::erf(v)).abs() < 1e-6, "erf({v}) = {}", erf[i]);
+        assert!((tanh[i] as f64 - v.tanh()).abs() < 1e-6, "tanh({v}) = {}", tanh[i]);
+        assert!(((exp[i] as f64 - v.exp()) / v.exp()).abs() < 3e-7, "exp({v}) = {}", exp[i]);
+    }
+    let data = lasa();
+    for kind in [Kind::NinaMlp, Kind::NinaTransformer, Kind::Flower] {
+        let h = Hyper {
+            dropout: 0.0,
+            sigma: 0.0,
+            ..hyper(4)
+        };
+        let flex = trainer(arch(kind, &data), h.clone(), &data);
+        let nd =
+            Trainer::<Nd>::new(arch(kind, &data), h, data.clone(), "lasa", Default::default())
+                .unwrap();
+        assert_eq!(param_values(&flex.model), param_values(&nd.model));
+        let (lf, ln) = (
+            flex.model.loss(&flex.batch(3), 0.0, true),
+            nd.model.loss(&nd.batch(3), 0.0, true),
+        );
+        let (vf, vn) = (
+            lf.clone().into_scalar() as f64,
+            ln.clone().into_scalar() as f64,
+        );
+        let gf = param_grads(&flex.model, &GradientsParams::from_grads(lf.backward(), &flex.model));
+        let gn = param_grads(&nd.model, &GradientsParams::from_grads(ln.backward(), &nd.model));
+        assert!(
+            (vf - vn).abs() <= 1e-4 * vn.abs().max(1.0),
+            "{}: loss {vf} on flex, {vn} on ndarray",
+            kind.as_str()
+        );
+        assert_eq!(gf.len(), gn.len());
+        let scale = gn.iter().flatten().fold(0f32, |m, v| m.max(v.abs()));
+        let mut worst = 0f32;
+        for (a, b) in gf.iter().zip(&gn) {
+            assert_eq!(a.len(), b.len(), "{}: a gradient is missing", kind.as_str());
+            for (x, y) in a.iter().zip(b) {
+                worst = worst.max((x - y).abs());
+            }
+        }
+        println!(
+            "{}: loss {vf:.6} / {vn:.6}, gradients max |flex - ndarray| {worst:.2e} (largest {scale:.2e})",
+            kind.as_str()
+        );
+        assert!(scale > 0.0 && worst <= 1e-4 * scale, "{}: {worst} of {scale}", kind.as_str());
+    }
+
+    // AdamW: five steps on the same values, fused (host) against burn's, with and without decay.
+    let d = Default::default();
+    let t = |seed: u64| {
+        Tensor::<Inner, 2>::random([7, 33], burn::tensor::Distribution::Normal(0.0, 1.0), &d)
+            .mul_scalar(seed as f64 * 0.5 + 0.1)
+    };
+    for wd in [0.05f32, 0.0] {
+        let cfg = AdamWConfig::new()
+            .with_beta_1(0.9)
+            .with_beta_2(0.95)
+            .with_epsilon(1e-8)
+            .with_weight_decay(wd);
+        let plain = cfg.build();
+        let params = nina_train::optim::AdamWParams {
+            beta_1: 0.9,
+            beta_2: 0.95,
+            epsilon: 1e-8,
+            weight_decay: wd,
+        };
+        let fused = FusedAdamW::new(params, true);
+        let mut p1 = t(1);
+        let mut p2 = p1.clone();
+        let (mut s1, mut s2) = (None, None);
+        for k in 0..5u64 {
+            let g = t(k + 2);
+            let lr = 1e-3 * (k + 1) as f64;
+            (p1, s1) = plain.step(lr, p1, g.clone(), s1);
+            (p2, s2) = fused.step(lr, p2, g, s2);
+        }
+        let bits = |x: Tensor<Inner, 2>| x.into_data().to_vec::<f32>().unwrap();
+        assert_eq!(bits(p1), bits(p2), "AdamW (wd {wd}): parameters");
+        let (s1, s2) = (s1.unwrap().momentum, s2.unwrap().momentum);
+        assert_eq!(s1.time, s2.time);
+        assert_eq!(bits(s1.moment_1), bits(s2.moment_1), "AdamW (wd {wd}): m");
+        assert_eq!(bits(s1.moment_2), bits(s2.moment_2), "AdamW (wd {wd}): v");
+    }
+
+    // The whole step: the one-pass optimiser and EMA (host) against burn's tensor operations, four
+    // steps each, then a checkpoint of the host path resumed for two more: the same bits.
+    for kind in [Kind::NinaMlp, Kind::Mse] {
+        let mut host = trainer(arch(kind, &data), hyper(6), &data);
+        let mut tensor = trainer(arch(kind, &data), hyper(6), &data).with_tensor_step();
+        for _ in 0..4 {
+            assert_eq!(host.step(), tensor.step(), "{}: loss", kind.as_str());
+        }
+        assert_eq!(param_values(&host.model), param_values(&tensor.model), "{}", kind.as_str());
+        assert_eq!(
+            param_values(&host.valid_ema()),
+            param_values(&tensor.valid_ema()),
+            "{}: EMA",
+            kind.as_str()
+        );
+        assert_ne!(param_values(&host.valid_ema()), param_values(&host.model.valid()));
+        let dir = tmp(&format!("host-step-{}", kind.as_str()));
+        host.save(&dir).unwrap();
+        let mut resumed = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
+        for _ in 0..2 {
+            assert_eq!(resumed.step(), tensor.step(), "{}: resumed loss", kind.as_str());
+        }
+        assert_eq!(param_values(&resumed.model), param_values(&tensor.model));
+        assert_eq!(param_values(&resumed.valid_ema()), param_values(&tensor.valid_ema()));
+    }
 }

@@ -82,9 +82,30 @@ pub fn layer_norm_back<B: Backend>(n: &LayerNorm<B>) -> model::LayerNorm {
     model::LayerNorm { weight, bias }
 }
 
-/// Exact GELU, x * (1 + erf(x / sqrt 2)) / 2, written with tensor ops so that autodiff differentiates
-/// erf exactly (burn's built-in `gelu` backward uses the tanh approximation's derivative).
+/// Exact GELU, x * (1 + erf(x / sqrt 2)) / 2.
+///
+/// On burn-flex (with or without autodiff over it) this is the backend's own `gelu`: one pass
+/// forward, and under autodiff one node whose backward is flex's exact
+/// `0.5 (1 + erf(x / sqrt 2)) + x exp(-x^2 / 2) / sqrt(2 pi)`, instead of five differentiable
+/// primitives. Other backends keep the composition of tensor ops, so that autodiff differentiates
+/// erf exactly: their built-in `gelu` backward (burn-backend's default, which burn-ndarray and
+/// cubecl keep) is the tanh approximation's derivative. Both give the same values; the gradients
+/// agree to float rounding (`tests` in nina-train check them against each other).
 pub fn gelu<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    if has_exact_fused_gelu::<B>(&x.device()) {
+        return burn::tensor::activation::gelu(x);
+    }
+    gelu_composed(x)
+}
+
+/// [`gelu`] as a composition of tensor ops, on every backend.
+pub fn gelu_composed<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
     let e = (x.clone() * std::f64::consts::FRAC_1_SQRT_2).erf();
     x * (e + 1.0) * 0.5
+}
+
+/// Whether `B`'s own `gelu` is the exact erf GELU with an exact backward: burn-flex's, directly or
+/// under burn-autodiff (by the names those backends give themselves).
+pub fn has_exact_fused_gelu<B: Backend>(device: &B::Device) -> bool {
+    matches!(B::name(device).as_str(), "flex" | "autodiff<flex>")
 }
