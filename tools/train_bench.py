@@ -341,6 +341,10 @@ def main():
     ap.add_argument("--sigma", type=float, default=0.03)
     ap.add_argument("--no-torch", action="store_true")
     ap.add_argument("--before", help="an older nina-train binary (no `throughput --data`): rows timed through `train`")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="rounds: every row measured this many times, round after round (so a machine "
+                         "whose speed drifts slows both sides alike); the table gives medians, and each "
+                         "ratio is the median of the rounds' own ratios (nina and PyTorch back to back)")
     ap.add_argument("--json")
     # The PyTorch measurement's own process.
     ap.add_argument("--torch-worker", action="store_true", help=argparse.SUPPRESS)
@@ -348,8 +352,8 @@ def main():
     a = ap.parse_args()
     if a.torch_worker:
         return torch_worker(a)
-    if not (1 <= a.batch <= 65536 and 2 <= a.steps <= 1_000_000):
-        ap.error("--batch must be in [1, 65536] and --steps in [2, 1000000]")
+    if not (1 <= a.batch <= 65536 and 2 <= a.steps <= 1_000_000 and 1 <= a.repeat <= 100):
+        ap.error("--batch must be in [1, 65536], --steps in [2, 1000000] and --repeat in [1, 100]")
     heads = [h for h in a.heads.split(",") if h]
     for h in heads:
         if h not in HEADS:
@@ -368,26 +372,51 @@ def main():
     print(f"conditions: {cond['cpu']}, {cond['cores']} cores, load {cond['load_before'][0]:.2f} before; "
           f"batch {a.batch}, {a.steps} steps each (the first untimed), data {a.data}")
     rows = []
+    for rnd in range(a.repeat):
+        if a.repeat > 1:
+            print(f"round {rnd + 1} of {a.repeat}", flush=True)
+        rows += one_round(a, heads, threads, have_torch, rnd)
+    cond["load_after"] = os.getloadavg()
+    problems = check(rows, heads)
+    print_table(a, rows, heads, threads)
+    print(f"load average after: {cond['load_after'][0]:.2f}")
+    if a.json:
+        json.dump({"conditions": cond, "rows": rows}, open(a.json, "w"), indent=1)
+    if problems:
+        print("FAILED checks:\n  " + "\n  ".join(problems))
+        sys.exit(1)
+
+
+def one_round(a, heads, threads, have_torch, rnd):
+    """Every row once, each in its own process: for each head and thread count, nina-train on each
+    backend, the older binary, then the PyTorch loop."""
+    rows = []
     for h in heads:
         for t in threads:
             for b in [x for x in a.backends.split(",") if x]:
                 r = nina_row(a.nina_train, b, h, a.data, a.batch, a.steps, t, a.dropout)
+                r["round"] = rnd
                 rows.append(r)
                 print(f"  {h:17} {t} thr  nina-train {b:5} {r['samples_per_s']:8.1f} samples/s "
                       f"{r['ms_per_step']:7.2f} ms/step  cores busy {r['cores_busy']:.2f}  "
                       f"loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}  ({r['params']} params)", flush=True)
             if a.before:
                 r = before_row(a.before, h, a.data, a.batch, a.steps, t, a.dropout)
+                r["round"] = rnd
                 rows.append(r)
                 print(f"  {h:17} {t} thr  nina-train before {r['samples_per_s']:7.1f} samples/s "
                       f"{r['ms_per_step']:7.2f} ms/step  cores busy {r['cores_busy']:.2f}", flush=True)
             if have_torch and h.startswith("nina"):
                 r = torch_row(h, a.data, a.batch, a.steps, t, a.dropout, a.sigma)
+                r["round"] = rnd
                 rows.append(r)
                 print(f"  {h:17} {t} thr  pytorch eager    {r['samples_per_s']:8.1f} samples/s "
                       f"{r['ms_per_step']:7.2f} ms/step  cores busy {r['cores_busy']:.2f}  "
                       f"loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}  ({r['params']} params)", flush=True)
-    cond["load_after"] = os.getloadavg()
+    return rows
+
+
+def check(rows, heads):
     problems = []
     for r in rows:
         if r["side"] == "nina-train before":
@@ -401,25 +430,44 @@ def main():
         counts = {r["params"] for r in rows if r["kind"] == h and r["params"] is not None}
         if len(counts) > 1:
             problems.append(f"{h}: the two sides train different parameter counts {sorted(counts)}")
+    return problems
+
+
+def median(v):
+    v = sorted(v)
+    n = len(v)
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+
+
+def cell(v):
+    """A median, with the range over rounds when there are several."""
+    if not v:
+        return "-"
+    return f"{median(v):.0f}" if len(v) == 1 else f"{median(v):.0f} ({min(v):.0f}-{max(v):.0f})"
+
+
+def print_table(a, rows, heads, threads):
     cols = [b for b in a.backends.split(",") if b] + (["before"] if a.before else [])
     print("\n| head | threads | " + " | ".join(
-        [f"nina-train {b} samples/s" for b in cols]) + " | PyTorch eager samples/s | best nina / PyTorch |")
+        [f"nina-train {b} samples/s" for b in cols]) + " | PyTorch eager samples/s | nina / PyTorch |")
     print("|---|---:|" + "---:|" * (len(cols) + 2))
     for h in heads:
         for t in threads:
-            mine = {r["backend_flag"]: r["samples_per_s"] for r in rows
-                    if r["side"].startswith("nina-train") and r["kind"] == h and r["threads"] == t}
-            pt = [r["samples_per_s"] for r in rows if r["side"] == "pytorch-eager" and r["kind"] == h and r["threads"] == t]
-            now = [v for k, v in mine.items() if k != "before"]
-            ratio = f"{max(now) / pt[0]:.2f}x" if pt and now else "-"
-            cells = " | ".join(f"{mine[b]:.0f}" if b in mine else "-" for b in cols)
-            print(f"| {h} | {t} | {cells} | " + (f"{pt[0]:.0f} | {ratio} |" if pt else "- | - |"))
-    print(f"load average after: {cond['load_after'][0]:.2f}")
-    if a.json:
-        json.dump({"conditions": cond, "rows": rows}, open(a.json, "w"), indent=1)
-    if problems:
-        print("FAILED checks:\n  " + "\n  ".join(problems))
-        sys.exit(1)
+            sel = [r for r in rows if r["kind"] == h and r["threads"] == t]
+            mine = {b: [r["samples_per_s"] for r in sel if r["side"].startswith("nina-train")
+                        and r["backend_flag"] == b] for b in cols}
+            pt = {r["round"]: r["samples_per_s"] for r in sel if r["side"] == "pytorch-eager"}
+            # Per round: the best current nina backend over PyTorch in the same round.
+            ratios = []
+            for rnd, p in pt.items():
+                now = [r["samples_per_s"] for r in sel if r["side"].startswith("nina-train")
+                       and r["backend_flag"] != "before" and r["round"] == rnd]
+                if now:
+                    ratios.append(max(now) / p)
+            ratio = "-" if not ratios else (f"{median(ratios):.2f}x" if len(ratios) == 1 else
+                                            f"{median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f})")
+            cells = " | ".join(cell(mine[b]) for b in cols)
+            print(f"| {h} | {t} | {cells} | {cell(list(pt.values()))} | {ratio} |")
 
 
 if __name__ == "__main__":

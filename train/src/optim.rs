@@ -270,13 +270,15 @@ impl HostStep {
         }
     }
 
-    /// The optimiser step at learning rate `lr` with the gradients in `grads` (parameters found in
-    /// none are left as they are), then the EMA at decay `ema_decay`, over every parameter.
+    /// The optimiser step at learning rate `lr`, then the EMA at decay `ema_decay`, over every
+    /// parameter. A parameter's gradient is the weighted sum of its gradients in `grads`, in order
+    /// (`g w + g' w' + ...`, as `WeightedSum` in the trainer computes it for data-parallel shards;
+    /// a weight of 1 multiplies nothing); a parameter found in none is left as it is.
     pub fn step<B: AutodiffBackend, M: AutodiffModule<B>>(
         &mut self,
         model: M,
         lr: f64,
-        grads: &mut [burn::optim::GradientsParams],
+        grads: &mut [(f64, burn::optim::GradientsParams)],
         ema_decay: f64,
     ) -> M {
         model.map(&mut Apply::<B> {
@@ -358,7 +360,7 @@ impl<B: Backend> ModuleMapper<B> for HostFill<'_> {
 
 struct Apply<'a, B> {
     s: &'a mut HostStep,
-    grads: &'a mut [burn::optim::GradientsParams],
+    grads: &'a mut [(f64, burn::optim::GradientsParams)],
     lr: f64,
     ema_decay: f64,
     _b: std::marker::PhantomData<B>,
@@ -367,10 +369,25 @@ struct Apply<'a, B> {
 impl<B: AutodiffBackend> ModuleMapper<B> for Apply<'_, B> {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
         let (id, tensor, mapper) = param.consume();
-        let grad = self
-            .grads
-            .iter_mut()
-            .find_map(|g| g.remove::<B::InnerBackend, D>(id));
+        let mut grad: Option<Vec<f32>> = None;
+        for (w, g) in self.grads.iter_mut() {
+            let Some(t) = g.remove::<B::InnerBackend, D>(id) else {
+                continue;
+            };
+            let mut t = host_values(t);
+            if *w != 1.0 {
+                let w = *w as f32;
+                t.iter_mut().for_each(|x| *x *= w);
+            }
+            grad = Some(match grad {
+                Some(mut a) => {
+                    assert_eq!(a.len(), t.len(), "shards' gradients of different sizes");
+                    a.iter_mut().zip(&t).for_each(|(a, b)| *a += b);
+                    a
+                }
+                None => t,
+            });
+        }
         let (d32, k32) = (self.ema_decay as f32, (1.0 - self.ema_decay) as f32);
         let tensor = match grad {
             Some(g) => {
@@ -378,7 +395,6 @@ impl<B: AutodiffBackend> ModuleMapper<B> for Apply<'_, B> {
                 let inner = tensor.inner();
                 let (shape, device) = (inner.shape(), inner.device());
                 let mut p = host_values(inner);
-                let g = host_values(g);
                 let n = p.len();
                 let mo = self.s.moments.entry(id).or_insert_with(|| Moments {
                     time: 0,

@@ -387,14 +387,15 @@ impl<B: AutodiffBackend> Trainer<B> {
         let host = self.host_batch(k);
         let (sigma, clamp) = (h.sigma, h.noise_clamp);
         let shards = shard_ranges(host.n, h.threads);
-        let (value, mut gd, mut gn) = if shards.len() == 1 {
+        // (rows, loss, decay grads, no-decay grads) of each shard.
+        let parts: Vec<(f64, f64, GradientsParams, GradientsParams)> = if shards.len() == 1 {
             let batch = host.rows(0..host.n, &self.device);
             let loss = self.model.loss(&batch, sigma, clamp);
             let value = scalar(&loss);
             let mut grads = loss.backward();
             let gd = GradientsParams::from_params(&mut grads, &self.model, &self.decay_ids);
             let gn = GradientsParams::from_params(&mut grads, &self.model, &self.nodecay_ids);
-            (value, gd, gn)
+            vec![(host.n as f64, value, gd, gn)]
         } else {
             // Shard 0 on this thread with the model itself; the others each on a thread with a
             // copy whose parameters are fresh graph leaves (same ids, same values, no copy of
@@ -432,17 +433,37 @@ impl<B: AutodiffBackend> Trainer<B> {
                     )
                     .collect()
             });
-            average_shards(parts, host.n as f64, model)
+            parts
+        };
+        let n = host.n as f64;
+        let value = if parts.len() == 1 {
+            parts[0].1
+        } else {
+            parts.iter().map(|(r, v, _, _)| r * v).sum::<f64>() / n
         };
         let t1 = Instant::now();
         let lr = self.sched.lr(k);
         let t2;
         if let Some(host) = &mut self.host {
-            let grads = &mut [std::mem::take(&mut gd), std::mem::take(&mut gn)];
-            self.model = host.step::<B, _>(self.model.clone(), lr, grads, ema_decay(k + 1));
+            // The shards' gradients are averaged in the same pass (weights rows / n; one shard: 1).
+            let one = parts.len() == 1;
+            let (mut d, mut nd): (Vec<_>, Vec<_>) = (Vec::new(), Vec::new());
+            for (rows, _, gd, gn) in parts {
+                let w = if one { 1.0 } else { rows / n };
+                d.push((w, gd));
+                nd.push((w, gn));
+            }
+            d.extend(nd);
+            self.model = host.step::<B, _>(self.model.clone(), lr, &mut d, ema_decay(k + 1));
             t2 = Instant::now();
             self.state.step += 1;
         } else {
+            let (mut gd, mut gn) = if parts.len() == 1 {
+                let (_, _, gd, gn) = parts.into_iter().next().expect("one shard");
+                (gd, gn)
+            } else {
+                average_shards(parts, n, &self.model)
+            };
             let m = self
                 .opt_decay
                 .step(lr, self.model.clone(), std::mem::take(&mut gd));
@@ -770,14 +791,13 @@ impl<B: AutodiffBackend> ModuleMapper<B> for FreshLeaves {
     }
 }
 
-/// (loss, decay grads, no-decay grads) of the whole batch from its shards': each shard's mean
-/// weighted by its rows.
+/// (decay grads, no-decay grads) of the whole batch from its shards': each shard's mean weighted
+/// by its rows.
 fn average_shards<B: AutodiffBackend>(
     parts: Vec<(f64, f64, GradientsParams, GradientsParams)>,
     n: f64,
     model: &Policy<B>,
-) -> (f64, GradientsParams, GradientsParams) {
-    let value = parts.iter().map(|(r, v, _, _)| r * v).sum::<f64>() / n;
+) -> (GradientsParams, GradientsParams) {
     let (mut decay, mut nodecay): (Vec<_>, Vec<_>) = (Vec::new(), Vec::new());
     for (rows, _, gd, gn) in parts {
         decay.push((rows / n, gd));
@@ -792,7 +812,7 @@ fn average_shards<B: AutodiffBackend>(
     let gd = std::mem::take(&mut sum.out);
     sum.parts = nodecay;
     model.visit(&mut sum);
-    (value, gd, sum.out)
+    (gd, sum.out)
 }
 
 /// Visits a module's float parameters, registering in `out` the weighted sum of each one's

@@ -956,9 +956,13 @@ fn the_fused_step_matches_the_plain_one() {
 
     // The whole step: the one-pass optimiser and EMA (host) against burn's tensor operations, four
     // steps each, then a checkpoint of the host path resumed for two more: the same bits.
-    for kind in [Kind::NinaMlp, Kind::Mse] {
-        let mut host = trainer(arch(kind, &data), hyper(6), &data);
-        let mut tensor = trainer(arch(kind, &data), hyper(6), &data).with_tensor_step();
+    for (kind, threads) in [(Kind::NinaMlp, 1), (Kind::Mse, 1), (Kind::NinaMlp, 2)] {
+        let h = Hyper {
+            threads,
+            ..hyper(6)
+        };
+        let mut host = trainer(arch(kind, &data), h.clone(), &data);
+        let mut tensor = trainer(arch(kind, &data), h, &data).with_tensor_step();
         for _ in 0..4 {
             assert_eq!(host.step(), tensor.step(), "{}: loss", kind.as_str());
         }

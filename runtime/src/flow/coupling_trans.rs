@@ -2,8 +2,8 @@
 //! (D values each), x1 = tokens [0, T/2), x2 = tokens [T/2, T). `TransformerBlock`: input_proj, N pre-LN
 //! sub-blocks (self-attention; cross-attention onto the single projected condition token), norm3,
 //! and two heads Linear(h, 2h) -> GELU -> Dropout -> Linear(2h, D) giving raw s and t.
-//! The cross-attention is computed in full here (training applies attention dropout to its single
-//! weight); the fast paths use its exact shortcut out_proj(v_proj(k)).
+//! The cross-attention takes its exact shortcut out_proj(v_proj(k)) here too (as the fast paths do),
+//! unless training applies attention dropout to its single weight: then it is computed in full.
 
 use super::convert::{gelu, layer_norm, layer_norm_back, linear, linear_back, tensor2, to_vec};
 use crate::model;
@@ -71,8 +71,20 @@ impl<B: Backend> Attention<B> {
     }
 
     /// q_in [B, Lq, h], kv_in [B, Lk, h] -> [B, Lq, h].
+    ///
+    /// With one key (the cross-attention onto the condition token) and no attention dropout this
+    /// is `out_proj(v(kv_in))` for every query, computed once per sample and broadcast: the softmax
+    /// of one score is exactly 1, so the full path gives the same values, and it gives the q and k
+    /// projections exactly zero gradient. (With attention dropout the one weight is dropped or
+    /// scaled, and the full path runs.)
     pub fn forward(&self, q_in: Tensor<B, 3>, kv_in: Tensor<B, 3>) -> Tensor<B, 3> {
         let [b, lq, h] = q_in.dims();
+        if kv_in.dims()[1] == 1 && self.dropout.prob == 0.0 {
+            return self
+                .out_proj
+                .forward(self.v.forward(kv_in))
+                .expand([b, lq, h]);
+        }
         let hd = h / self.heads;
         let q = self.split_heads(self.q.forward(q_in));
         let k = self.split_heads(self.k.forward(kv_in.clone()));
