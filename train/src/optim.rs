@@ -122,7 +122,15 @@ impl AdamWParams {
     /// v = v b2 + g g (1 - b2), m^ = m / (1 - b1^t), v^ = v / (1 - b2^t),
     /// delta = m^ / (sqrt(v^) + eps), p = p (1 - lr wd) - delta lr. A first step starts from
     /// m = v = 0, which gives burn's first-step values exactly (0 b + x = x).
-    pub fn update(&self, lr: f64, time: usize, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    pub fn update(
+        &self,
+        lr: f64,
+        time: usize,
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+    ) {
         let n = p.len();
         assert!(
             g.len() == n && m.len() == n && v.len() == n,
@@ -431,7 +439,11 @@ impl<B: AutodiffBackend> ModuleMapper<B> for Apply<'_, B> {
 /// ema <- ema d + theta (1 - d), as `Ema::update`'s tensor expression computes it in f32.
 fn blend(ema: Option<&mut Vec<f32>>, p: &[f32], d: f32, k: f32) {
     let e = ema.expect("the EMA and the model have the same parameters");
-    assert_eq!(e.len(), p.len(), "an EMA value of another size than its parameter");
+    assert_eq!(
+        e.len(),
+        p.len(),
+        "an EMA value of another size than its parameter"
+    );
     for (a, &b) in e.iter_mut().zip(p) {
         *a = *a * d + b * k;
     }

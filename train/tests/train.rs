@@ -840,7 +840,8 @@ fn param_grads<B: AutodiffBackend, M: AutodiffModule<B>>(
     impl<B: AutodiffBackend> burn::module::ModuleVisitor<B> for G<'_> {
         fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<B, D>>) {
             let g = self.0.get::<B::InnerBackend, D>(p.id);
-            self.1.push(g.map_or_else(Vec::new, |g| g.into_data().to_vec::<f32>().unwrap()));
+            self.1
+                .push(g.map_or_else(Vec::new, |g| g.into_data().to_vec::<f32>().unwrap()));
         }
     }
     let mut g = G(grads, Vec::new());
@@ -870,9 +871,21 @@ fn the_fused_step_matches_the_plain_one() {
     let (erf, tanh, exp) = (vals(x.clone().erf()), vals(x.clone().tanh()), vals(x.exp()));
     for (i, &v) in xs.iter().enumerate() {
         let v = v as f64;
-        assert!((erf[i] as f64 - libm::erf(v)).abs() < 1e-6, "erf({v}) = {}", erf[i]);
-        assert!((tanh[i] as f64 - v.tanh()).abs() < 1e-6, "tanh({v}) = {}", tanh[i]);
-        assert!(((exp[i] as f64 - v.exp()) / v.exp()).abs() < 3e-7, "exp({v}) = {}", exp[i]);
+        assert!(
+            (erf[i] as f64 - libm::erf(v)).abs() < 1e-6,
+            "erf({v}) = {}",
+            erf[i]
+        );
+        assert!(
+            (tanh[i] as f64 - v.tanh()).abs() < 1e-6,
+            "tanh({v}) = {}",
+            tanh[i]
+        );
+        assert!(
+            ((exp[i] as f64 - v.exp()) / v.exp()).abs() < 3e-7,
+            "exp({v}) = {}",
+            exp[i]
+        );
     }
     let data = lasa();
     for kind in [Kind::NinaMlp, Kind::NinaTransformer, Kind::Flower] {
@@ -882,9 +895,14 @@ fn the_fused_step_matches_the_plain_one() {
             ..hyper(4)
         };
         let flex = trainer(arch(kind, &data), h.clone(), &data);
-        let nd =
-            Trainer::<Nd>::new(arch(kind, &data), h, data.clone(), "lasa", Default::default())
-                .unwrap();
+        let nd = Trainer::<Nd>::new(
+            arch(kind, &data),
+            h,
+            data.clone(),
+            "lasa",
+            Default::default(),
+        )
+        .unwrap();
         assert_eq!(param_values(&flex.model), param_values(&nd.model));
         let (lf, ln) = (
             flex.model.loss(&flex.batch(3), 0.0, true),
@@ -894,8 +912,14 @@ fn the_fused_step_matches_the_plain_one() {
             lf.clone().into_scalar() as f64,
             ln.clone().into_scalar() as f64,
         );
-        let gf = param_grads(&flex.model, &GradientsParams::from_grads(lf.backward(), &flex.model));
-        let gn = param_grads(&nd.model, &GradientsParams::from_grads(ln.backward(), &nd.model));
+        let gf = param_grads(
+            &flex.model,
+            &GradientsParams::from_grads(lf.backward(), &flex.model),
+        );
+        let gn = param_grads(
+            &nd.model,
+            &GradientsParams::from_grads(ln.backward(), &nd.model),
+        );
         assert!(
             (vf - vn).abs() <= 1e-4 * vn.abs().max(1.0),
             "{}: loss {vf} on flex, {vn} on ndarray",
@@ -914,7 +938,11 @@ fn the_fused_step_matches_the_plain_one() {
             "{}: loss {vf:.6} / {vn:.6}, gradients max |flex - ndarray| {worst:.2e} (largest {scale:.2e})",
             kind.as_str()
         );
-        assert!(scale > 0.0 && worst <= 1e-4 * scale, "{}: {worst} of {scale}", kind.as_str());
+        assert!(
+            scale > 0.0 && worst <= 1e-4 * scale,
+            "{}: {worst} of {scale}",
+            kind.as_str()
+        );
     }
 
     // AdamW: five steps on the same values, fused (host) against burn's, with and without decay.
@@ -966,21 +994,37 @@ fn the_fused_step_matches_the_plain_one() {
         for _ in 0..4 {
             assert_eq!(host.step(), tensor.step(), "{}: loss", kind.as_str());
         }
-        assert_eq!(param_values(&host.model), param_values(&tensor.model), "{}", kind.as_str());
+        assert_eq!(
+            param_values(&host.model),
+            param_values(&tensor.model),
+            "{}",
+            kind.as_str()
+        );
         assert_eq!(
             param_values(&host.valid_ema()),
             param_values(&tensor.valid_ema()),
             "{}: EMA",
             kind.as_str()
         );
-        assert_ne!(param_values(&host.valid_ema()), param_values(&host.model.valid()));
+        assert_ne!(
+            param_values(&host.valid_ema()),
+            param_values(&host.model.valid())
+        );
         let dir = tmp(&format!("host-step-{}", kind.as_str()));
         host.save(&dir).unwrap();
         let mut resumed = Trainer::<Cpu>::resume(&dir, data.clone(), Default::default()).unwrap();
         for _ in 0..2 {
-            assert_eq!(resumed.step(), tensor.step(), "{}: resumed loss", kind.as_str());
+            assert_eq!(
+                resumed.step(),
+                tensor.step(),
+                "{}: resumed loss",
+                kind.as_str()
+            );
         }
         assert_eq!(param_values(&resumed.model), param_values(&tensor.model));
-        assert_eq!(param_values(&resumed.valid_ema()), param_values(&tensor.valid_ema()));
+        assert_eq!(
+            param_values(&resumed.valid_ema()),
+            param_values(&tensor.valid_ema())
+        );
     }
 }
