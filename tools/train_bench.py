@@ -12,7 +12,7 @@ For each head (NinA-MLP, NinA-Transformer, FLOWER, MSE) and each thread count, t
   with the same groups and betas (`foreach=True`: PyTorch's faster multi-tensor path), and the same
   EMA (torch._foreach_lerp_). NinA heads only: FLOWER and the MSE head get nina rows alone.
 Each measurement runs in its own process (threads set before any work: for nina `--threads N`, its
-data-parallel shards, and RAYON_NUM_THREADS=N for burn-flex's own pool; torch.set_num_threads(N) for
+data-parallel shards (and RAYON_NUM_THREADS=N, though flex is built without rayon); torch.set_num_threads(N) for
 PyTorch, its intra-op threads) and reports samples/s, ms per step, the CPU time it used per wall
 second (the cores it really kept busy), and its loss before and after.
 
