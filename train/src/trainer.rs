@@ -138,7 +138,9 @@ fn plain_step() -> bool {
 pub struct Trainer<B: AutodiffBackend> {
     pub state: State,
     pub model: Policy<B>,
-    pub ema: Ema<B, Policy<B>>,
+    /// The tensor path's EMA (on a host backend only its module's shapes and ids are used: the
+    /// values live in `host`); read the EMA with [`Trainer::valid_ema`].
+    ema: Ema<B, Policy<B>>,
     opt_decay: Opt<B>,
     opt_nodecay: Opt<B>,
     /// On a host backend, the optimiser and the EMA as one pass ([`HostStep`]); `None`: the
