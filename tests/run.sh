@@ -164,7 +164,7 @@ if "$PY" -c 'import metaworld, msgpack, websockets, packaging' 2> /dev/null; the
   "$PY" tools/metaworld/smoke_test.py --nina "$NINA" --model models/mt10-mlp.safetensors --openpi "$([ -n "${CI:-}" ] && echo yes || echo auto)"
   if "$PY" -c 'import ray' 2> /dev/null; then
     step "MetaWorld on Ray: 3 short episodes of two MT50 tasks in one process and on a local Ray with 2 workers, the same outcome"
-    "$PY" tools/metaworld/ray_smoke_test.py --model models/mt50-mlp-100ep.safetensors
+    "$PY" tools/metaworld/ray_smoke_test.py --model models/mt50-mlp-k28-100ep.safetensors
   else
     echo; echo "== Ray smoke test skipped: ray is not installed (run .ci/run)"
     [ -z "${CI:-}" ] || exit 1

@@ -37,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"
 sys.path.insert(0, str(ROOT / "tools" / "metaworld"))
-from report import SHORT, pooled, server_ms, wilson  # noqa: E402
+from report import SHORT, pooled, read_report, server_ms, wilson  # noqa: E402
 
 TASKS = ["reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
          "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3"]
@@ -52,7 +52,7 @@ def load(name):
         path = RESULTS / name
         if not path.exists():
             raise SystemExit(f"tools/results.py: docs/results/{name} is missing (a table names it)")
-        _cache[name] = json.loads(path.read_text())
+        _cache[name] = read_report(path)
     return _cache[name]
 
 
@@ -384,30 +384,30 @@ def lasa_shapes():
 # ---- MT50 (docs/metaworld.md) -------------------------------------------------------------------
 
 MT50_ROWS = [
-    ("`mt50-mlp`: NinA-MLP (small), 12000 steps", "mt50-mlp-eval.json", "mt50-mlp-cpu-latency.json"),
-    ("`mt50-mlp`", "mt50-mlp-T0.0-eval.json", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
-    ("`mt50-transformer`: NinA-Transformer (small), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json",
+    ("`mt50-mlp`: NinA-MLP (small), 12000 steps", "mt50-mlp-eval.json.gz", "mt50-mlp-cpu-latency.json"),
+    ("`mt50-mlp`", "mt50-mlp-T0.0-eval.json.gz", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
+    ("`mt50-transformer`: NinA-Transformer (small), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json.gz",
      "mt50-transformer-cpu-latency.json"),
-    ("`mt50-transformer`", "mt50-transformer-T0.5-eval.json", "mt50-transformer-cpu-latency.json",
+    ("`mt50-transformer`", "mt50-transformer-T0.5-eval.json.gz", "mt50-transformer-cpu-latency.json",
      " (picked on training seeds)"),
-    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json",
+    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json.gz",
      "mt50-flower-burn-ndarray-latency.json"),
-    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json", "mt50-mse-cpu-latency.json"),
+    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json.gz", "mt50-mse-cpu-latency.json"),
     # The same architecture as mt50-mlp (its latency report applies), trained 100 epochs (2026-12-24).
-    ("`mt50-mlp-100ep`: NinA-MLP (small), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json",
+    ("`mt50-mlp-100ep`: NinA-MLP (small), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json.gz",
      "mt50-mlp-cpu-latency.json"),
-    ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
+    ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json.gz", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
     # The same architecture as mt50-transformer (its latency report applies), trained 100 epochs (2026-12-24).
     ("`mt50-transformer-100ep`: NinA-Transformer (small), 96937 steps = 100 epochs, `--dropout 0`",
-     "mt50-transformer-100ep-eval.json", "mt50-transformer-cpu-latency.json"),
-    ("`mt50-transformer-100ep`", "mt50-transformer-100ep-T0.0-eval.json", "mt50-transformer-cpu-latency.json",
+     "mt50-transformer-100ep-eval.json.gz", "mt50-transformer-cpu-latency.json"),
+    ("`mt50-transformer-100ep`", "mt50-transformer-100ep-T0.0-eval.json.gz", "mt50-transformer-cpu-latency.json",
      " (picked on training seeds)"),
     # The same architecture as mt50-flower (its latency report applies), trained 100 epochs with its
     # RMSNorm weights trained (2026-12-24).
     ("`mt50-flower-100ep`: FLOWER (diffusion, 4 Euler steps), 96937 steps = 100 epochs",
-     "mt50-flower-100ep-eval.json", "mt50-flower-burn-ndarray-latency.json"),
+     "mt50-flower-100ep-eval.json.gz", "mt50-flower-burn-ndarray-latency.json"),
     # The same architecture as mt50-mse (its latency report applies), trained 100 epochs (2026-12-24).
-    ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json",
+    ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json.gz",
      "mt50-mse-cpu-latency.json"),
 ]
 
@@ -464,31 +464,31 @@ def paired(a, b):
 
 
 def mt50_diff():
-    flower = load("mt50-flower-eval.json")
+    flower = load("mt50-flower-eval.json.gz")
     head = ["difference (paired by task and episode seed)", "points [95% CI]", "episodes", "only the first succeeded",
             "only FLOWER", "both", "neither"]
     out = []
-    for label, f in [("NinA-MLP (T=1) minus FLOWER", "mt50-mlp-eval.json"),
-                     ("NinA-MLP (T=0, picked on training seeds) minus FLOWER", "mt50-mlp-T0.0-eval.json"),
-                     ("NinA-Transformer (T=1) minus FLOWER", "mt50-transformer-eval.json"),
-                     ("NinA-Transformer (T=0.5, picked on training seeds) minus FLOWER", "mt50-transformer-T0.5-eval.json"),
-                     ("MSE head minus FLOWER", "mt50-mse-eval.json"),
-                     ("NinA-MLP 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-mlp-100ep-eval.json"),
+    for label, f in [("NinA-MLP (T=1) minus FLOWER", "mt50-mlp-eval.json.gz"),
+                     ("NinA-MLP (T=0, picked on training seeds) minus FLOWER", "mt50-mlp-T0.0-eval.json.gz"),
+                     ("NinA-Transformer (T=1) minus FLOWER", "mt50-transformer-eval.json.gz"),
+                     ("NinA-Transformer (T=0.5, picked on training seeds) minus FLOWER", "mt50-transformer-T0.5-eval.json.gz"),
+                     ("MSE head minus FLOWER", "mt50-mse-eval.json.gz"),
+                     ("NinA-MLP 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-mlp-100ep-eval.json.gz"),
                      ("NinA-MLP 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
-                      "mt50-mlp-100ep-T0.0-eval.json"),
-                     ("NinA-Transformer 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-transformer-100ep-eval.json"),
+                      "mt50-mlp-100ep-T0.0-eval.json.gz"),
+                     ("NinA-Transformer 100 epochs (T=1) minus FLOWER 12000 steps", "mt50-transformer-100ep-eval.json.gz"),
                      ("NinA-Transformer 100 epochs (T=0, picked on training seeds) minus FLOWER 12000 steps",
-                      "mt50-transformer-100ep-T0.0-eval.json"),
-                     ("MSE head 100 epochs minus FLOWER 12000 steps", "mt50-mse-100ep-eval.json")]:
+                      "mt50-transformer-100ep-T0.0-eval.json.gz"),
+                     ("MSE head 100 epochs minus FLOWER 12000 steps", "mt50-mse-100ep-eval.json.gz")]:
         m, lo, hi, tally, n = paired(load(f), flower)
         out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
     # At equal training: against FLOWER trained 100 epochs too.
-    flower100 = load("mt50-flower-100ep-eval.json")
-    for label, f in [("NinA-MLP 100 epochs (T=0, picked) minus FLOWER 100 epochs", "mt50-mlp-100ep-T0.0-eval.json"),
+    flower100 = load("mt50-flower-100ep-eval.json.gz")
+    for label, f in [("NinA-MLP 100 epochs (T=0, picked) minus FLOWER 100 epochs", "mt50-mlp-100ep-T0.0-eval.json.gz"),
                      ("NinA-Transformer 100 epochs (T=0, picked) minus FLOWER 100 epochs",
-                      "mt50-transformer-100ep-T0.0-eval.json"),
-                     ("MSE head 100 epochs minus FLOWER 100 epochs", "mt50-mse-100ep-eval.json"),
-                     ("FLOWER 100 epochs minus FLOWER 12000 steps", "mt50-flower-100ep-eval.json")]:
+                      "mt50-transformer-100ep-T0.0-eval.json.gz"),
+                     ("MSE head 100 epochs minus FLOWER 100 epochs", "mt50-mse-100ep-eval.json.gz"),
+                     ("FLOWER 100 epochs minus FLOWER 12000 steps", "mt50-flower-100ep-eval.json.gz")]:
         base = flower if "12000" in label else flower100
         m, lo, hi, tally, n = paired(load(f), base)
         out.append([label, f"**{m:+.1f}** [{lo:+.1f}, {hi:+.1f}]", n] + tally)
@@ -530,7 +530,7 @@ def mt50_runners():
         "included; Ray's own start before it is not). outcome: every episode's seed, success, length and "
         "requests, and every rate (`eval_client.outcome`). The same 500 episodes inside the 50-episode "
         "evaluation of the MT50 table (2 workers, run while two trainings shared the cores): "
-        + ("the same, episode by episode." if first_ten_equal(load("mt50-mlp-eval.json"), base)
+        + ("the same, episode by episode." if first_ten_equal(load("mt50-mlp-eval.json.gz"), base)
            else "**different**.")]
 
 
@@ -644,13 +644,13 @@ def host_of(r):
 
 
 def index():
-    files = sorted(p.name for p in RESULTS.glob("*.json"))
+    files = sorted(p.name for p in RESULTS.iterdir() if p.name.endswith((".json", ".json.gz")))
     out = []
     for f in files:
         r = load(f)
         out.append([link(f, ""), policy_of(f, r), measured(f, r), temperature_of(r), result_of(f, r),
                     date_of(r), host_of(r)])
-    others = sorted(p.name for p in RESULTS.iterdir() if p.suffix != ".json" and p.name != "README.md")
+    others = sorted(p.name for p in RESULTS.iterdir() if not p.name.endswith((".json", ".json.gz", "README.md")))
     lines = table(["file", "policy / model", "what it measured", "T", "result", "date (UTC)", "host / versions"], out)
     lines += ["", f"{len(files)} reports" + (f"; other files: {', '.join(others)}" if others else "") + ". "
               "result: the pooled success rate [Wilson 95% CI] for an eval, the protocol's held-out means (T "

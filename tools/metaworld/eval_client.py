@@ -46,7 +46,7 @@ seed, success, length and requests, so every rate) is the same as a run without 
 nodes need this repository at the same path and the same Python packages (metaworld, and nina for
 --in-process).
 
-    python tools/metaworld/eval_client.py --in-process models/mt50-mlp-100ep.safetensors --ray --workers 2
+    python tools/metaworld/eval_client.py --in-process models/mt50-mlp-k28-100ep.safetensors --ray --workers 2
 """
 import argparse
 import functools

@@ -9,8 +9,8 @@ policy on the same episodes, prints the Spearman rank correlation of the per-tas
 success and with its success gap to the other policy, the tasks where it loses and wins most, and the
 gap on the worse-fit and better-fit halves of the tasks.
 
-    python tools/metaworld/nll_by_task.py --model models/mt50-mlp-100ep.safetensors \\
-        --report docs/results/mt50-mlp-100ep-T0.0-eval.json --other docs/results/mt50-mse-100ep-eval.json
+    python tools/metaworld/nll_by_task.py --model models/mt50-mlp-k28-100ep.safetensors \\
+        --report docs/results/mt50-mlp-k28-100ep-T0.5-eval.json.gz --other docs/results/mt50-mse-100ep-eval.json.gz
 
 Needs numpy, scipy, safetensors and the nina package (the .venv that .ci/run makes, plus scipy).
 """
@@ -24,6 +24,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import mw_common  # noqa: E402
+from report import read_report  # noqa: E402
 
 
 def main():
@@ -53,7 +54,7 @@ def main():
         lp = p.log_prob(actions=ch, obs=S[s0:s1], task=np.full(s1 - s0, task[e], dtype=np.int64))
         per.setdefault(int(task[e]), []).extend((-np.asarray(lp) / (T * D)).tolist())
     names = mw_common.suite_tasks(a.suite)
-    mine, other = json.load(open(a.report))["tasks"], json.load(open(a.other))["tasks"]
+    mine, other = read_report(a.report)["tasks"], read_report(a.other)["tasks"]
     rate = lambda r, n: float(np.mean([x["success"] for x in r[n]["per_episode"]]))  # noqa: E731
     rows = sorted(((names[t], float(np.mean(v)), rate(mine, names[t]), rate(other, names[t]))
                    for t, v in per.items()), key=lambda r: r[2] - r[3])

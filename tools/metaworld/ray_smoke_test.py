@@ -5,7 +5,7 @@ give the same outcome (eval_client.outcome(): every episode's seed, success, len
 rate), and the Ray report must say it ran on Ray with 2 workers. It asserts no success rate: episodes this
 short say nothing about a policy.
 
-    python3 tools/metaworld/ray_smoke_test.py --model models/mt50-mlp-100ep.safetensors
+    python3 tools/metaworld/ray_smoke_test.py --model models/mt50-mlp-k28-100ep.safetensors
 """
 import argparse
 import json
@@ -26,7 +26,7 @@ def run(args):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="models/mt50-mlp-100ep.safetensors")
+    ap.add_argument("--model", default="models/mt50-mlp-k28-100ep.safetensors")
     ap.add_argument("--suite", default="mt50")
     ap.add_argument("--tasks", default="reach-v3,button-press-topdown-v3")
     ap.add_argument("--episodes", type=int, default=3)

@@ -16,6 +16,7 @@ The helpers below (task names, pooled successes, Wilson interval, server latency
 with tools/results.py, which generates the result tables in docs/ from docs/results/.
 """
 import argparse
+import gzip
 import json
 import math
 
@@ -25,6 +26,13 @@ SHORT = {
     "button-press-topdown-v3": "button-top", "peg-insert-side-v3": "peg-insert",
     "window-open-v3": "window-open", "window-close-v3": "window-close",
 }
+
+
+def read_report(path):
+    """A report as a dict: plain JSON, or gzip-compressed JSON when the name ends in .gz (docs/results keeps
+    the 2500-episode MT50 reports that way: 190 kB each as text, 17 as gzip; `zcat` shows them)."""
+    with (gzip.open(path, "rt") if str(path).endswith(".gz") else open(path)) as f:
+        return json.load(f)
 
 
 Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
@@ -89,7 +97,7 @@ def pairs(items):
     out = []
     for it in items or []:
         name, path = it.rsplit("=", 1)
-        out.append((name, json.load(open(path))))
+        out.append((name, read_report(path)))
     return out
 
 
