@@ -383,32 +383,36 @@ def lasa_shapes():
 
 # ---- MT50 (docs/metaworld.md) -------------------------------------------------------------------
 
+# Latency: one architecture, one report (the 12000-step and 100-epoch runs of a head share it): five
+# back-to-back rounds of SUITE=mt50 tools/metaworld/latency.sh on 2026-12-25, the round with each
+# model's median summary p50 (docs/perf/2026-12-25-k28/latency-rounds.json has all five).
+LAT_MLP = "mt50-mlp-100ep-cpu-latency-2026-12-25.json"
+LAT_MLP28 = "mt50-mlp-k28-100ep-cpu-latency-2026-12-25.json"
+LAT_TR = "mt50-transformer-100ep-cpu-latency-2026-12-25.json"
+LAT_FLOWER = "mt50-flower-100ep-burn-ndarray-latency-2026-12-25.json"
+LAT_MSE = "mt50-mse-100ep-cpu-latency-2026-12-25.json"
+PICKED = " (picked on training seeds)"
+
 MT50_ROWS = [
-    ("`mt50-mlp`: NinA-MLP (small), 12000 steps", "mt50-mlp-eval.json.gz", "mt50-mlp-cpu-latency.json"),
-    ("`mt50-mlp`", "mt50-mlp-T0.0-eval.json.gz", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
-    ("`mt50-transformer`: NinA-Transformer (small), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json.gz",
-     "mt50-transformer-cpu-latency.json"),
-    ("`mt50-transformer`", "mt50-transformer-T0.5-eval.json.gz", "mt50-transformer-cpu-latency.json",
-     " (picked on training seeds)"),
-    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json.gz",
-     "mt50-flower-burn-ndarray-latency.json"),
-    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json.gz", "mt50-mse-cpu-latency.json"),
-    # The same architecture as mt50-mlp (its latency report applies), trained 100 epochs (2026-12-24).
-    ("`mt50-mlp-100ep`: NinA-MLP (small), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json.gz",
-     "mt50-mlp-cpu-latency.json"),
-    ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json.gz", "mt50-mlp-cpu-latency.json", " (picked on training seeds)"),
-    # The same architecture as mt50-transformer (its latency report applies), trained 100 epochs (2026-12-24).
-    ("`mt50-transformer-100ep`: NinA-Transformer (small), 96937 steps = 100 epochs, `--dropout 0`",
-     "mt50-transformer-100ep-eval.json.gz", "mt50-transformer-cpu-latency.json"),
-    ("`mt50-transformer-100ep`", "mt50-transformer-100ep-T0.0-eval.json.gz", "mt50-transformer-cpu-latency.json",
-     " (picked on training seeds)"),
-    # The same architecture as mt50-flower (its latency report applies), trained 100 epochs with its
-    # RMSNorm weights trained (2026-12-24).
+    ("`mt50-mlp`: NinA-MLP (small, K=12), 12000 steps", "mt50-mlp-eval.json.gz", LAT_MLP),
+    ("`mt50-mlp`", "mt50-mlp-T0.0-eval.json.gz", LAT_MLP, PICKED),
+    ("`mt50-transformer`: NinA-Transformer (small, K=6), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json.gz",
+     LAT_TR),
+    ("`mt50-transformer`", "mt50-transformer-T0.5-eval.json.gz", LAT_TR, PICKED),
+    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json.gz", LAT_FLOWER),
+    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json.gz", LAT_MSE),
+    ("`mt50-mlp-100ep`: NinA-MLP (small, K=12), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json.gz", LAT_MLP),
+    ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json.gz", LAT_MLP, PICKED),
+    ("`mt50-mlp-k28-100ep`: NinA-MLP (the paper's K=28, width 64), 96937 steps = 100 epochs",
+     "mt50-mlp-k28-100ep-T1.0-eval.json.gz", LAT_MLP28),
+    ("`mt50-mlp-k28-100ep`", "mt50-mlp-k28-100ep-T0.5-eval.json.gz", LAT_MLP28, PICKED),
+    ("`mt50-transformer-100ep`: NinA-Transformer (small, K=6), 96937 steps = 100 epochs, `--dropout 0`",
+     "mt50-transformer-100ep-eval.json.gz", LAT_TR),
+    ("`mt50-transformer-100ep`", "mt50-transformer-100ep-T0.0-eval.json.gz", LAT_TR, PICKED),
+    # Trained 100 epochs with its RMSNorm weights trained (2026-12-24).
     ("`mt50-flower-100ep`: FLOWER (diffusion, 4 Euler steps), 96937 steps = 100 epochs",
-     "mt50-flower-100ep-eval.json.gz", "mt50-flower-burn-ndarray-latency.json"),
-    # The same architecture as mt50-mse (its latency report applies), trained 100 epochs (2026-12-24).
-    ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json.gz",
-     "mt50-mse-cpu-latency.json"),
+     "mt50-flower-100ep-eval.json.gz", LAT_FLOWER),
+    ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json.gz", LAT_MSE),
 ]
 
 
@@ -437,12 +441,14 @@ def shipped_mt50():
         out.append([label, t_of(r) + "".join(note), f"**{pct(k, n)}** {ci(k, n)}", episodes_cell(r), f"{p50:.3f} / {p90:.3f}",
                     f"{where_of(r)}; {runner_of(r)}", f"{r['model']['params']:,}", link(f, "results/")])
     day = load(MT50_ROWS[0][2])["time"][:10]
+    lats = list(dict.fromkeys(x[2] for x in MT50_ROWS))
     return table(head, out) + [
         "", MEAN_METHOD + " T: sampling temperature (NinA only; the baselines do not take one).", "",
         f"Server ms/chunk: `nina serve`'s own time per `infer` request, the median over tasks of each task's "
-        f"p50 (and p90), from a separate short run on a quiet machine ({day}; 3 episodes of reach, "
-        "drawer-close and window-open, `SUITE=mt50 tools/metaworld/latency.sh`): "
-        + ", ".join(link(x[2], "results/") for x in MT50_ROWS)
+        f"p50 (and p90), from separate short runs on a quiet machine ({day}; 3 episodes of reach, "
+        "drawer-close and window-open, `SUITE=mt50 tools/metaworld/latency.sh`, five back-to-back rounds, "
+        "the round with each model's median; one report per architecture, shared by its 12000-step and "
+        "100-epoch runs): " + ", ".join(link(x, "results/") for x in lats)
         + ". NinA and the MSE head on the hand-written CPU path, FLOWER on burn-ndarray."]
 
 
@@ -485,6 +491,9 @@ def mt50_diff():
     # At equal training: against FLOWER trained 100 epochs too.
     flower100 = load("mt50-flower-100ep-eval.json.gz")
     for label, f in [("NinA-MLP 100 epochs (T=0, picked) minus FLOWER 100 epochs", "mt50-mlp-100ep-T0.0-eval.json.gz"),
+                     ("NinA-MLP K=28 100 epochs (T=1) minus FLOWER 100 epochs", "mt50-mlp-k28-100ep-T1.0-eval.json.gz"),
+                     ("NinA-MLP K=28 100 epochs (T=0.5, picked) minus FLOWER 100 epochs",
+                      "mt50-mlp-k28-100ep-T0.5-eval.json.gz"),
                      ("NinA-Transformer 100 epochs (T=0, picked) minus FLOWER 100 epochs",
                       "mt50-transformer-100ep-T0.0-eval.json.gz"),
                      ("MSE head 100 epochs minus FLOWER 100 epochs", "mt50-mse-100ep-eval.json.gz"),
@@ -501,6 +510,7 @@ def mt50_sweep():
     return sweep_table([(f"{name} (`mt50-{m}`)", {t: f"mt50-{m}-trainseeds5-T{t}.json" for t in (1.0, 0.5, 0.0)})
                         for name, m in (("NinA-MLP", "mlp"), ("NinA-Transformer", "transformer"),
                                         ("NinA-MLP, 100 epochs", "mlp-100ep"),
+                                        ("NinA-MLP K=28, 100 epochs", "mlp-k28-100ep"),
                                         ("NinA-Transformer, 100 epochs", "transformer-100ep"))]) + [
         "", "Success in percent on the training seeds 0..4 (5 episodes of every task; the demonstrations were "
         "recorded from seeds 0..19), at each temperature; the pick is the highest mean, ties to the higher "
@@ -543,7 +553,7 @@ def first_ten_equal(full, part):
 def mt50_tasks():
     reports = [load(x[1]) for x in MT50_ROWS]
     tasks = list(reports[0]["tasks"])
-    names = [("NinA-MLP 100 epochs" if "mlp-100ep" in x[1] else "MSE 100 epochs" if "mse-100ep" in x[1] else
+    names = [("NinA-MLP 100 epochs" if "mlp-100ep" in x[1] else "NinA-MLP K=28 100 epochs" if "mlp-k28" in x[1] else "MSE 100 epochs" if "mse-100ep" in x[1] else
               "NinA-Transformer 100 epochs" if "transformer-100ep" in x[1] else
               "FLOWER 100 epochs" if "flower-100ep" in x[1] else
               "NinA-MLP" if "mlp" in x[1] else
