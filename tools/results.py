@@ -394,25 +394,25 @@ LAT_MSE = "mt50-mse-100ep-cpu-latency-2026-12-25.json"
 PICKED = " (picked on training seeds)"
 
 MT50_ROWS = [
-    ("`mt50-mlp`: NinA-MLP (small, K=12), 12000 steps", "mt50-mlp-eval.json.gz", LAT_MLP),
+    ("`mt50-mlp`: NinA-MLP (small, K=12), 12000 steps x 80 = 0.96 M samples (11 epochs)", "mt50-mlp-eval.json.gz", LAT_MLP),
     ("`mt50-mlp`", "mt50-mlp-T0.0-eval.json.gz", LAT_MLP, PICKED),
-    ("`mt50-transformer`: NinA-Transformer (small, K=6), 12000 steps, `--dropout 0`", "mt50-transformer-eval.json.gz",
+    ("`mt50-transformer`: NinA-Transformer (small, K=6), 12000 steps x 80 = 0.96 M samples (11 epochs), `--dropout 0`", "mt50-transformer-eval.json.gz",
      LAT_TR),
     ("`mt50-transformer`", "mt50-transformer-T0.5-eval.json.gz", LAT_TR, PICKED),
-    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps", "mt50-flower-eval.json.gz", LAT_FLOWER),
-    ("`mt50-mse`: MSE regression head, 12000 steps", "mt50-mse-eval.json.gz", LAT_MSE),
-    ("`mt50-mlp-100ep`: NinA-MLP (small, K=12), 96937 steps = 100 epochs", "mt50-mlp-100ep-eval.json.gz", LAT_MLP),
+    ("`mt50-flower`: FLOWER (diffusion, 4 Euler steps), 12000 steps x 80 = 0.96 M samples (11 epochs)", "mt50-flower-eval.json.gz", LAT_FLOWER),
+    ("`mt50-mse`: MSE regression head, 12000 steps x 80 = 0.96 M samples (11 epochs)", "mt50-mse-eval.json.gz", LAT_MSE),
+    ("`mt50-mlp-100ep`: NinA-MLP (small, K=12), 96937 steps x 80 = 7.75 M samples = 100 epochs", "mt50-mlp-100ep-eval.json.gz", LAT_MLP),
     ("`mt50-mlp-100ep`", "mt50-mlp-100ep-T0.0-eval.json.gz", LAT_MLP, PICKED),
-    ("`mt50-mlp-k28-100ep`: NinA-MLP (the paper's K=28, width 64), 96937 steps = 100 epochs",
+    ("`mt50-mlp-k28-100ep`: NinA-MLP (the paper's K=28, width 64), 96937 steps x 80 = 7.75 M samples = 100 epochs",
      "mt50-mlp-k28-100ep-T1.0-eval.json.gz", LAT_MLP28),
     ("`mt50-mlp-k28-100ep`", "mt50-mlp-k28-100ep-T0.5-eval.json.gz", LAT_MLP28, PICKED),
-    ("`mt50-transformer-100ep`: NinA-Transformer (small, K=6), 96937 steps = 100 epochs, `--dropout 0`",
+    ("`mt50-transformer-100ep`: NinA-Transformer (small, K=6), 96937 steps x 80 = 7.75 M samples = 100 epochs, `--dropout 0`",
      "mt50-transformer-100ep-eval.json.gz", LAT_TR),
     ("`mt50-transformer-100ep`", "mt50-transformer-100ep-T0.0-eval.json.gz", LAT_TR, PICKED),
     # Trained 100 epochs with its RMSNorm weights trained (2026-12-24).
-    ("`mt50-flower-100ep`: FLOWER (diffusion, 4 Euler steps), 96937 steps = 100 epochs",
+    ("`mt50-flower-100ep`: FLOWER (diffusion, 4 Euler steps), 96937 steps x 80 = 7.75 M samples = 100 epochs",
      "mt50-flower-100ep-eval.json.gz", LAT_FLOWER),
-    ("`mt50-mse-100ep`: MSE regression head, 96937 steps = 100 epochs", "mt50-mse-100ep-eval.json.gz", LAT_MSE),
+    ("`mt50-mse-100ep`: MSE regression head, 96937 steps x 80 = 7.75 M samples = 100 epochs", "mt50-mse-100ep-eval.json.gz", LAT_MSE),
 ]
 
 
