@@ -507,7 +507,7 @@ def mt50_diff():
 
 
 def mt50_sweep():
-    return sweep_table([(f"{name} (`mt50-{m}`)", {t: f"mt50-{m}-trainseeds5-T{t}.json" for t in (1.0, 0.5, 0.0)})
+    return sweep_table([(f"{name} (`mt50-{m}`)", {t: f"mt50-{m}-trainseeds5-T{t}.json.gz" for t in (1.0, 0.5, 0.0)})
                         for name, m in (("NinA-MLP", "mlp"), ("NinA-Transformer", "transformer"),
                                         ("NinA-MLP, 100 epochs", "mlp-100ep"),
                                         ("NinA-MLP K=28, 100 epochs", "mlp-k28-100ep"),
@@ -520,11 +520,11 @@ def mt50_sweep():
 def mt50_runners():
     """The same evaluation run four ways: its outcome (eval_client.outcome) compared with the one-process run's."""
     from outcome import outcome  # tools/metaworld/outcome.py (on the path above)
-    rows = [("one process (no Ray)", "mt50-mlp-e10-oneprocess.json"),
-            ("local Ray, 1 worker", "mt50-mlp-e10-ray1.json"),
-            ("local Ray, 2 workers", "mt50-mlp-e10-ray2.json"),
+    rows = [("one process (no Ray)", "mt50-mlp-e10-oneprocess.json.gz"),
+            ("local Ray, 1 worker", "mt50-mlp-e10-ray1.json.gz"),
+            ("local Ray, 2 workers", "mt50-mlp-e10-ray2.json.gz"),
             ("`--address` of a cluster of two Ray nodes (a head and a worker, 1 CPU each), 2 workers",
-             "mt50-mlp-e10-ray2-twonodes.json")]
+             "mt50-mlp-e10-ray2-twonodes.json.gz")]
     base = load(rows[0][1])
     out = []
     for label, f in rows:
