@@ -494,6 +494,11 @@ def mt50_diff():
                      ("NinA-MLP K=28 100 epochs (T=1) minus FLOWER 100 epochs", "mt50-mlp-k28-100ep-T1.0-eval.json.gz"),
                      ("NinA-MLP K=28 100 epochs (T=0.5, picked) minus FLOWER 100 epochs",
                       "mt50-mlp-k28-100ep-T0.5-eval.json.gz"),
+                     # Two more training seeds of the same recipe (not shipped), each at its own pick.
+                     ("NinA-MLP K=28 100 epochs, training seed 43 (T=0, picked) minus FLOWER 100 epochs",
+                      "mt50-mlp-k28-100ep-s43-T0.0-eval.json.gz"),
+                     ("NinA-MLP K=28 100 epochs, training seed 44 (T=0.5, picked) minus FLOWER 100 epochs",
+                      "mt50-mlp-k28-100ep-s44-T0.5-eval.json.gz"),
                      ("NinA-Transformer 100 epochs (T=0, picked) minus FLOWER 100 epochs",
                       "mt50-transformer-100ep-T0.0-eval.json.gz"),
                      ("MSE head 100 epochs minus FLOWER 100 epochs", "mt50-mse-100ep-eval.json.gz"),
@@ -511,6 +516,8 @@ def mt50_sweep():
                         for name, m in (("NinA-MLP", "mlp"), ("NinA-Transformer", "transformer"),
                                         ("NinA-MLP, 100 epochs", "mlp-100ep"),
                                         ("NinA-MLP K=28, 100 epochs", "mlp-k28-100ep"),
+                                        ("NinA-MLP K=28, 100 epochs, training seed 43", "mlp-k28-100ep-s43"),
+                                        ("NinA-MLP K=28, 100 epochs, training seed 44", "mlp-k28-100ep-s44"),
                                         ("NinA-Transformer, 100 epochs", "transformer-100ep"))]) + [
         "", "Success in percent on the training seeds 0..4 (5 episodes of every task; the demonstrations were "
         "recorded from seeds 0..19), at each temperature; the pick is the highest mean, ties to the higher "
